@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -36,20 +35,19 @@ import onnx
 import onnxruntime as ort
 from onnx import helper, numpy_helper
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from common.pose import Pose
+from gallery.index import set_search_threads
+from gallery.service import Gallery
+from gallery.store import open_store
+from service.config import Settings
+from service.core import build_pipeline
+from service.vision.align import align_face
+from service.vision.convert import dequantize_model
+from service.vision.models import DETECTOR, EMBEDDER, prepare_model, shipped_path
+from service.vision.pipeline import VisionPipeline
+from service.vision.runtime import create_session
 
-from gallery.index import set_search_threads  # noqa: E402
-from gallery.service import Gallery  # noqa: E402
-from gallery.store import open_store  # noqa: E402
-from service.config import Settings  # noqa: E402
-from service.core import build_pipeline  # noqa: E402
-from service.vision.align import align_face  # noqa: E402
-from service.vision.convert import dequantize_model  # noqa: E402
-from service.vision.models import DETECTOR, EMBEDDER, prepare_model, shipped_path  # noqa: E402
-from service.vision.pipeline import VisionPipeline  # noqa: E402
-from service.vision.runtime import create_session  # noqa: E402
-from service.vision.types import Pose  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 STAGES = ("decode", "detect", "align", "embed", "search", "total")
 # decode, detect and total are per frame (every frame); the others count only frames with a face.

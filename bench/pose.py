@@ -23,16 +23,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from service.vision.models import DETECTOR, shipped_path  # noqa: E402
-from service.vision.pose import (  # noqa: E402
+from service.vision.models import DETECTOR, shipped_path
+from service.vision.pose import (
     POINTING04_CALIBRATION,
     UNCALIBRATED,
     HeadPoseEstimator,
     PoseCalibration,
 )
+
+REPO = Path(__file__).resolve().parents[1]
 
 YUNET = shipped_path(DETECTOR)
 YAW_TILTS = (-30, -15, 0, 15, 30)

@@ -32,11 +32,10 @@ from typing import Any, Literal
 
 import httpx
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from clients.loadtest import LoadTestConfig, LoadTestReport, find_images, run_loadtest
+from clients.sdk import ActiveFaceClient
 
-from clients.loadtest import LoadTestConfig, LoadTestReport, find_images, run_loadtest  # noqa: E402
-from clients.sdk import ActiveFaceClient  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 HOST = "127.0.0.1"
 FIXTURES = REPO / "tests" / "fixtures" / "pointing04"

@@ -20,19 +20,17 @@ import argparse
 import csv
 import os
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from service.vision.models import DETECTOR, shipped_path
+from service.vision.pose import HeadPoseEstimator
+from service.vision.synthesis import ViewSynthesizer
 
-from service.vision.models import DETECTOR, shipped_path  # noqa: E402
-from service.vision.pose import HeadPoseEstimator  # noqa: E402
-from service.vision.synthesis import ViewSynthesizer  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 YUNET = shipped_path(DETECTOR)
 SIGN = {"image_right": 1, "image_left": -1, "frontal": 0}

@@ -20,22 +20,20 @@ from __future__ import annotations
 
 import argparse
 import logging
-import sys
 from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from clients.datasets import Dataset, DatasetImage, load_dataset
+from clients.evaluation.analysis import AnalysisCache
+from common.recognition import SFACE_L2_THRESHOLD
+from service.active import frc_from_distance
+from service.config import Settings
+from service.core import build_pipeline
+from service.vision.synthesis import ViewSynthesizer
 
-from clients.datasets import Dataset, DatasetImage, load_dataset  # noqa: E402
-from clients.evaluation.analysis import AnalysisCache  # noqa: E402
-from service.active import frc_from_distance  # noqa: E402
-from service.config import Settings  # noqa: E402
-from service.core import build_pipeline  # noqa: E402
-from service.vision.embedder import SFACE_L2_THRESHOLD  # noqa: E402
-from service.vision.synthesis import ViewSynthesizer  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _sign(x: float, eps: float = 1e-9) -> int:

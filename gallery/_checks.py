@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from common.errors import Unprocessable
+from common.pose import Pose
 from gallery.models import NAME_MAX_LENGTH, PERSON_ID_PATTERN
-from service.errors import Unprocessable
-from service.vision.types import Pose
 
 _PERSON_ID_RE = re.compile(PERSON_ID_PATTERN)
 _DIGEST_RE = re.compile(r"^[0-9a-f]{64}$")

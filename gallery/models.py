@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from service.vision.types import Pose
+from common.pose import Pose
 
 __all__ = [
     "NAME_MAX_LENGTH",

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from common.errors import EmbedderMismatch, FaceNotFound, ServiceError
 from gallery._checks import (
     check_digest,
     check_name,
@@ -39,7 +40,6 @@ from gallery.index import FaceIndex, Hit
 from gallery.models import FaceSample, Match, Person, Pose
 from gallery.store._common import face_not_found
 from gallery.store.base import GalleryStore
-from service.errors import EmbedderMismatch, FaceNotFound, ServiceError
 
 __all__ = ["Gallery", "IndexDelta", "ReembedReport", "reembed_store"]
 

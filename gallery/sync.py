@@ -30,9 +30,9 @@ import threading
 import time
 from dataclasses import dataclass, replace
 
+from common.errors import BackendUnavailable
 from gallery.service import Gallery, IndexDelta
 from gallery.store.postgres import ChangeBatch, ChangeFeed, PostgresStore
-from service.errors import BackendUnavailable
 
 __all__ = [
     "DEFAULT_BACKOFF_INITIAL_S",

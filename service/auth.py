@@ -20,7 +20,7 @@ import time
 from dataclasses import dataclass
 from enum import IntEnum
 
-from service.errors import Forbidden, RateLimited, Unauthorized
+from common.errors import Forbidden, RateLimited, Unauthorized
 
 __all__ = [
     "ANONYMOUS",

@@ -14,7 +14,7 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from service.vision.embedder import SFACE_L2_THRESHOLD
+from common.recognition import SFACE_L2_THRESHOLD
 
 __all__ = ["Settings", "get_settings"]
 

@@ -7,10 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.errors import NoFace, TooManyFaces
 from gallery.models import FaceSample
 from service.config import Settings
 from service.core import Core
-from service.errors import NoFace, TooManyFaces
 from service.vision.image import decode_image
 from service.vision.pipeline import AnalyzedFace, VisionPipeline
 from service.vision.types import Detection

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from common.errors import SessionDone, Unprocessable
 from service.active import (
     Decision,
     DetectedFace,
@@ -27,7 +28,6 @@ from service.active import (
     select_target,
 )
 from service.core import Core
-from service.errors import SessionDone, Unprocessable
 from service.sessions import SessionRecord, SessionStore
 from service.vision.pipeline import AnalyzedFace
 

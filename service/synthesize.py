@@ -6,8 +6,8 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from common.errors import NoFace, Unprocessable
 from service.core import Core
-from service.errors import NoFace, Unprocessable
 from service.recognition import Score
 from service.vision.pipeline import AnalyzedFace
 from service.vision.synthesis import SynthesizedView

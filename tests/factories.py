@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from common.errors import NoFace
 from gallery.models import FaceSample, Person, Pose
-from service.errors import NoFace
 
 DIM = 128
 

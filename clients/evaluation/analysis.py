@@ -29,9 +29,9 @@ import numpy as np
 import numpy.typing as npt
 
 from clients.datasets import DatasetImage
+from common.pose import Pose
 from service.active import delta_key
 from service.vision.pipeline import VisionPipeline
-from service.vision.types import Pose
 
 __all__ = ["CACHE_VERSION", "AnalysisCache", "RenderedView", "Synthesizer", "ViewRecord"]
 

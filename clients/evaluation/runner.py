@@ -39,6 +39,7 @@ from clients.evaluation.metrics import (
 )
 from clients.evaluation.protocols import DEFAULT_STEPS, Split
 from clients.simulator import VirtualRobot, run_episode
+from common.recognition import SFACE_L2_THRESHOLD
 from gallery.service import Gallery
 from gallery.store import open_store
 from service.active import (
@@ -51,7 +52,6 @@ from service.active import (
     get_policy,
 )
 from service.next_move import CANDIDATES_PER_VIEW
-from service.vision.embedder import SFACE_L2_THRESHOLD
 
 __all__ = [
     "DEFAULT_POLICIES",

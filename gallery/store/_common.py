@@ -5,7 +5,7 @@ from __future__ import annotations
 import uuid
 from datetime import UTC, datetime
 
-from service.errors import FaceNotFound, IdentityExists, IdentityNotFound
+from common.errors import FaceNotFound, IdentityExists, IdentityNotFound
 
 
 def new_id() -> str:

@@ -53,10 +53,10 @@ from psycopg import pq, sql
 from psycopg.conninfo import conninfo_to_dict, make_conninfo
 from psycopg.rows import TupleRow
 
+from common.errors import BackendUnavailable, ServiceError, Unprocessable
 from gallery._checks import copy_metadata, frozen_vector
 from gallery.models import FaceSample, Person, Pose
 from gallery.store._common import face_not_found, new_id, person_exists, person_not_found
-from service.errors import BackendUnavailable, ServiceError, Unprocessable
 
 __all__ = [
     "CHANNEL",

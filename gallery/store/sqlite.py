@@ -36,10 +36,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from common.errors import BackendUnavailable
 from gallery._checks import copy_metadata, frozen_vector
 from gallery.models import FaceSample, Person, Pose
 from gallery.store._common import face_not_found, new_id, person_exists, person_not_found, utcnow
-from service.errors import BackendUnavailable
 
 __all__ = ["SCHEMA_VERSION", "SqliteStore"]
 

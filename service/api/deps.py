@@ -6,10 +6,10 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
+from common.errors import ModelError
 from gallery.service import Gallery
 from service.config import Settings
 from service.core import Core
-from service.errors import ModelError
 from service.observability import Metrics
 
 __all__ = ["CoreDep", "GalleryDep", "MetricsDep", "SettingsDep", "get_core"]

@@ -11,8 +11,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from common.errors import RateLimited, ServiceError
 from service.api.schemas import ErrorResponse
-from service.errors import RateLimited, ServiceError
 
 __all__ = ["ERROR_RESPONSES", "error_response", "install_error_handlers"]
 

@@ -11,7 +11,7 @@ from typing import Any
 from fastapi import Request
 from starlette.datastructures import UploadFile
 
-from service.errors import InvalidImage, PayloadTooLarge, Unprocessable, UnsupportedMediaType
+from common.errors import InvalidImage, PayloadTooLarge, Unprocessable, UnsupportedMediaType
 
 __all__ = [
     "FRAME_OPENAPI",

@@ -7,7 +7,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from service.errors import BackendUnavailable, SessionConflict, SessionNotFound
+from common.errors import BackendUnavailable, SessionConflict, SessionNotFound
 from service.sessions.base import SessionRecord
 
 __all__ = ["MemorySessionStore"]

@@ -32,7 +32,7 @@ import redis
 from redis.backoff import NoBackoff
 from redis.retry import Retry
 
-from service.errors import BackendUnavailable, SessionConflict, SessionNotFound
+from common.errors import BackendUnavailable, SessionConflict, SessionNotFound
 from service.sessions.base import SessionRecord
 
 __all__ = ["DEFAULT_KEY_PREFIX", "RedisSessionStore"]

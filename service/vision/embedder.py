@@ -14,12 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from common.recognition import SFACE_L2_THRESHOLD
 from service.vision.runtime import create_session
 
-__all__ = ["SFACE_L2_THRESHOLD", "SFaceEmbedder"]
-
-# OpenCV-zoo's published SFace verification threshold for L2 distance on unit vectors.
-SFACE_L2_THRESHOLD = 1.128
+__all__ = ["SFaceEmbedder"]
 
 
 class SFaceEmbedder:

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from service.errors import InvalidImage, PayloadTooLarge, UnsupportedMediaType
+from common.errors import InvalidImage, PayloadTooLarge, UnsupportedMediaType
 
 __all__ = ["SUPPORTED_FORMATS", "DecodedImage", "decode_image"]
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import onnx
 
-from service.errors import ModelError
+from common.errors import ModelError
 from service.vision.convert import dequantize_model, optimize_model
 
 __all__ = [

@@ -9,10 +9,11 @@ from typing import Protocol
 
 import numpy as np
 
+from common.pose import Pose
 from service.vision.align import align_face
 from service.vision.detector import YuNetDetector
 from service.vision.embedder import SFaceEmbedder
-from service.vision.types import Detection, Pose
+from service.vision.types import Detection
 
 __all__ = ["AnalyzedFace", "FrameAnalysis", "PoseModel", "VisionPipeline"]
 

@@ -20,8 +20,8 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
+from common.pose import Pose
 from service.vision.mesh import FaceMesh, load_face_mesh
-from service.vision.types import Pose
 
 __all__ = [
     "POINTING04_CALIBRATION",

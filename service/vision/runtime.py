@@ -7,7 +7,7 @@ from pathlib import Path
 
 import onnxruntime as ort
 
-from service.errors import ModelError
+from common.errors import ModelError
 
 __all__ = ["create_session"]
 

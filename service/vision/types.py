@@ -6,9 +6,7 @@ Conventions used everywhere in ActiveFace:
 * Pixel coordinates are ``(x, y)`` with the origin at the top-left corner.
 * The 5 landmarks are, in order: right eye, left eye (as seen in the image: the eye on the image's
   left comes first), nose tip, right mouth corner, left mouth corner — YuNet's order.
-* ``yaw`` is in degrees, **positive when the nose points towards the image's right side**, 0 frontal.
-  ``pitch`` is positive when the face looks up, ``roll`` positive for a clockwise in-image tilt.
-  A yaw change ``Δ`` (synthesis, policy moves) is a change of this observed yaw.
+* Head pose: see :mod:`common.pose`.
 """
 
 from __future__ import annotations
@@ -17,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Detection", "Pose"]
+__all__ = ["Detection"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -31,12 +29,3 @@ class Detection:
     @property
     def area(self) -> float:
         return self.box[2] * self.box[3]
-
-
-@dataclass(frozen=True, slots=True)
-class Pose:
-    """Head pose in degrees (see the module docstring for signs)."""
-
-    yaw: float
-    pitch: float
-    roll: float

@@ -11,12 +11,12 @@ import pytest
 
 from clients.calibrate import choose_threshold, embed_folder, pair_distances
 from clients.cli import main
+from common.errors import EmbedderMismatch
 from gallery.service import Gallery
 from gallery.store import open_store
 from service.config import Settings
 from service.core import build_core
 from service.enrollment import enroll_face
-from service.errors import EmbedderMismatch
 from service.vision.pipeline import VisionPipeline
 from tests.conftest import P04_FIXTURE
 

@@ -9,7 +9,7 @@ from collections.abc import Callable
 import httpx
 import pytest
 
-import service.errors as service_errors
+import common.errors as service_errors
 from clients.sdk import (
     ActiveFaceClient,
     APIError,
@@ -25,7 +25,7 @@ from clients.sdk import (
     Unauthorized,
 )
 from clients.sdk._exceptions import error_class_for_status
-from service.errors import ServiceError
+from common.errors import ServiceError
 
 FAST = RetryPolicy(attempts=3, backoff_s=0.0, max_backoff_s=0.0)
 HEALTH = {"status": "ok", "checks": {}}

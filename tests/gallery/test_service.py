@@ -10,9 +10,7 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
-from gallery import Gallery, Pose, reembed_store
-from gallery.store import GalleryStore, MemoryStore
-from service.errors import (
+from common.errors import (
     BackendUnavailable,
     EmbedderMismatch,
     FaceNotFound,
@@ -20,6 +18,8 @@ from service.errors import (
     IdentityNotFound,
     Unprocessable,
 )
+from gallery import Gallery, Pose, reembed_store
+from gallery.store import GalleryStore, MemoryStore
 from tests.factories import (
     NO_FACE_PREFIX,
     FakeEmbedder,

@@ -21,12 +21,12 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
+from common.errors import BackendUnavailable
 from gallery import Gallery
 from gallery.service import IndexDelta
 from gallery.store import MemoryStore
 from gallery.store.postgres import ChangeFeed, PostgresStore
 from gallery.sync import GallerySync
-from service.errors import BackendUnavailable
 from tests.factories import FakeEmbedder, enroll, face_kwargs, unit_embedding
 
 FP = "sface-2021dec:test"

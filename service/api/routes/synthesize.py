@@ -8,13 +8,13 @@ import cv2
 from fastapi import APIRouter, Depends, Request, Response
 from starlette.concurrency import run_in_threadpool
 
+from common.errors import Unprocessable
 from service.api.deps import CoreDep, MetricsDep
 from service.api.errors import ERROR_RESPONSES
 from service.api.frames import bool_field, float_list_field, frame_openapi, int_field, read_frame, str_field
 from service.api.schemas import IdentityPublic, PosePublic, SynthesizedViewPublic, SynthesizeResponse
 from service.api.security import require_role
 from service.auth import Role
-from service.errors import Unprocessable
 from service.synthesize import SynthesisResult, synthesize_frame
 
 router = APIRouter(

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from common.pose import Pose
 from service.vision.mesh import FaceMesh, load_face_mesh
 from service.vision.pose import (
     HeadPoseEstimator,
@@ -20,7 +21,6 @@ from service.vision.synthesis._proxy import HeadProxy
 from service.vision.synthesis._raster import rasterize, region_grid, vertex_facing
 from service.vision.synthesis._texture import SourceView, TextureSampler, zbuffer_visibility
 from service.vision.synthesis._warp import blend_displacement, inpaint_holes, remap_region
-from service.vision.types import Pose
 
 __all__ = ["SynthesizedView", "ViewSynthesizer"]
 

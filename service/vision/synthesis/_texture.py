@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from common.pose import Pose
 from service.vision.mesh import FaceMesh
 from service.vision.pose import HeadFit
 from service.vision.synthesis._raster import (
@@ -18,7 +19,6 @@ from service.vision.synthesis._raster import (
     region_grid,
     vertex_facing,
 )
-from service.vision.types import Pose
 
 __all__ = ["SourceView", "TextureMaps", "TextureSampler", "zbuffer_visibility"]
 

@@ -7,9 +7,9 @@ from datetime import UTC
 import numpy as np
 import pytest
 
+from common.errors import FaceNotFound, IdentityExists, IdentityNotFound, Unprocessable
 from gallery.models import Pose
 from gallery.store import GalleryStore
-from service.errors import FaceNotFound, IdentityExists, IdentityNotFound, Unprocessable
 from tests.factories import enroll, face_kwargs, unit_embedding
 from tests.gallery.conftest import Backend
 from tests.gallery.helpers import run_threads

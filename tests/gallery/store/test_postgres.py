@@ -20,9 +20,9 @@ import pytest
 from psycopg import sql
 
 import gallery.store.postgres as postgres_module
+from common.errors import BackendUnavailable, IdentityNotFound, Unprocessable
 from gallery.store import open_store
 from gallery.store.postgres import CHANNEL, SCHEMA_VERSION, PostgresStore
-from service.errors import BackendUnavailable, IdentityNotFound, Unprocessable
 from tests.factories import enroll, face_kwargs
 from tests.gallery.helpers import run_threads
 

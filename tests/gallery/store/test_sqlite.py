@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import gallery.store.sqlite as sqlite_module
+from common.errors import BackendUnavailable
 from gallery.store import SqliteStore
-from service.errors import BackendUnavailable
 from tests.factories import enroll, face_kwargs
 
 

@@ -6,9 +6,9 @@ import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
-import service.errors as errors_module
+import common.errors as errors_module
+from common.errors import ServiceError
 from service.api.errors import install_error_handlers
-from service.errors import ServiceError
 
 
 def _all_subclasses(cls: type) -> list[type]:

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from service.errors import SessionConflict, SessionNotFound
+from common.errors import SessionConflict, SessionNotFound
 from service.sessions import SessionRecord, SessionStore
 from tests.service.sessions.conftest import MakeStore
 

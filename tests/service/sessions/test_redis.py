@@ -8,7 +8,7 @@ import math
 import pytest
 import redis
 
-from service.errors import BackendUnavailable, SessionConflict
+from common.errors import BackendUnavailable, SessionConflict
 from service.sessions import MemorySessionStore, SessionRecord, open_session_store
 from service.sessions.redis import DEFAULT_KEY_PREFIX, RedisSessionStore
 

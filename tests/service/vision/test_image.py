@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from service.errors import InvalidImage, PayloadTooLarge, UnsupportedMediaType
+from common.errors import InvalidImage, PayloadTooLarge, UnsupportedMediaType
 from service.vision.image import decode_image
 
 LIMITS = {"max_bytes": 2_000_000, "max_pixels": 4_000_000}

@@ -6,7 +6,7 @@ import numpy as np
 import onnx
 import pytest
 
-from service.errors import ModelError
+from common.errors import ModelError
 from service.vision import models
 from service.vision.convert import _dequantize_blocked, dequantize_model
 from service.vision.models import DETECTOR, EMBEDDER, prepare_model, sha256_file

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
+from common.pose import Pose
 from service.vision.models import DETECTOR, shipped_path
 from service.vision.pose import (
     POINTING04_CALIBRATION,
@@ -21,7 +22,6 @@ from service.vision.pose import (
     decompose_rotation,
     line_of_sight_rotation,
 )
-from service.vision.types import Pose
 
 REPO = Path(__file__).resolve().parents[3]
 SIZE = (640, 480)

@@ -10,10 +10,11 @@ import cv2
 import numpy as np
 import pytest
 
-from service.vision.mesh import build_mesh_from_obj, load_face_mesh
+from bench.build_mesh_asset import build_mesh_from_obj
+from common.pose import Pose
+from service.vision.mesh import load_face_mesh
 from service.vision.models import DETECTOR, shipped_path
 from service.vision.synthesis import SynthesizedView, ViewSynthesizer
-from service.vision.types import Pose
 
 REPO = Path(__file__).resolve().parents[3]
 
