@@ -30,8 +30,7 @@ from service.config import get_settings
 if TYPE_CHECKING:
     import httpx
 
-    from clients.sdk import ActiveFaceClient
-    from service.api.schemas import PersonPublic
+    from clients.sdk import ActiveFaceClient, PersonPublic
 
 __all__ = ["main"]
 

@@ -16,9 +16,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from clients.datasets import Dataset, load_manifest
-from clients.sdk import ActiveFaceClient
+from clients.sdk import ActiveFaceClient, NextMoveResponse
 from clients.simulator import VirtualRobot
-from service.api.schemas import NextMoveResponse
 
 __all__ = ["control_loop", "main"]
 

@@ -13,8 +13,9 @@ Usage::
             print("rejected:", exc.code)
         print(client.recognize(Path("frame.jpg")).faces)
 
-:class:`AsyncActiveFaceClient` has the same methods, awaited. Answers are the service's own response models
-(``service.api.schemas``); errors form the tree documented in :mod:`clients.sdk._exceptions`.
+:class:`AsyncActiveFaceClient` has the same methods, awaited. Answers are the SDK's own response models
+(``clients.sdk._schemas``, generated from the server's OpenAPI, so the SDK needs none of the server's code);
+errors form the tree documented in :mod:`clients.sdk._exceptions`.
 """
 
 from clients.sdk._client import ActiveFaceClient, AsyncActiveFaceClient
@@ -32,6 +33,14 @@ from clients.sdk._exceptions import (
     Unauthorized,
 )
 from clients.sdk._models import ImageInput
+from clients.sdk._schemas import (
+    FacePublic,
+    NextMoveResponse,
+    PersonPublic,
+    RecognizeResponse,
+    SessionPublic,
+    SynthesizeResponse,
+)
 
 __all__ = [
     "DEFAULT_TIMEOUT",
@@ -40,13 +49,19 @@ __all__ = [
     "ActiveFaceError",
     "AsyncActiveFaceClient",
     "Conflict",
+    "FacePublic",
     "Forbidden",
     "ImageInput",
     "InvalidInput",
+    "NextMoveResponse",
     "NotFound",
+    "PersonPublic",
     "RateLimited",
+    "RecognizeResponse",
     "RetryPolicy",
     "ServerError",
+    "SessionPublic",
+    "SynthesizeResponse",
     "TransportError",
     "Unauthorized",
 ]

@@ -2,8 +2,9 @@
 
 How a call flows: a ``_Call`` (method, path, body, how to decode, whether it may be replayed) is built by
 a function in ``_Endpoints``; the base turns it into an ``httpx.Request``, decides after each answer or
-failure whether to retry and how long to wait, and decodes the final answer into the service's own
-pydantic models (``service.api.schemas``) or raises the mapped :mod:`clients.sdk._exceptions` error.
+failure whether to retry and how long to wait, and decodes the final answer into the SDK's pydantic
+models (``clients.sdk._schemas``, generated from the server's OpenAPI) or raises the mapped
+:mod:`clients.sdk._exceptions` error.
 
 Adding an endpoint is one ``_Endpoints`` function plus a one-line delegate in each twin.
 """
@@ -28,7 +29,7 @@ import pydantic
 from clients.sdk._config import DEFAULT_TIMEOUT, RetryPolicy
 from clients.sdk._exceptions import APIError, TransportError, error_class_for_status
 from clients.sdk._models import ImageInput, image_upload
-from service.api.schemas import (
+from clients.sdk._schemas import (
     ErrorResponse,
     FacePublic,
     FacesPublic,
@@ -135,7 +136,7 @@ class _Endpoints:
 
     @staticmethod
     def create_person(name: str, metadata: Mapping[str, Any] | None) -> _Call[PersonPublic]:
-        # model_construct reuses the service's schema for serialisation without validating here, so a
+        # model_construct reuses the API's request schema for serialisation without validating here, so a
         # bad name is refused by the server (422 InvalidInput) and there is one error path, not two.
         body = PersonCreate.model_construct(name=name, metadata=dict(metadata or {}))
         return _Call(
@@ -458,7 +459,7 @@ class ActiveFaceClient(_BaseClient):
             ``fastapi.testclient.TestClient`` driving the app in-process. The SDK never closes a client
             it was given.
 
-    Methods return the service's own response models (``service.api.schemas``) and raise
+    Methods return the API's response models (``clients.sdk._schemas``) and raise
     :class:`APIError` subclasses or :class:`TransportError`.
     """
 

@@ -1,4 +1,4 @@
-"""SDK-side input types. Responses are the service's own pydantic models (``service.api.schemas``).
+"""SDK-side input types. Responses are the models in ``clients.sdk._schemas`` (generated from the OpenAPI).
 
 An image is given as one of three things, all normalised to encoded bytes by :func:`image_upload`:
 

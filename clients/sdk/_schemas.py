@@ -1,0 +1,206 @@
+"""Request and response models of the ActiveFace API, generated from the server's OpenAPI.
+
+Do not edit: regenerate with ``python -m tests.clients.sdk_codegen > clients/sdk/_schemas.py`` (a test
+fails when this file and the server's OpenAPI disagree). Unknown fields in an answer are ignored, so an
+older SDK keeps working against a newer server that adds fields.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = [
+    "ErrorBody",
+    "ErrorResponse",
+    "FacePublic",
+    "FacesPublic",
+    "HealthPublic",
+    "IdentityPublic",
+    "NextMoveResponse",
+    "PersonCreate",
+    "PersonPublic",
+    "PersonUpdate",
+    "PersonsPublic",
+    "PosePublic",
+    "RecognizeResponse",
+    "RecognizedFacePublic",
+    "SessionPublic",
+    "SynthesizeResponse",
+    "SynthesizedViewPublic",
+    "ViewFRCPublic",
+]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="ignore", frozen=True)
+
+
+class ErrorBody(_Model):
+    code: str = Field(description="Stable machine-readable error code, e.g. `no_face`.")
+    message: str
+    detail: dict[str, Any] | list[Any] | None = None
+
+
+class ErrorResponse(_Model):
+    """The one error shape every 4xx/5xx answer has."""
+
+    error: ErrorBody
+    request_id: str
+
+
+class FacePublic(_Model):
+    id: str
+    person_id: str
+    pose: PosePublic
+    image_digest: str
+    created_at: datetime
+    box: list[float] | None = Field(default=None, description="[x, y, w, h] in the enrolled image.")
+    score: float | None = None
+
+
+class FacesPublic(_Model):
+    items: list[FacePublic]
+    total: int
+
+
+class HealthPublic(_Model):
+    status: str
+    checks: dict[str, str] | None = None
+
+
+class IdentityPublic(_Model):
+    person_id: str
+    name: str
+
+
+class NextMoveResponse(_Model):
+    session_id: str
+    action: str = Field(description="stay | left | right: the robot's own side while it circles the person.")
+    yaw_change_deg: float = Field(
+        description="Signed change of the observed face yaw the move should cause (pose.yaw convention)."
+    )
+    done: bool
+    identity: IdentityPublic | None = Field(
+        description="Best REAL frame's identity so far (never a synthetic)."
+    )
+    frc: float
+    distance: float | None
+    step: int = Field(description="Moves made so far.")
+    reason: str
+    policy: str
+    real_frc: float | None = Field(description="FRC of this frame's target face (null when no face).")
+    synth_frcs: list[ViewFRCPublic] = Field(description="FRCs of the synthesized views behind this decision.")
+    synth_unavailable: dict[str, str] | None = Field(default=None, description="Δ → why it was not rendered.")
+    face: RecognizedFacePublic | None = Field(description="The session's target face in this frame.")
+    faces_in_frame: int
+    total_yaw_change_deg: float
+    timings_ms: dict[str, float]
+
+
+class PersonCreate(_Model):
+    name: str
+    metadata: dict[str, Any] | None = None
+
+
+class PersonPublic(_Model):
+    name: str
+    metadata: dict[str, Any] | None = None
+    id: str
+    created_at: datetime
+    updated_at: datetime
+    face_count: int
+
+
+class PersonUpdate(_Model):
+    name: str | None = None
+    metadata: dict[str, Any] | None = None
+
+
+class PersonsPublic(_Model):
+    items: list[PersonPublic]
+    total: int
+    offset: int
+    limit: int
+
+
+class PosePublic(_Model):
+    yaw: float = Field(description="Degrees; positive when the nose points towards the image's right side.")
+    pitch: float = Field(description="Degrees; positive when the face looks up.")
+    roll: float = Field(description="Degrees; positive for a clockwise tilt in the image.")
+
+
+class RecognizeResponse(_Model):
+    faces: list[RecognizedFacePublic]
+    image_size: list[int] = Field(description="[width, height]")
+    threshold: float
+    timings_ms: dict[str, float]
+
+
+class RecognizedFacePublic(_Model):
+    box: list[float] = Field(description="[x, y, w, h] in pixels.")
+    landmarks: list[list[float]] = Field(description="5 × [x, y]: eyes, nose tip, mouth corners.")
+    score: float = Field(description="Detection score.")
+    pose: PosePublic
+    identity: IdentityPublic | None
+    distance: float | None = Field(description="L2 distance to the nearest enrolled sample (unit vectors).")
+    frc: float = Field(description="1 - distance / threshold, clamped to [0, 1]; 0 when unknown.")
+
+
+class SessionPublic(_Model):
+    session_id: str
+    policy: str
+    config: dict[str, Any]
+    done: bool
+    step: int
+    frames: int
+    version: int
+    expires_in_s: float
+    last_decision: dict[str, Any] | None
+
+
+class SynthesizeResponse(_Model):
+    face_index: int
+    source_pose: PosePublic
+    source_box: list[float]
+    views: list[SynthesizedViewPublic]
+    timings_ms: dict[str, float]
+
+
+class SynthesizedViewPublic(_Model):
+    yaw_delta: float = Field(description="Requested change of observed yaw, degrees (pose.yaw convention).")
+    ok: bool
+    reason: str | None = Field(description="Why the view could not be synthesized, when ok is false.")
+    landmarks: list[list[float]] = Field(description="5 × [x, y] of the rendered face.")
+    image_base64: str | None = Field(description="The synthesized frame, base64 of the chosen format.")
+    media_type: str
+    identity: IdentityPublic | None = None
+    distance: float | None = None
+    frc: float | None = Field(default=None, description="Present when recognize=true.")
+
+
+class ViewFRCPublic(_Model):
+    yaw_delta: float
+    frc: float
+
+
+ErrorBody.model_rebuild()
+ErrorResponse.model_rebuild()
+FacePublic.model_rebuild()
+FacesPublic.model_rebuild()
+HealthPublic.model_rebuild()
+IdentityPublic.model_rebuild()
+NextMoveResponse.model_rebuild()
+PersonCreate.model_rebuild()
+PersonPublic.model_rebuild()
+PersonUpdate.model_rebuild()
+PersonsPublic.model_rebuild()
+PosePublic.model_rebuild()
+RecognizeResponse.model_rebuild()
+RecognizedFacePublic.model_rebuild()
+SessionPublic.model_rebuild()
+SynthesizeResponse.model_rebuild()
+SynthesizedViewPublic.model_rebuild()
+ViewFRCPublic.model_rebuild()

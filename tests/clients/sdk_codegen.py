@@ -1,0 +1,190 @@
+"""Generate the SDK's response models (``clients/sdk/_schemas.py``) from the server's OpenAPI document.
+
+The SDK must import without the server (no ``service``, onnxruntime, faiss or OpenCV), so it cannot reuse
+``service.api.schemas``; it carries its own pydantic models, written by this generator from the OpenAPI
+the running server publishes. ``tests/clients/test_sdk_standalone.py`` regenerates them and fails when the
+committed file differs, so the SDK can never drift from the API. After changing a public schema, run::
+
+    .venv/bin/python -m tests.clients.sdk_codegen > clients/sdk/_schemas.py
+"""
+
+from __future__ import annotations
+
+import json
+import keyword
+import subprocess
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+# Schemas of FastAPI's own validation errors and of multipart bodies are not answers the SDK decodes.
+_SKIP_PREFIXES = ("Body_", "HTTPValidationError", "ValidationError")
+
+_HEADER = '''"""Request and response models of the ActiveFace API, generated from the server's OpenAPI.
+
+Do not edit: regenerate with ``python -m tests.clients.sdk_codegen > clients/sdk/_schemas.py`` (a test
+fails when this file and the server's OpenAPI disagree). Unknown fields in an answer are ignored, so an
+older SDK keeps working against a newer server that adds fields.
+"""
+
+from __future__ import annotations
+
+{imports}
+
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = [{names}]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="ignore", frozen=True)
+'''
+
+
+def openapi_document() -> dict[str, Any]:
+    """The OpenAPI document of an app built on defaults in a temporary folder (no models are loaded)."""
+    import tempfile
+
+    from service.app import create_app
+    from service.config import Settings
+
+    with tempfile.TemporaryDirectory() as tmp:
+        return create_app(Settings(data_dir=Path(tmp))).openapi()
+
+
+def _ref_name(ref: str) -> str:
+    return ref.rsplit("/", 1)[-1]
+
+
+def _type(schema: Mapping[str, Any]) -> str:
+    if "$ref" in schema:
+        return _ref_name(schema["$ref"])
+    if "anyOf" in schema:
+        parts = [_type(s) for s in schema["anyOf"]]
+        return " | ".join(dict.fromkeys(parts))
+    if "enum" in schema:
+        return "Literal[" + ", ".join(repr(v) for v in schema["enum"]) + "]"
+    if "const" in schema:
+        return f"Literal[{schema['const']!r}]"
+    kind = schema.get("type")
+    if kind == "null":
+        return "None"
+    if kind == "string":
+        return "datetime" if schema.get("format") == "date-time" else "str"
+    if kind == "integer":
+        return "int"
+    if kind == "number":
+        return "float"
+    if kind == "boolean":
+        return "bool"
+    if kind == "array":
+        if "prefixItems" in schema:
+            return "tuple[" + ", ".join(_type(s) for s in schema["prefixItems"]) + "]"
+        return f"list[{_type(schema.get('items', {}))}]"
+    if kind == "object":
+        extra = schema.get("additionalProperties")
+        if isinstance(extra, Mapping) and extra:
+            return f"dict[str, {_type(extra)}]"
+        return "dict[str, Any]"
+    return "Any"
+
+
+def _field(name: str, schema: Mapping[str, Any], required: bool) -> str:
+    attr = name + "_" if keyword.iskeyword(name) else name
+    annotation = _type(schema)
+    args: list[str] = []
+    if not required and "default" not in schema:
+        # Optional without a default in the schema (a default factory on the server): absent → None.
+        if "None" not in annotation.split(" | "):
+            annotation += " | None"
+        args.append("default=None")
+    elif not required:
+        default = schema.get("default")
+        if isinstance(default, (list, dict)):
+            args.append(f"default_factory=lambda: {default!r}")
+        else:
+            args.append(f"default={default!r}")
+    if attr != name:
+        args.append(f"alias={name!r}")
+    if "description" in schema:
+        args.append(f"description={schema['description']!r}")
+    if not args:
+        return f"    {attr}: {annotation}"
+    if len(args) == 1 and args[0].startswith("default=") and "description" not in schema:
+        return f"    {attr}: {annotation} = {args[0].removeprefix('default=')}"
+    return f"    {attr}: {annotation} = Field({', '.join(args)})"
+
+
+def _class(name: str, schema: Mapping[str, Any]) -> str:
+    lines = ["", "", f"class {name}(_Model):"]
+    description = (schema.get("description") or "").strip()
+    if description:
+        first = description.splitlines()[0].replace('"""', "'''")
+        lines.append(f'    """{first}"""')
+        lines.append("")
+    required = set(schema.get("required", ()))
+    props: Mapping[str, Any] = schema.get("properties", {})
+    if not props:
+        lines.append("    pass")
+    for field_name, field_schema in props.items():
+        lines.append(_field(field_name, field_schema, field_name in required))
+    return "\n".join(lines)
+
+
+def render(document: Mapping[str, Any]) -> str:
+    schemas: Mapping[str, Any] = document["components"]["schemas"]
+    names = sorted(n for n in schemas if not n.startswith(_SKIP_PREFIXES))
+    classes = "".join(_class(name, schemas[name]) for name in names)
+    typing_names = [n for n in ("Any", "Literal") if f"{n}[" in classes or f" {n}" in classes]
+    imports = "\n".join(
+        (["from datetime import datetime"] if "datetime" in classes else [])
+        + ([f"from typing import {', '.join(typing_names)}"] if typing_names else [])
+    )
+    body = _HEADER.format(names=", ".join(repr(n) for n in names), imports=imports) + classes
+    body += "\n\n\n" + "\n".join(f"{n}.model_rebuild()" for n in names) + "\n"
+    return _ruff(body)
+
+
+def _ruff(text: str) -> str:
+    """Format the generated code as the repository's own code is (ruff is a dev dependency)."""
+    ruff = str(Path(sys.executable).with_name("ruff"))
+    config = str(Path(__file__).resolve().parents[2] / "pyproject.toml")
+    name = "clients/sdk/_schemas.py"
+    fixed = subprocess.run(
+        [
+            ruff,
+            "check",
+            "--config",
+            config,
+            "--fix",
+            "--select",
+            "I,F401",
+            "--stdin-filename",
+            name,
+            "-q",
+            "-",
+        ],
+        input=text,
+        capture_output=True,
+        text=True,
+        check=False,
+    ).stdout
+    return subprocess.run(
+        [ruff, "format", "--config", config, "--stdin-filename", name, "-"],
+        input=fixed,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+
+
+def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == "--json":
+        print(json.dumps(openapi_document(), indent=2))
+        return
+    sys.stdout.write(render(openapi_document()))
+
+
+if __name__ == "__main__":
+    main()
