@@ -26,7 +26,7 @@ __all__ = [
     "Pose",
 ]
 
-#: Person ids appear in URLs (``/gallery/persons/{id}``), so they are restricted to URL-safe characters.
+#: Person ids appear in URLs (``/v1/persons/{id}``), so they are restricted to URL-safe characters.
 #: Generated ids are 32 hex characters (``uuid4().hex``); clients may choose their own to make
 #: enrollment idempotent (a retried POST then gets 409 instead of creating a second person).
 PERSON_ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"

@@ -88,7 +88,7 @@ def reembed_store(
 
     Usage (the offline path, when :meth:`Gallery.open` raised ``EmbedderMismatch``)::
 
-        report = reembed_store(store=store, embed=pipeline.embed_image, embedder_fingerprint=fp)
+        report = reembed_store(store=store, embed=embed, embedder_fingerprint=fp)  # embed: bytes → embedding
         gallery = Gallery.open(store=store, embedder_fingerprint=fp)
 
     Faces are handled as follows, and the result is applied in one store transaction:

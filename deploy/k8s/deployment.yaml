@@ -84,9 +84,9 @@ spec:
             periodSeconds: 2
             timeoutSeconds: 2
             failureThreshold: 60
-          # Ready = models loaded and the gallery answering. NOTE (deploy/README.md): today /readyz also
-          # fails while PostgreSQL is unreachable, which takes every pod out of the Service although
-          # recognition could go on from the in-memory index.
+          # Ready = models loaded and the index built. A PostgreSQL or Redis outage leaves /readyz at 200
+          # with status "degraded" (deploy/README.md): recognition goes on from the in-memory index, so a
+          # backend outage does not take every pod out of the Service at once.
           readinessProbe:
             httpGet:
               path: /readyz

@@ -8,11 +8,10 @@ from fastapi import Depends, Request
 
 from common.errors import ModelError
 from gallery.service import Gallery
-from service.config import Settings
 from service.core import Core
 from service.observability import Metrics
 
-__all__ = ["CoreDep", "GalleryDep", "MetricsDep", "SettingsDep", "get_core"]
+__all__ = ["CoreDep", "GalleryDep", "MetricsDep", "get_core"]
 
 
 def get_core(request: Request) -> Core:
@@ -20,10 +19,6 @@ def get_core(request: Request) -> Core:
     if core is None:
         raise ModelError("the service is still starting")
     return core
-
-
-def get_settings_dep(core: Annotated[Core, Depends(get_core)]) -> Settings:
-    return core.settings
 
 
 def get_gallery(core: Annotated[Core, Depends(get_core)]) -> Gallery:
@@ -37,5 +32,4 @@ def get_metrics(request: Request) -> Metrics:
 
 CoreDep = Annotated[Core, Depends(get_core)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
-SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
 GalleryDep = Annotated[Gallery, Depends(get_gallery)]

@@ -14,7 +14,6 @@ __all__ = [
     "FacesPublic",
     "HealthPublic",
     "IdentityPublic",
-    "ImageJSON",
     "PersonCreate",
     "PersonPublic",
     "PersonUpdate",
@@ -36,13 +35,6 @@ class ErrorResponse(BaseModel):
 
     error: ErrorBody
     request_id: str
-
-
-class ImageJSON(BaseModel):
-    """JSON alternative to a multipart upload: the image file's bytes, base64-encoded."""
-
-    model_config = ConfigDict(extra="forbid")
-    image_base64: str = Field(min_length=1)
 
 
 class PosePublic(BaseModel):

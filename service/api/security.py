@@ -7,13 +7,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Request
 
 from service.auth import KeyRing, Principal, RateLimiter, Role
 
-__all__ = ["AdminKey", "OperatorKey", "RobotKey", "Security", "require_role"]
+__all__ = ["Security", "require_role"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,8 +43,3 @@ def require_role(role: Role) -> Callable[[Request], Principal]:
 
     dependency.__name__ = f"require_{role.name}"
     return dependency
-
-
-RobotKey = Annotated[Principal, Depends(require_role(Role.robot))]
-OperatorKey = Annotated[Principal, Depends(require_role(Role.operator))]
-AdminKey = Annotated[Principal, Depends(require_role(Role.admin))]

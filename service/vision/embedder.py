@@ -2,8 +2,8 @@
 
 Model contract (any replacement ONNX embedder must keep it): one input ``[N, 3, 112, 112]`` float32,
 RGB order, raw 0..255 values, dynamic ``N``; one output ``[N, D]``. Embeddings are compared by Euclidean
-distance after L2 normalisation, and :attr:`SFaceEmbedder.l2_threshold` is the verification threshold on
-that distance (a replacement model must say its own).
+distance after L2 normalisation; the verification threshold on that distance is
+:data:`common.recognition.SFACE_L2_THRESHOLD` (a replacement model must say its own).
 """
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 
-from common.recognition import SFACE_L2_THRESHOLD
 from service.vision.runtime import create_session
 
 __all__ = ["SFaceEmbedder"]
@@ -35,7 +34,6 @@ class SFaceEmbedder:
     """
 
     name = "sface"
-    l2_threshold = SFACE_L2_THRESHOLD
 
     def __init__(
         self, path: Path, *, threads: int = 0, max_batch: int = 32, source_digest: str | None = None

@@ -52,7 +52,6 @@ class ModelSpec:
     name: str
     file: str
     sha256: str
-    input_size: tuple[int, int]  # (width, height) the model was trained for
     dynamic_batch: bool = False
     dynamic_spatial: bool = False
     optimize: bool = True  # graph rewrites exact up to float rounding (convert.optimize_model)
@@ -63,14 +62,12 @@ DETECTOR = ModelSpec(
     name="yunet",
     file="face_detection_yunet_2023mar_int8bq.onnx",
     sha256="49f000ec501fef24739071fc7e68267d32209045b6822c0c72dce1da25726f10",
-    input_size=(640, 640),
     dynamic_spatial=True,
 )
 EMBEDDER = ModelSpec(
     name="sface",
     file="face_recognition_sface_2021dec_int8bq.onnx",
     sha256="fb143eea07838aa532d1c95df5f69899974ea0140e1fba05e94204be13ed74ee",
-    input_size=(112, 112),
     dynamic_batch=True,
     # The 25.7 MB float fully connected weight is streamed from memory on every call (2 of ~11 ms);
     # int8 keeps cosine ≥ 0.99999 against OpenCV's float run on real faces.

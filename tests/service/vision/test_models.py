@@ -41,13 +41,13 @@ def test_tampered_cache_is_rebuilt(tmp_path: Path) -> None:
 
 
 def test_source_digest_mismatch_is_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    bad = models.ModelSpec(name="x", file=EMBEDDER.file, sha256="0" * 64, input_size=(112, 112))
+    bad = models.ModelSpec(name="x", file=EMBEDDER.file, sha256="0" * 64)
     with pytest.raises(ModelError, match="sha256"):
         prepare_model(bad, cache_dir=tmp_path)
 
 
 def test_missing_source_is_a_model_error(tmp_path: Path) -> None:
-    bad = models.ModelSpec(name="x", file="nope.onnx", sha256="0" * 64, input_size=(1, 1))
+    bad = models.ModelSpec(name="x", file="nope.onnx", sha256="0" * 64)
     with pytest.raises(ModelError, match="missing"):
         prepare_model(bad, cache_dir=tmp_path)
 
