@@ -33,7 +33,36 @@ def check_person_id(person_id: str) -> str:
     return person_id
 
 
+#: Stored metadata limits: every listing page carries each person's metadata, so an unbounded value
+#: would make every page that holds it unbounded too; 32 levels is far past any real annotation and
+#: far below the recursion limits of the JSON encoders and pydantic's serializer (~255).
+METADATA_MAX_BYTES = 64 * 1024
+METADATA_MAX_DEPTH = 32
+
+
+def check_unicode(value: str, what: str) -> str:
+    """Refuse lone surrogates: valid in a Python ``str`` and as JSON escapes, but not encodable as UTF-8,
+    so every later response holding them would fail while being encoded."""
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        raise Unprocessable(
+            f"{what} must be valid Unicode (it holds a lone surrogate at position {exc.start})"
+        ) from exc
+    return value
+
+
+def check_text(value: str, what: str) -> str:
+    """Text columns: valid Unicode and no NUL (PostgreSQL text refuses NUL, SQLite would keep it).
+
+    Metadata needs only :func:`check_unicode`: it is stored as JSON text, where NUL is an escape."""
+    if "\x00" in value:
+        raise Unprocessable(f"{what} must not contain NUL characters")
+    return check_unicode(value, what)
+
+
 def check_name(name: str) -> str:
+    check_text(name, "person name")
     if not name.strip():
         raise Unprocessable("person name must not be empty")
     if len(name) > NAME_MAX_LENGTH:
@@ -43,13 +72,47 @@ def check_name(name: str) -> str:
     return name
 
 
+def _check_metadata_tree(metadata: Mapping[str, Any]) -> None:
+    # Iterative, so a hostile nesting depth cannot raise RecursionError here.
+    stack: list[tuple[Any, int]] = [(metadata, 1)]
+    while stack:
+        value, depth = stack.pop()
+        if isinstance(value, str):
+            check_unicode(value, "person metadata")
+        elif isinstance(value, Mapping | list | tuple):
+            if depth > METADATA_MAX_DEPTH:
+                raise Unprocessable(
+                    f"person metadata may nest at most {METADATA_MAX_DEPTH} levels deep",
+                    detail={"max_depth": METADATA_MAX_DEPTH},
+                )
+            if isinstance(value, Mapping):
+                for key in value:
+                    if isinstance(key, str):
+                        check_unicode(key, "person metadata")
+                items: Any = value.values()
+            else:
+                items = value
+            stack.extend((item, depth + 1) for item in items)
+
+
 def copy_metadata(metadata: Mapping[str, Any]) -> dict[str, Any]:
-    """Deep-copy ``metadata`` through JSON: proves it is storable and detaches it from the caller's dict."""
+    """Deep-copy ``metadata`` through JSON: proves it is storable and detaches it from the caller's dict.
+
+    Refused (422): lone surrogates or NUL in any key or string, nesting deeper than
+    :data:`METADATA_MAX_DEPTH`, more than :data:`METADATA_MAX_BYTES` of JSON, NaN or infinities.
+    """
+    _check_metadata_tree(metadata)
     try:
         # allow_nan=False: NaN/Infinity are not JSON; storing them would make the API emit invalid JSON.
-        text = json.dumps(dict(metadata), allow_nan=False)
-    except (TypeError, ValueError) as exc:
+        text = json.dumps(dict(metadata), allow_nan=False, ensure_ascii=False, separators=(",", ":"))
+    except (TypeError, ValueError, RecursionError) as exc:
         raise Unprocessable(f"person metadata must be JSON-serialisable: {exc}") from exc
+    size = len(text.encode("utf-8"))
+    if size > METADATA_MAX_BYTES:
+        raise Unprocessable(
+            f"person metadata is {size} bytes of JSON; the limit is {METADATA_MAX_BYTES}",
+            detail={"bytes": size, "max_bytes": METADATA_MAX_BYTES},
+        )
     copied: dict[str, Any] = json.loads(text)
     return copied
 

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from gallery._checks import copy_metadata, frozen_vector
+from gallery._checks import check_text, copy_metadata, frozen_vector
 from gallery.models import FaceSample, Person, Pose
 from gallery.store._common import face_not_found, new_id, person_exists, person_not_found, utcnow
 
@@ -61,6 +61,7 @@ class MemoryStore:
     def create_person(
         self, *, name: str, metadata: Mapping[str, Any], person_id: str | None = None
     ) -> Person:
+        check_text(name, "person name")
         meta = copy_metadata(metadata)
         with self._lock:
             self._check_open()
@@ -92,6 +93,8 @@ class MemoryStore:
     def update_person(
         self, *, person_id: str, name: str | None = None, metadata: Mapping[str, Any] | None = None
     ) -> Person:
+        if name is not None:
+            check_text(name, "person name")
         meta = copy_metadata(metadata) if metadata is not None else None
         with self._lock:
             row = self._row(person_id)

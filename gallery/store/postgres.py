@@ -53,7 +53,7 @@ from psycopg import pq, sql
 from psycopg.conninfo import conninfo_to_dict, make_conninfo
 from psycopg.rows import TupleRow
 
-from gallery._checks import copy_metadata, frozen_vector
+from gallery._checks import check_text, copy_metadata, frozen_vector
 from gallery.models import FaceSample, Person, Pose
 from gallery.store._common import face_not_found, new_id, person_exists, person_not_found
 from service.errors import BackendUnavailable, ServiceError, Unprocessable
@@ -281,7 +281,7 @@ class PostgresStore:
     def create_person(
         self, *, name: str, metadata: Mapping[str, Any], person_id: str | None = None
     ) -> Person:
-        _check_text(name, "person name")
+        check_text(name, "person name")
         meta = json.dumps(copy_metadata(metadata))
         pid = person_id if person_id is not None else new_id()
         if "\x00" in pid:
@@ -336,7 +336,7 @@ class PostgresStore:
         self, *, person_id: str, name: str | None = None, metadata: Mapping[str, Any] | None = None
     ) -> Person:
         if name is not None:
-            _check_text(name, "person name")
+            check_text(name, "person name")
         meta = json.dumps(copy_metadata(metadata)) if metadata is not None else None
         _check_lookup_id(person_id, person_not_found)
         with self._transaction(_BEGIN_WRITE) as conn:
@@ -886,12 +886,6 @@ def _describe(params: Mapping[str, Any], schema: str | None) -> str:
 
 def _first_line(text: str) -> str:
     return text.strip().splitlines()[0].strip() if text.strip() else ""
-
-
-def _check_text(value: str, what: str) -> None:
-    # PostgreSQL text cannot hold NUL; refuse it as a client error instead of failing in the driver.
-    if "\x00" in value:
-        raise Unprocessable(f"{what} must not contain NUL characters")
 
 
 def _check_lookup_id(value: str, not_found: Callable[[str], ServiceError]) -> None:

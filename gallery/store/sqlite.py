@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from gallery._checks import copy_metadata, frozen_vector
+from gallery._checks import check_text, copy_metadata, frozen_vector
 from gallery.models import FaceSample, Person, Pose
 from gallery.store._common import face_not_found, new_id, person_exists, person_not_found, utcnow
 from service.errors import BackendUnavailable
@@ -161,6 +161,7 @@ class SqliteStore:
     def create_person(
         self, *, name: str, metadata: Mapping[str, Any], person_id: str | None = None
     ) -> Person:
+        check_text(name, "person name")
         meta = json.dumps(copy_metadata(metadata))
         pid = person_id if person_id is not None else new_id()
         with self._write() as conn:
@@ -207,6 +208,8 @@ class SqliteStore:
     def update_person(
         self, *, person_id: str, name: str | None = None, metadata: Mapping[str, Any] | None = None
     ) -> Person:
+        if name is not None:
+            check_text(name, "person name")
         meta = json.dumps(copy_metadata(metadata)) if metadata is not None else None
         with self._write() as conn:
             if not _exists(conn, "persons", person_id):

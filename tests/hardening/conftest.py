@@ -12,6 +12,7 @@ from fastapi.testclient import TestClient
 from service.app import create_app
 from service.config import Settings
 from service.core import Core
+from service.vision.pipeline import VisionPipeline
 from tests.conftest import fixture_image
 
 #: One front-facing frame per fixture person (Pointing'04 series 1, yaw 0, pitch 0).
@@ -50,3 +51,55 @@ def enroll(api: TestClient, *, name: str, image: str) -> str:
     )
     assert face.status_code == 201, face.text
     return person_id
+
+
+#: The gallery stores an API test can run on (the in-memory store is covered by tests/gallery).
+GALLERY_BACKENDS = [
+    pytest.param("sqlite", id="sqlite"),
+    pytest.param("postgres", id="postgres", marks=pytest.mark.postgres),
+]
+
+
+@pytest.fixture
+def gallery_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    """A fresh gallery per test: a SQLite file, or a PostgreSQL schema of its own dropped afterwards."""
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path / 'gallery.db'}"
+        return
+    import uuid
+
+    import psycopg
+    from psycopg import sql
+
+    from tests.gallery.conftest import POSTGRES_URL, backend_missing
+
+    try:
+        psycopg.connect(POSTGRES_URL, connect_timeout=3).close()
+    except psycopg.OperationalError as exc:
+        backend_missing("PostgreSQL", str(exc).strip().splitlines()[0] if str(exc).strip() else "no answer")
+    schema = f"activeface_test_{uuid.uuid4().hex[:16]}"
+    yield f"{POSTGRES_URL}?schema={schema}"
+    with psycopg.connect(POSTGRES_URL, autocommit=True) as conn:
+        conn.execute(sql.SQL("DROP SCHEMA IF EXISTS {} CASCADE").format(sql.Identifier(schema)))
+
+
+@pytest.fixture
+def backend_api(
+    gallery_url: str, tmp_path: Path, model_cache: Path, pipeline: VisionPipeline
+) -> Iterator[TestClient]:
+    """The API over the ``gallery_url`` backend (parametrize ``gallery_url`` indirectly)."""
+    from service.core import build_core
+
+    settings = Settings(
+        data_dir=tmp_path / "data",
+        model_cache_dir=model_cache,
+        threads=1,
+        max_upload_bytes=MAX_UPLOAD_BYTES,
+        gallery_url=gallery_url,
+    )
+    core = build_core(settings, pipeline=pipeline)
+    try:
+        with TestClient(create_app(settings, core=core)) as test_client:
+            yield test_client
+    finally:
+        core.close()

@@ -52,6 +52,39 @@ def test_metadata_must_be_json(store: GalleryStore) -> None:
     assert store.count_persons() == 0
 
 
+def _deep(levels: int) -> dict:
+    value: dict = {}
+    for _ in range(levels):
+        value = {"k": value}
+    return value
+
+
+@pytest.mark.parametrize(
+    "metadata",
+    [{"k": "\udc00"}, {"\ud800": 1}, {"deep": _deep(40)}, {"blob": "x" * 70_000}],
+    ids=["surrogate-value", "surrogate-key", "too-deep", "too-large"],
+)
+def test_unanswerable_metadata_is_refused_by_every_store(store: GalleryStore, metadata: dict) -> None:
+    # Stored, these made every later read of the person fail while encoding the answer.
+    with pytest.raises(Unprocessable):
+        store.create_person(name="a", metadata=metadata)
+    person = store.create_person(name="a", metadata={})
+    with pytest.raises(Unprocessable):
+        store.update_person(person_id=person.id, metadata=metadata)
+    assert store.count_persons() == 1 and store.get_person(person_id=person.id).metadata == {}
+
+
+@pytest.mark.parametrize("name", ["a\x00b", "a\udc00"], ids=["nul", "surrogate"])
+def test_name_every_store_cannot_hold_alike_is_refused(store: GalleryStore, name: str) -> None:
+    # SQLite stored a NUL that PostgreSQL refused: the stores must agree.
+    with pytest.raises(Unprocessable):
+        store.create_person(name=name, metadata={})
+    person = store.create_person(name="a", metadata={})
+    with pytest.raises(Unprocessable):
+        store.update_person(person_id=person.id, name=name)
+    assert store.get_person(person_id=person.id).name == "a"
+
+
 def test_explicit_person_id_and_duplicate_is_identity_exists(store: GalleryStore) -> None:
     store.create_person(name="Robot-chosen", metadata={}, person_id="visitor-42")
 
