@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 import logging
-import time
-import uuid
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI, Request, Response
+from fastapi import FastAPI
 from fastapi.routing import APIRoute
 from starlette.concurrency import run_in_threadpool
 
 from service.api.errors import install_error_handlers
+from service.api.middleware import BodyLimits, RequestGuard, RouteRule
 from service.api.routes import health, metrics, next_move, persons, recognize, synthesize
 from service.api.security import Security
 from service.auth import KeyRing, RateLimiter
@@ -22,7 +21,6 @@ from service.observability import Metrics
 
 __all__ = ["create_app"]
 
-logger = logging.getLogger("service.access")
 app_logger = logging.getLogger("service.app")
 
 
@@ -76,35 +74,16 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
     app.state.metrics = Metrics(gallery_size=_gallery_size, active_sessions=_sessions)
     install_error_handlers(app)
 
-    @app.middleware("http")
-    async def request_context(
-        request: Request, call_next: Callable[[Request], Awaitable[Response]]
-    ) -> Response:
-        request.state.request_id = request.headers.get("x-request-id") or uuid.uuid4().hex
-        request.state.key_id = None
-        start = time.perf_counter()
-        response = await call_next(request)
-        elapsed = time.perf_counter() - start
-        response.headers["X-Request-ID"] = request.state.request_id
-        route = request.scope.get("route")
-        # Route templates keep metric labels bounded (no ids from paths).
-        template = route.path if route is not None else "unmatched"
-        app.state.metrics.observe_request(
-            route=template, method=request.method, status=response.status_code, seconds=elapsed
-        )
-        logger.info(
-            "request",
-            extra={
-                "request_id": request.state.request_id,
-                "method": request.method,
-                "route": template,
-                "status": response.status_code,
-                "latency_ms": round(elapsed * 1e3, 2),
-                "key_id": request.state.key_id,
-            },
-        )
-        return response
-
-    for module in (health, persons, recognize, synthesize, next_move, metrics):
+    # Base64 inflates a frame by 4/3 and multipart adds headers: the frame routes' body limit allows both.
+    limits = BodyLimits(
+        json_bytes=settings.max_json_body_bytes,
+        frame_bytes=settings.max_upload_bytes * 4 // 3 + 64 * 1024,
+    )
+    modules = (health, persons, recognize, synthesize, next_move, metrics)
+    rules = [rule for module in modules for rule in RouteRule.of(module.router)]
+    app.add_middleware(
+        RequestGuard, rules=rules, security=app.state.security, metrics=app.state.metrics, limits=limits
+    )
+    for module in modules:
         app.include_router(module.router)
     return app

@@ -80,6 +80,20 @@ class Settings(BaseSettings):
     # glibc malloc arenas for the server process (service.__main__.limit_malloc_arenas); 0 = glibc default.
     malloc_arenas: int = Field(2, ge=0, le=64)
 
+    # --- hostile and unlucky input (issue 14) ---
+    # Every gallery call (connect, pool wait, statement; checked client-side too, since a stalled
+    # server answers nothing) and every Redis command give up after this long with 503.
+    gallery_timeout_s: float = Field(5.0, gt=0.0, le=300.0)
+    sessions_timeout_s: float = Field(1.0, gt=0.0, le=60.0)
+    # /readyz answers within this budget from cached backend checks (a probe's timeout is often 1-2 s).
+    readiness_budget_s: float = Field(0.5, gt=0.0, le=10.0)
+    # Bodies of JSON routes (persons); frame routes are bounded by max_upload_bytes (+ base64/multipart).
+    max_json_body_bytes: int = Field(256 * 1024, ge=1024)
+    # Decoded pixels held at once by all requests of this replica (≈ 3 bytes/pixel); a decode that
+    # would exceed it waits up to decode_wait_s, then answers 503 overloaded.
+    decode_memory_budget_mb: int = Field(512, ge=16)
+    decode_wait_s: float = Field(2.0, ge=0.0, le=60.0)
+
     log_level: str = "INFO"
     log_json: bool = True
 

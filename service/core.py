@@ -102,7 +102,7 @@ def build_core(
         pose = pipeline.pose if isinstance(pipeline.pose, HeadPoseEstimator) else None
         synthesizer = ViewSynthesizer(pose_estimator=pose)
     url = settings.resolved_gallery_url
-    store = open_store(url)
+    store = open_store(url, timeout_s=settings.gallery_timeout_s)
     since: int | None = None
     if urllib.parse.urlsplit(url).scheme.startswith("postgres"):
         from gallery.store.postgres import PostgresStore
@@ -127,7 +127,10 @@ def build_core(
     recognizer = Recognizer(pipeline=pipeline, gallery=gallery, threshold=settings.recognition_threshold)
     logger.info("gallery open: %d faces", gallery.count_faces())  # the URL may hold credentials
     sessions = open_session_store(
-        settings.sessions_url, ttl_s=settings.session_ttl_s, key_prefix=settings.sessions_key_prefix
+        settings.sessions_url,
+        ttl_s=settings.session_ttl_s,
+        key_prefix=settings.sessions_key_prefix,
+        timeout_s=settings.sessions_timeout_s,
     )
     return Core(
         settings=settings,

@@ -19,7 +19,8 @@ Anything that is not a ``ServiceError`` is a bug: it is logged with the request 
     ├── Conflict                409 conflict
     │   ├── IdentityExists      409 identity_exists
     │   ├── SessionConflict     409 session_conflict
-    │   └── SessionDone         409 session_done
+    │   ├── SessionDone         409 session_done
+    │   └── FrameOutOfOrder     409 frame_out_of_order
     ├── PayloadTooLarge         413 payload_too_large
     ├── UnsupportedMediaType    415 unsupported_media_type
     ├── Unprocessable           422 unprocessable
@@ -28,7 +29,8 @@ Anything that is not a ``ServiceError`` is a bug: it is logged with the request 
     ├── RateLimited             429 rate_limited
     ├── EmbedderMismatch        409 embedder_mismatch
     ├── ModelError              503 model_unavailable
-    └── BackendUnavailable      503 backend_unavailable
+    ├── BackendUnavailable      503 backend_unavailable
+    └── Overloaded              503 overloaded
 """
 
 from __future__ import annotations
@@ -41,12 +43,14 @@ __all__ = [
     "EmbedderMismatch",
     "FaceNotFound",
     "Forbidden",
+    "FrameOutOfOrder",
     "IdentityExists",
     "IdentityNotFound",
     "InvalidImage",
     "ModelError",
     "NoFace",
     "NotFound",
+    "Overloaded",
     "PayloadTooLarge",
     "RateLimited",
     "ServiceError",
@@ -125,6 +129,12 @@ class SessionDone(Conflict):
     code = "session_done"
 
 
+class FrameOutOfOrder(Conflict):
+    """A frame's ``seq`` skips frames the session never applied, or names one too old to replay."""
+
+    code = "frame_out_of_order"
+
+
 class EmbedderMismatch(ServiceError):
     """The stored gallery was built by a different embedder; its vectors are not comparable."""
 
@@ -176,3 +186,10 @@ class ModelError(ServiceError):
 class BackendUnavailable(ServiceError):
     status_code = 503
     code = "backend_unavailable"
+
+
+class Overloaded(ServiceError):
+    """The replica's decode memory budget stayed full for the whole wait; retry (Retry-After)."""
+
+    status_code = 503
+    code = "overloaded"

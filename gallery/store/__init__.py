@@ -21,8 +21,12 @@ __all__ = ["GalleryStore", "MemoryStore", "SqliteStore", "open_store"]
 _SCHEMES = "sqlite:///<path>, postgresql://<host>/<db>[?schema=<name>] or memory://"
 
 
-def open_store(url: str) -> GalleryStore:
+def open_store(url: str, *, timeout_s: float | None = None) -> GalleryStore:
     """Open the store a URL names; the caller owns it and must ``close()`` it.
+
+    ``timeout_s`` bounds every call: SQLite's wait for another process's write lock; PostgreSQL's
+    connect, pool wait and statement time, checked by the server and by the client (a stalled server
+    answers nothing). ``None`` keeps each store's defaults.
 
     ``sqlite:///`` follows SQLAlchemy's convention: what follows the third slash is the path, so
     ``sqlite:///data/g.db`` is relative to the working directory and ``sqlite:////data/g.db`` absolute.
@@ -43,12 +47,20 @@ def open_store(url: str) -> GalleryStore:
         path = urllib.parse.unquote(parts.path[1:])
         if not path:
             raise ValueError(f"sqlite URL has no file path: {url!r}")
-        return SqliteStore(path)
+        return SqliteStore(path) if timeout_s is None else SqliteStore(path, busy_timeout=timeout_s)
     if scheme in ("postgres", "postgresql") or scheme.startswith("postgresql+"):
         # Imported here: psycopg is an optional dependency (the "scale" extra); the embedded default
         # must import without it. Import gallery.store.postgres directly for PostgresStore itself.
         from gallery.store.postgres import PostgresStore
 
-        return PostgresStore(url)
+        if timeout_s is None:
+            return PostgresStore(url)
+        return PostgresStore(
+            url,
+            connect_timeout=timeout_s,
+            pool_timeout=timeout_s,
+            statement_timeout=timeout_s,
+            client_timeout=timeout_s + 0.5,
+        )
     # Name only the scheme: a URL may carry credentials, and this message ends up in logs.
     raise ValueError(f"unsupported gallery store URL scheme {scheme!r}; expected {_SCHEMES}")

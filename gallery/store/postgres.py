@@ -36,6 +36,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import socket
 import threading
 import time
 import urllib.parse
@@ -215,8 +217,11 @@ class PostgresStore:
     * ``pool_size`` — most connections open at once; a caller waits up to ``pool_timeout`` seconds for a free
       one, then gets ``BackendUnavailable``.
     * ``connect_timeout`` — seconds to establish a connection (libpq rounds up to at least 2).
-    * ``statement_timeout`` — seconds any one statement may run before it is cancelled
+    * ``statement_timeout`` — seconds any one statement may run before the server cancels it
       (``BackendUnavailable``), so a stuck database cannot hold request threads forever.
+    * ``client_timeout`` — seconds a whole transaction may take, measured by this process (default
+      ``statement_timeout`` + 0.5 s); past it the connection's socket is shut down and the caller gets
+      ``BackendUnavailable`` — the one limit that holds when the server has stopped answering altogether.
 
     The constructor connects and migrates the schema; it raises ``BackendUnavailable`` if the server is
     unreachable. :meth:`close` closes every connection. ``repr`` shows host, port, database and schema only.
@@ -231,6 +236,7 @@ class PostgresStore:
         pool_timeout: float = 5.0,
         connect_timeout: float = 5.0,
         statement_timeout: float = 30.0,
+        client_timeout: float | None = None,
     ) -> None:
         if pool_size < 1:
             raise ValueError(f"pool_size must be >= 1, got {pool_size}")
@@ -246,6 +252,9 @@ class PostgresStore:
         self._password = str(params.get("password") or "")
         self._conninfo = make_conninfo("", **params)
         self._statement_timeout_ms = max(1, round(statement_timeout * 1000))
+        # Just past the server's own limit, so a merely slow statement is cancelled cleanly by the server
+        # first and only a server that stopped answering meets the client's deadline.
+        self._client_timeout_s = client_timeout if client_timeout is not None else statement_timeout + 0.5
         self._pool = _Pool(self._connect, size=pool_size, timeout=pool_timeout, owner=self._where)
         try:
             self._lock_key = self._migrate()
@@ -566,39 +575,64 @@ class PostgresStore:
 
     @contextmanager
     def _transaction(self, begin: str) -> Iterator[Connection]:
-        """One transaction on a pooled connection: committed on success, rolled back on any exception."""
-        conn = self._begin(begin)
+        """One transaction on a pooled connection: committed on success, rolled back on any exception.
+
+        The whole transaction runs under a client-side deadline (:class:`_Watchdog`): the server's
+        ``statement_timeout`` cannot fire in a server that stopped answering (SIGSTOP, a hung host,
+        a partition where the kernel still acknowledges), and then only the client can end the wait.
+        """
+        conn, watchdog = self._begin(begin)
         committed = False
         try:
-            with self._translated():
-                yield conn
-                conn.execute("COMMIT")
-            committed = True
+            try:
+                with self._translated():
+                    yield conn
+                    conn.execute("COMMIT")
+                committed = True
+            except BackendUnavailable as exc:
+                if watchdog.fired:
+                    raise self._timed_out() from exc
+                raise
         finally:
-            if not committed:
-                _rollback_quietly(conn)
-            self._pool.give_back(conn)
+            watchdog.stop()
+            if watchdog.fired:
+                self._pool.discard(conn)  # its socket is shut down
+            else:
+                if not committed:
+                    _rollback_quietly(conn)
+                self._pool.give_back(conn)
 
-    def _begin(self, begin: str) -> Connection:
+    def _begin(self, begin: str) -> tuple[Connection, _Watchdog]:
         # A pooled connection may have died while idle (server restart, failover, idle timeout); that
         # shows at BEGIN, before anything of this transaction was sent, so one retry on a fresh connection
         # is safe. The other idle ones are then probably dead too: drop them instead of failing on each.
         for attempt in (1, 2):
             conn, reused = self._pool.take()
+            watchdog = _Watchdog(conn, timeout=self._client_timeout_s)
             try:
                 conn.execute(begin)
             except _UNAVAILABLE as exc:
+                watchdog.stop()
                 self._pool.discard(conn)
+                if watchdog.fired:
+                    raise self._timed_out() from exc
                 if reused and attempt == 1:
                     self._pool.discard_idle()
                     logger.info("a pooled connection to %s was dead; reconnecting", self._where)
                     continue
                 raise self._unavailable(exc) from exc
             except BaseException:
+                watchdog.stop()
                 self._pool.discard(conn)
                 raise
-            return conn
+            return conn, watchdog
         raise AssertionError("unreachable")
+
+    def _timed_out(self) -> BackendUnavailable:
+        return BackendUnavailable(
+            f"gallery database {self._where} did not answer within {self._client_timeout_s:g} s",
+            detail={"timeout_s": self._client_timeout_s},
+        )
 
     @contextmanager
     def _translated(self) -> Iterator[None]:
@@ -765,6 +799,38 @@ class ChangeFeed:
         return ChangeBatch(
             changes=changes, faces=faces, names=names, head=head, fingerprint=_fingerprint(conn)
         )
+
+
+class _Watchdog:
+    """Shuts down a connection's socket if the transaction using it outlives ``timeout`` seconds.
+
+    Shutting the socket down (not closing it: the fd stays libpq's) wakes the thread blocked in psycopg's
+    wait at once with "connection closed", which this store reports as a timeout. One timer thread per
+    transaction is cheap next to a database round trip.
+    """
+
+    def __init__(self, conn: Connection, *, timeout: float) -> None:
+        self._conn = conn
+        self._fired = threading.Event()
+        self._timer = threading.Timer(timeout, self._fire)
+        self._timer.daemon = True
+        self._timer.start()
+
+    @property
+    def fired(self) -> bool:
+        return self._fired.is_set()
+
+    def stop(self) -> None:
+        self._timer.cancel()
+
+    def _fire(self) -> None:
+        self._fired.set()
+        try:
+            fd = self._conn.pgconn.socket
+            with socket.socket(fileno=os.dup(fd)) as sock:
+                sock.shutdown(socket.SHUT_RDWR)
+        except (OSError, psycopg.Error):
+            pass  # already closed: nothing is waiting on it
 
 
 class _Pool:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import logging
 import math
 from typing import Any
 
@@ -14,9 +13,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from service.api.schemas import ErrorResponse
 from service.errors import RateLimited, ServiceError
 
-__all__ = ["ERROR_RESPONSES", "error_response", "install_error_handlers"]
+__all__ = ["ERROR_RESPONSES", "error_body", "error_response", "install_error_handlers"]
 
-logger = logging.getLogger(__name__)
 
 # Declared on routers so OpenAPI documents the error shape.
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
@@ -31,7 +29,8 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
         403: "The key's role does not allow this",
         422: "Validation error or unusable image (no face / too many faces)",
         429: "Rate limit exceeded (see Retry-After)",
-        503: "A backend or model is unavailable",
+        500: "Internal error (a bug; logged with the request id)",
+        503: "A backend or model is unavailable, or the replica is overloaded",
     }.items()
 }
 
@@ -40,6 +39,14 @@ _HTTP_CODES = {401: "unauthorized", 403: "forbidden", 404: "not_found", 405: "me
 
 def _request_id(request: Request) -> str:
     return str(getattr(request.state, "request_id", "-"))
+
+
+def error_body(request_id: str, *, code: str, message: str, detail: Any = None) -> dict[str, Any]:
+    """The one error shape, as a JSON-ready dict."""
+    return {
+        "error": {"code": code, "message": message, "detail": detail if detail is not None else {}},
+        "request_id": request_id,
+    }
 
 
 def error_response(
@@ -51,10 +58,7 @@ def error_response(
     detail: Any = None,
     headers: dict[str, str] | None = None,
 ) -> JSONResponse:
-    body = {
-        "error": {"code": code, "message": message, "detail": detail if detail is not None else {}},
-        "request_id": _request_id(request),
-    }
+    body = error_body(_request_id(request), code=code, message=message, detail=detail)
     return JSONResponse(body, status_code=status, headers=headers)
 
 
@@ -102,16 +106,9 @@ async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     )
 
 
-async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
-    # A bug, not a client mistake: log it with the request id and never relabel it as 4xx.
-    logger.exception(
-        "unhandled error on %s %s (request %s)", request.method, request.url.path, _request_id(request)
-    )
-    return error_response(request, status=500, code="internal_error", message="internal server error")
-
-
 def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(ServiceError, _service_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
-    app.add_exception_handler(Exception, _unexpected)
+    # Unexpected exceptions (bugs) are answered by service.api.middleware.RequestGuard: logged with the
+    # request id, 500 with Connection: close, never relabelled 4xx and never re-raised to the server.

@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import binascii
 import json
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -15,6 +16,7 @@ from service.errors import InvalidImage, PayloadTooLarge, Unprocessable, Unsuppo
 
 __all__ = [
     "FRAME_OPENAPI",
+    "MAX_ANGLE_DEG",
     "Frame",
     "bool_field",
     "float_field",
@@ -24,6 +26,11 @@ __all__ = [
     "read_frame",
     "str_field",
 ]
+
+
+#: Bound on every angle a client sends (degrees of observed yaw): half a turn either way. Unbounded, two
+#: moved_deg of 1.7e308 summed to inf in the session state, and every later frame failed.
+MAX_ANGLE_DEG = 180.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -92,6 +99,8 @@ async def read_frame(request: Request, *, max_bytes: int) -> Frame:
             payload = json.loads(raw)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise Unprocessable("the body is not valid JSON") from exc
+        except RecursionError as exc:  # nesting deeper than the interpreter's stack, ~1000 levels
+            raise Unprocessable("the JSON body is nested too deeply") from exc
         if not isinstance(payload, dict) or not isinstance(payload.get("image_base64"), str):
             raise Unprocessable("JSON body must be an object with a string field 'image_base64'")
         try:
@@ -106,26 +115,67 @@ async def read_frame(request: Request, *, max_bytes: int) -> Frame:
     )
 
 
-def float_field(fields: dict[str, Any], name: str, *, default: float | None = None) -> float | None:
-    """A numeric field from a form (string) or JSON (number); 422 when present but not a finite number."""
-    value = fields.get(name)
-    if value is None or value == "":
-        return default
+def _number(value: Any, name: str) -> float:
+    # The one numeric parser: form strings and JSON numbers alike, refusing booleans, NaN, infinities
+    # and integers beyond float range (float() raises OverflowError on those, which used to be a 500).
+    if isinstance(value, bool):
+        raise Unprocessable(f"field {name!r} must be a number, got {value!r}")
     try:
         number = float(value)
-    except (TypeError, ValueError) as exc:
-        raise Unprocessable(f"field {name!r} must be a number, got {value!r}") from exc
-    if number != number or number in (float("inf"), float("-inf")):
-        raise Unprocessable(f"field {name!r} must be finite")
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise Unprocessable(f"field {name!r} must be a finite number, got {_shown(value)}") from exc
+    if not math.isfinite(number):
+        raise Unprocessable(f"field {name!r} must be a finite number, got {_shown(value)}")
     return number
 
 
-def int_field(fields: dict[str, Any], name: str, *, default: int | None = None) -> int | None:
-    value = float_field(fields, name)
+def _shown(value: Any) -> str:
+    # A hostile value can be megabytes (or a 5000-digit integer, which repr refuses): keep it bounded.
+    return repr(value[:40]) if isinstance(value, str) else f"a {type(value).__name__}"
+
+
+def _check_range(number: float, name: str, ge: float | None, le: float | None) -> None:
+    if (ge is not None and number < ge) or (le is not None and number > le):
+        low = "-inf" if ge is None else f"{ge:g}"
+        high = "inf" if le is None else f"{le:g}"
+        raise Unprocessable(
+            f"field {name!r} must be in [{low}, {high}], got {number:g}",
+            detail={"field": name, "min": ge, "max": le},
+        )
+
+
+def float_field(
+    fields: dict[str, Any],
+    name: str,
+    *,
+    default: float | None = None,
+    ge: float | None = None,
+    le: float | None = None,
+) -> float | None:
+    """A numeric field from a form (string) or JSON (number); 422 when present but not a finite number
+    in ``[ge, le]``."""
+    value = fields.get(name)
+    if value is None or value == "":
+        return default
+    number = _number(value, name)
+    _check_range(number, name, ge, le)
+    return number
+
+
+def int_field(
+    fields: dict[str, Any],
+    name: str,
+    *,
+    default: int | None = None,
+    ge: int | None = None,
+    le: int | None = None,
+) -> int | None:
+    """An integer field (``3`` or ``3.0``); 422 when present but not an integer in ``[ge, le]``."""
+    value = float_field(fields, name, ge=ge, le=le)
     if value is None:
         return default
     if value != int(value):
-        raise Unprocessable(f"field {name!r} must be an integer, got {value!r}")
+        raise Unprocessable(f"field {name!r} must be an integer, got {value:g}")
     return int(value)
 
 
@@ -152,7 +202,14 @@ def str_field(fields: dict[str, Any], name: str) -> str | None:
     return value
 
 
-def float_list_field(fields: dict[str, Any], name: str, *, max_items: int = 16) -> list[float] | None:
+def float_list_field(
+    fields: dict[str, Any],
+    name: str,
+    *,
+    max_items: int = 16,
+    ge: float | None = None,
+    le: float | None = None,
+) -> list[float] | None:
     """A list of numbers: JSON array, or a form string like ``"-15,15"`` / ``"[-15, 15]"``."""
     value = fields.get(name)
     if value is None or value == "":
@@ -166,4 +223,7 @@ def float_list_field(fields: dict[str, Any], name: str, *, max_items: int = 16) 
         raise Unprocessable(f"field {name!r} must be a list of numbers")
     if not items or len(items) > max_items:
         raise Unprocessable(f"field {name!r} must hold 1 to {max_items} numbers")
-    return [float_field({name: v}, name) or 0.0 for v in items]
+    numbers = [_number(v, name) for v in items]
+    for number in numbers:
+        _check_range(number, name, ge, le)
+    return numbers

@@ -1,19 +1,35 @@
 """Authentication and authorisation as FastAPI dependencies, declared on each router.
 
-Every router except health carries a role requirement, so a new route is protected by default.
+Every router except health carries a role requirement, so a new route is protected by default. The key
+itself is checked earlier, by :class:`service.api.middleware.RequestGuard`, before any body is read
+(a keyless 1 GB upload must cost nothing); the dependency then checks the role and takes a rate-limit
+token for the principal the guard found.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, Request
 
 from service.auth import KeyRing, Principal, RateLimiter, Role
 
-__all__ = ["AdminKey", "OperatorKey", "RobotKey", "Security", "require_role"]
+__all__ = [
+    "AdminKey",
+    "Caller",
+    "OperatorKey",
+    "RobotKey",
+    "Security",
+    "caller",
+    "presented_key",
+    "require_role",
+    "requires_role",
+]
+
+# Marks the dependencies made by require_role, so the guard can tell protected routes from open ones.
+_ROLE_ATTRIBUTE = "__activeface_role__"
 
 
 @dataclass(frozen=True, slots=True)
@@ -24,11 +40,31 @@ class Security:
     limiter: RateLimiter
 
 
-def _presented_key(request: Request) -> str | None:
-    header = request.headers.get("authorization", "")
+def presented_key(headers: Mapping[str, str]) -> str | None:
+    """The key a request presents (``Authorization: Bearer`` or ``X-API-Key``); lower-case names."""
+    header = headers.get("authorization", "")
     if header.lower().startswith("bearer "):
         return header[7:].strip() or None
-    return request.headers.get("x-api-key") or None
+    return headers.get("x-api-key") or None
+
+
+def requires_role(dependencies: Sequence[Any]) -> bool:
+    """Whether a router's or route's ``dependencies`` include a :func:`require_role` check."""
+    return any(
+        getattr(getattr(d, "dependency", None), _ROLE_ATTRIBUTE, None) is not None for d in dependencies
+    )
+
+
+def _principal(request: Request) -> Principal:
+    found = getattr(request.state, "principal", None)
+    if isinstance(found, Principal):
+        return found
+    # Not authenticated by the guard (an app without it, e.g. a bare router under test): do it here.
+    security: Security = request.app.state.security
+    principal = security.keyring.authenticate(presented_key(request.headers))
+    request.state.principal = principal
+    request.state.key_id = principal.key_id
+    return principal
 
 
 def require_role(role: Role) -> Callable[[Request], Principal]:
@@ -36,16 +72,22 @@ def require_role(role: Role) -> Callable[[Request], Principal]:
 
     def dependency(request: Request) -> Principal:
         security: Security = request.app.state.security
-        principal = security.keyring.authenticate(_presented_key(request))
-        request.state.key_id = principal.key_id
+        principal = _principal(request)
         security.keyring.require(principal, role)
         security.limiter.check(principal.key_id)
         return principal
 
     dependency.__name__ = f"require_{role.name}"
+    setattr(dependency, _ROLE_ATTRIBUTE, role)
     return dependency
+
+
+def caller(request: Request) -> Principal:
+    """Dependency: the principal already authenticated for this request (no second rate-limit token)."""
+    return _principal(request)
 
 
 RobotKey = Annotated[Principal, Depends(require_role(Role.robot))]
 OperatorKey = Annotated[Principal, Depends(require_role(Role.operator))]
 AdminKey = Annotated[Principal, Depends(require_role(Role.admin))]
+Caller = Annotated[Principal, Depends(caller)]

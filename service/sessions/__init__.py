@@ -6,16 +6,26 @@ Usage::
     sessions = open_session_store("redis://redis:6379/0", ttl_s=300)        # shared by every replica
 """
 
-from service.sessions.base import SessionRecord, SessionStore
+from service.sessions.base import REPLAY_WINDOW, SessionRecord, SessionStore, owned
 from service.sessions.memory import MemorySessionStore
 
-__all__ = ["MemorySessionStore", "SessionRecord", "SessionStore", "open_session_store"]
+__all__ = [
+    "REPLAY_WINDOW",
+    "MemorySessionStore",
+    "SessionRecord",
+    "SessionStore",
+    "open_session_store",
+    "owned",
+]
 
 
-def open_session_store(url: str | None, *, ttl_s: float, key_prefix: str | None = None) -> SessionStore:
+def open_session_store(
+    url: str | None, *, ttl_s: float, key_prefix: str | None = None, timeout_s: float = 2.0
+) -> SessionStore:
     """``None`` or ``memory://``: in-process store; ``redis://`` or ``rediss://``: ``RedisSessionStore``.
 
-    ``key_prefix`` applies to Redis only (default ``activeface:session:``). Other schemes are refused
+    ``key_prefix`` and ``timeout_s`` (connect and per-command) apply to Redis only (default prefix
+    ``activeface:session:``). Other schemes are refused
     with a clear error that names the scheme only (a URL may carry a password).
     """
     if url is None or url == "memory://":
@@ -25,5 +35,7 @@ def open_session_store(url: str | None, *, ttl_s: float, key_prefix: str | None 
         # Imported here: redis-py is an optional dependency (the "scale" extra).
         from service.sessions.redis import DEFAULT_KEY_PREFIX, RedisSessionStore
 
-        return RedisSessionStore(url, ttl_s=ttl_s, key_prefix=key_prefix or DEFAULT_KEY_PREFIX)
+        return RedisSessionStore(
+            url, ttl_s=ttl_s, key_prefix=key_prefix or DEFAULT_KEY_PREFIX, socket_timeout=timeout_s
+        )
     raise ValueError(f"session store scheme {scheme!r} is not supported (use memory:// or redis://)")

@@ -5,7 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
-__all__ = ["SessionRecord", "SessionStore"]
+from service.errors import SessionNotFound
+
+__all__ = ["REPLAY_WINDOW", "SessionRecord", "SessionStore", "owned"]
+
+#: Answers kept per session for replay: a retry is of the last frame or two; keep a few more.
+REPLAY_WINDOW = 8
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -25,6 +30,14 @@ class SessionRecord:
     target_embedding: list[float] | None = None
     target_box: list[float] | None = None
     last_decision: dict[str, Any] | None = None
+    # The key id that started the session: only it may read, drive or delete it (None: a record
+    # written before sessions had owners, or by an open service where every caller is the same).
+    owner: str | None = None
+    # Frames applied so far, and the answers to the last REPLAY_WINDOW of them keyed by their seq, so a
+    # retried frame (its answer lost, e.g. to a timeout after the write landed) is answered again
+    # instead of being applied twice. They live in the record so every replica can replay them.
+    seq: int = 0
+    replies: dict[str, dict[str, Any]] = field(default_factory=dict)
     created_at: float = 0.0
     expires_at: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
@@ -60,3 +73,11 @@ class SessionStore(Protocol):
         ...
 
     def close(self) -> None: ...
+
+
+def owned(record: SessionRecord, *, key_id: str) -> SessionRecord:
+    """``record`` if ``key_id`` may use it; otherwise ``SessionNotFound``, exactly as for an unknown id,
+    so one robot can neither use another's session nor learn that it exists."""
+    if record.owner is not None and record.owner != key_id:
+        raise SessionNotFound(f"session {record.id!r} does not exist or has expired")
+    return record

@@ -10,7 +10,15 @@ from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import CoreDep, MetricsDep
 from service.api.errors import ERROR_RESPONSES
-from service.api.frames import bool_field, float_list_field, frame_openapi, int_field, read_frame, str_field
+from service.api.frames import (
+    MAX_ANGLE_DEG,
+    bool_field,
+    float_list_field,
+    frame_openapi,
+    int_field,
+    read_frame,
+    str_field,
+)
 from service.api.schemas import IdentityPublic, PosePublic, SynthesizedViewPublic, SynthesizeResponse
 from service.api.security import require_role
 from service.auth import Role
@@ -77,7 +85,10 @@ def _public(result: SynthesisResult, *, fmt: str, recognize: bool) -> Synthesize
 async def synthesize(request: Request, core: CoreDep, metrics: MetricsDep) -> Response | SynthesizeResponse:
     settings = core.settings
     frame = await read_frame(request, max_bytes=settings.max_upload_bytes)
-    deltas = float_list_field(frame.fields, "yaw_deltas") or [-settings.theta_deg, settings.theta_deg]
+    deltas = float_list_field(frame.fields, "yaw_deltas", ge=-MAX_ANGLE_DEG, le=MAX_ANGLE_DEG) or [
+        -settings.theta_deg,
+        settings.theta_deg,
+    ]
     recognize = bool_field(frame.fields, "recognize")
     fmt = (str_field(frame.fields, "format") or "png").lower()
     if fmt not in ("png", "jpeg"):
@@ -91,7 +102,7 @@ async def synthesize(request: Request, core: CoreDep, metrics: MetricsDep) -> Re
         data=frame.data,
         media_type=frame.media_type,
         deltas=deltas,
-        face_index=int_field(frame.fields, "face_index", default=0) or 0,
+        face_index=int_field(frame.fields, "face_index", default=0, ge=0, le=settings.max_faces) or 0,
         recognize=recognize and not want_png,
     )
     metrics.observe_stages(result.timings_ms)

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
 import service.errors as errors_module
-from service.api.errors import install_error_handlers
+from service.app import create_app
+from service.config import Settings
 from service.errors import ServiceError
 
 
@@ -23,8 +26,9 @@ SUBCLASSES = _all_subclasses(ServiceError)
 
 
 def _app() -> FastAPI:
-    app = FastAPI()
-    install_error_handlers(app)
+    # The real app's error handling (handlers and RequestGuard's catch-all) around test routes; the
+    # lifespan is not entered, so no models load.
+    app = create_app(Settings(data_dir=Path("unused")))
 
     @app.get("/raise/{name}")
     def raise_it(name: str) -> None:
@@ -66,6 +70,9 @@ def test_unknown_exception_is_500_without_internals() -> None:
     assert response.status_code == 500
     assert response.json()["error"]["code"] == "internal_error"
     assert "secret" not in response.text
+    # Issue 14 item 7: a client must learn the connection will not be reused, not find it dropped.
+    assert response.headers["connection"] == "close"
+    assert response.json()["request_id"] == response.headers["x-request-id"]
 
 
 def test_validation_and_routing_errors_share_the_shape() -> None:
