@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import secrets
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -27,11 +28,11 @@ from service.active import (
     select_target,
 )
 from service.core import Core
-from service.errors import SessionDone, Unprocessable
-from service.sessions import SessionRecord, SessionStore
+from service.errors import FrameOutOfOrder, SessionDone, Unprocessable
+from service.sessions import REPLAY_WINDOW, SessionRecord, SessionStore, owned
 from service.vision.pipeline import AnalyzedFace
 
-__all__ = ["NextMoveRequest", "NextMoveResult", "NextMoveService"]
+__all__ = ["NextMoveOutcome", "NextMoveRequest", "NextMoveResult", "NextMoveService"]
 
 # Candidate persons kept per view: enough for fusion across frames without bloating session state.
 CANDIDATES_PER_VIEW = 5
@@ -46,6 +47,11 @@ class NextMoveRequest:
     session_id: str | None = None
     moved_deg: float | None = None
     could_not_move: bool = False
+    # The n-th frame of a session carries seq=n (first frame 1): a retried frame is answered again
+    # instead of applied twice. None: no replay protection (the frame is applied).
+    seq: int | None = None
+    # Key id of the caller: a new session belongs to it, an existing one must.
+    owner: str = "anonymous"
     # First frame only: policy and its options (theta, max_steps, threshold_t, fusion, side, ...).
     policy: str | None = None
     options: dict[str, Any] = dataclasses.field(default_factory=dict)
@@ -54,6 +60,7 @@ class NextMoveRequest:
 @dataclass(frozen=True, slots=True, kw_only=True)
 class NextMoveResult:
     session_id: str
+    seq: int
     policy: str
     decision: Decision
     face: AnalyzedFace | None
@@ -63,14 +70,33 @@ class NextMoveResult:
     timings_ms: dict[str, float]
 
 
+@dataclass(frozen=True, slots=True, kw_only=True)
+class NextMoveOutcome:
+    """The answer to send (``reply``, JSON-ready) and the result behind it; ``result`` is ``None`` when
+    the frame was already applied and ``reply`` is its stored answer, replayed."""
+
+    reply: dict[str, Any]
+    result: NextMoveResult | None
+
+    @property
+    def replayed(self) -> bool:
+        return self.result is None
+
+
+#: Builds the JSON answer to a frame; it is stored with the session, so a retry gets the same bytes.
+Render = Callable[[NextMoveResult], dict[str, Any]]
+
+
 class NextMoveService:
     """Drive robot sessions.
 
     Usage::
 
         service = NextMoveService(core=core, sessions=MemorySessionStore(ttl_s=300))
-        result = service.handle(NextMoveRequest(data=jpeg_bytes))
-        result = service.handle(NextMoveRequest(data=next_jpeg, session_id=result.session_id, moved_deg=-15))
+        first = service.handle(NextMoveRequest(data=jpeg_bytes, seq=1), render=to_json)
+        sid = first.reply["session_id"]
+        move = NextMoveRequest(data=next_jpeg, session_id=sid, seq=2, moved_deg=-15)
+        second = service.handle(move, render=to_json)
     """
 
     def __init__(self, *, core: Core, sessions: SessionStore) -> None:
@@ -97,10 +123,14 @@ class NextMoveService:
 
     def _load(self, request: NextMoveRequest) -> tuple[SessionRecord | None, Policy, SessionState]:
         if request.session_id is None:
+            if request.seq is not None and request.seq != 1:
+                raise FrameOutOfOrder(
+                    f"a session's first frame is seq 1, got {request.seq}", detail={"applied": 0}
+                )
             name, config = self._new_config(request)
             policy = policy_from_config(name, config)
             return None, policy, policy.start(seed=secrets.randbits(32))
-        record = self.sessions.get(session_id=request.session_id)
+        record = owned(self.sessions.get(session_id=request.session_id), key_id=request.owner)
         if request.policy is not None or request.options:
             raise Unprocessable("policy settings can only be given on a session's first frame")
         policy = policy_from_config(record.policy, PolicyConfig.from_dict(record.config))
@@ -122,7 +152,31 @@ class NextMoveService:
 
     # -- the step ----------------------------------------------------------------------------------
 
-    def handle(self, request: NextMoveRequest) -> NextMoveResult:
+    def _replay(self, request: NextMoveRequest) -> dict[str, Any] | None:
+        """The stored answer when ``request.seq`` names a frame already applied; ``None`` to apply it."""
+        if request.session_id is None or request.seq is None:
+            return None
+        record = owned(self.sessions.get(session_id=request.session_id), key_id=request.owner)
+        if request.seq > record.seq + 1:
+            raise FrameOutOfOrder(
+                f"frame seq {request.seq} skips frames: this session has applied {record.seq}",
+                detail={"applied": record.seq},
+            )
+        if request.seq <= record.seq:
+            reply = record.replies.get(str(request.seq))
+            if reply is None:
+                raise FrameOutOfOrder(
+                    f"frame seq {request.seq} was applied long ago; only the last {REPLAY_WINDOW} are kept",
+                    detail={"applied": record.seq},
+                )
+            return reply
+        return None
+
+    def handle(self, request: NextMoveRequest, *, render: Render) -> NextMoveOutcome:
+        """Apply one frame, or answer a retried one again (see :class:`NextMoveRequest`'s ``seq``)."""
+        replay = self._replay(request)
+        if replay is not None:
+            return NextMoveOutcome(reply=replay, result=None)
         record, policy, state = self._load(request)
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
@@ -173,8 +227,28 @@ class NextMoveService:
             observation = observation.with_synth(scores)
             timings["synth_score"] = (time.perf_counter() - t3) * 1e3
         new_state, decision = policy.step(state, observation)
+        session_id = record.id if record else secrets.token_hex(16)
+        seq = (record.seq if record else 0) + 1
+        result = NextMoveResult(
+            session_id=session_id,
+            seq=seq,
+            policy=policy.name,
+            decision=decision,
+            face=face,
+            face_score=observation.real if face is not None else None,
+            faces_in_frame=len(analysis.faces),
+            synth_reasons=synth_reasons,
+            timings_ms=timings,
+        )
+        reply = render(result)
+        # The answer is written with the state it belongs to, in one store write, so a frame is never
+        # applied without its answer being replayable (and never replayable without being applied).
+        replies = dict(record.replies) if record else {}
+        replies[str(seq)] = reply
+        for old in [k for k in replies if int(k) <= seq - REPLAY_WINDOW]:
+            del replies[old]
         stored = SessionRecord(
-            id=record.id if record else secrets.token_hex(16),
+            id=session_id,
             policy=policy.name,
             config=policy.config.to_dict(),
             state=new_state.to_dict(),
@@ -187,18 +261,12 @@ class NextMoveService:
             if face is not None
             else (record.target_box if record else None),
             last_decision=decision.to_dict(),
+            owner=record.owner if record else request.owner,
+            seq=seq,
+            replies=replies,
         )
         if record is None:
-            saved = self.sessions.create(record=stored)
+            self.sessions.create(record=stored)
         else:
-            saved = self.sessions.update(record=stored, expected_version=record.version)
-        return NextMoveResult(
-            session_id=saved.id,
-            policy=policy.name,
-            decision=decision,
-            face=face,
-            face_score=observation.real if face is not None else None,
-            faces_in_frame=len(analysis.faces),
-            synth_reasons=synth_reasons,
-            timings_ms=timings,
-        )
+            self.sessions.update(record=stored, expected_version=record.version)
+        return NextMoveOutcome(reply=reply, result=result)

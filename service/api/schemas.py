@@ -149,6 +149,7 @@ class ViewFRCPublic(BaseModel):
 
 class NextMoveResponse(BaseModel):
     session_id: str
+    seq: int = Field(description="The number of the frame this answers (1 for a session's first frame).")
     action: str = Field(description="stay | left | right: the robot's own side while it circles the person.")
     yaw_change_deg: float = Field(
         description="Signed change of the observed face yaw the move should cause (pose.yaw convention)."
@@ -181,5 +182,6 @@ class SessionPublic(BaseModel):
     step: int
     frames: int
     version: int
+    seq: int = Field(description="Frames applied so far (the seq of the last one).")
     expires_in_s: float
     last_decision: dict[str, Any] | None

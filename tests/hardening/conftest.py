@@ -103,3 +103,36 @@ def backend_api(
             yield test_client
     finally:
         core.close()
+
+
+SESSION_BACKENDS = [
+    pytest.param("memory", id="memory"),
+    pytest.param("redis", id="redis", marks=pytest.mark.redis),
+]
+
+
+@pytest.fixture
+def sessions_url(request: pytest.FixtureRequest) -> Iterator[tuple[str | None, str]]:
+    """(sessions URL, key prefix): in-process, or the test Redis under a prefix deleted afterwards."""
+    import uuid
+
+    prefix = f"activeface-test:{uuid.uuid4().hex}:"
+    if request.param == "memory":
+        yield None, prefix
+        return
+    import redis
+
+    from tests.service.sessions.conftest import REDIS_URL
+
+    client = redis.Redis.from_url(REDIS_URL, socket_connect_timeout=2, socket_timeout=2)
+    try:
+        client.ping()
+    except redis.exceptions.RedisError as exc:
+        from tests.gallery.conftest import backend_missing
+
+        backend_missing("Redis", str(exc))
+    yield REDIS_URL, prefix
+    keys = list(client.scan_iter(match=prefix + "*", count=1000))
+    if keys:
+        client.delete(*keys)
+    client.close()

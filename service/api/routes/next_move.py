@@ -5,18 +5,30 @@ from __future__ import annotations
 import time
 
 from fastapi import APIRouter, Depends, Request, Response, status
+from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from service.active import Identity
 from service.api.deps import CoreDep, MetricsDep
 from service.api.errors import ERROR_RESPONSES
-from service.api.frames import bool_field, float_field, frame_openapi, int_field, read_frame, str_field
+from service.api.frames import (
+    MAX_ANGLE_DEG,
+    bool_field,
+    float_field,
+    frame_openapi,
+    int_field,
+    read_frame,
+    str_field,
+)
 from service.api.routes.recognize import recognized_public
 from service.api.schemas import IdentityPublic, NextMoveResponse, SessionPublic, ViewFRCPublic
-from service.api.security import require_role
+from service.api.security import Caller, require_role
 from service.auth import Role
-from service.next_move import NextMoveRequest, NextMoveService
+from service.errors import Unprocessable
+from service.next_move import NextMoveRequest, NextMoveResult, NextMoveService
+from service.observability import Metrics
 from service.recognition import Score
+from service.sessions import owned
 
 router = APIRouter(
     prefix="/v1", tags=["active"], responses=ERROR_RESPONSES, dependencies=[Depends(require_role(Role.robot))]
@@ -24,6 +36,13 @@ router = APIRouter(
 
 _FIELDS = {
     "session_id": {"type": "string", "description": "Omit on the first frame: a session is started."},
+    "seq": {
+        "type": "integer",
+        "minimum": 1,
+        "description": "The n-th frame of a session carries seq=n (first frame 1). A seq already applied "
+        "is answered again from the session (header Idempotent-Replay: true) and applies nothing; "
+        "one beyond the next answers 409 frame_out_of_order. Omitted: the frame is applied.",
+    },
     "moved_deg": {"type": "number", "description": "Observed-yaw change actually made since the last frame."},
     "moved": {"type": "boolean", "description": "false when the robot could not make the asked move."},
     "theta_deg": {"type": "number", "description": "First frame only: step θ in degrees."},
@@ -35,9 +54,17 @@ _FIELDS = {
 }
 
 
-def _request(frame_fields: dict[str, object], data: bytes, media_type: str | None) -> NextMoveRequest:
+def _request(
+    frame_fields: dict[str, object], data: bytes, media_type: str | None, *, owner: str
+) -> NextMoveRequest:
     fields = dict(frame_fields)
     moved = bool_field(fields, "moved", default=True)
+    moved_deg = float_field(fields, "moved_deg", ge=-MAX_ANGLE_DEG, le=MAX_ANGLE_DEG)
+    if not moved and moved_deg not in (None, 0.0):
+        raise Unprocessable(
+            "moved=false means the robot stayed where it was; moved_deg must then be 0 or absent",
+            detail={"moved": False, "moved_deg": moved_deg},
+        )
     options = {
         "theta": float_field(fields, "theta_deg"),
         "max_steps": int_field(fields, "max_steps"),
@@ -49,19 +76,16 @@ def _request(frame_fields: dict[str, object], data: bytes, media_type: str | Non
         data=data,
         media_type=media_type,
         session_id=str_field(fields, "session_id"),
-        moved_deg=float_field(fields, "moved_deg"),
+        moved_deg=moved_deg,
         could_not_move=not moved,
+        seq=int_field(fields, "seq", ge=1, le=2**31),
+        owner=owner,
         policy=str_field(fields, "policy"),
         options={k: v for k, v in options.items() if v is not None},
     )
 
 
-@router.post("/next-move", openapi_extra=frame_openapi(_FIELDS))
-async def next_move(request: Request, core: CoreDep, metrics: MetricsDep) -> NextMoveResponse:
-    frame = await read_frame(request, max_bytes=core.settings.max_upload_bytes)
-    move = _request(frame.fields, frame.data, frame.media_type)
-    service = NextMoveService(core=core, sessions=core.sessions)
-    result = await run_in_threadpool(service.handle, move)
+def _response(result: NextMoveResult, metrics: Metrics) -> NextMoveResponse:
     d = result.decision
     metrics.observe_stages(result.timings_ms)
     metrics.observe_decision(action=d.action, reason=d.reason.value)
@@ -79,6 +103,7 @@ async def next_move(request: Request, core: CoreDep, metrics: MetricsDep) -> Nex
         face = recognized_public(result.face, score)
     return NextMoveResponse(
         session_id=result.session_id,
+        seq=result.seq,
         action=d.action,
         yaw_change_deg=d.yaw_change_deg,
         done=d.done,
@@ -100,9 +125,26 @@ async def next_move(request: Request, core: CoreDep, metrics: MetricsDep) -> Nex
     )
 
 
+@router.post(
+    "/next-move",
+    openapi_extra=frame_openapi(_FIELDS),
+    response_model=NextMoveResponse,
+    responses={200: {"headers": {"Idempotent-Replay": {"schema": {"type": "string", "enum": ["true"]}}}}},
+)
+async def next_move(request: Request, core: CoreDep, metrics: MetricsDep, principal: Caller) -> JSONResponse:
+    frame = await read_frame(request, max_bytes=core.settings.max_upload_bytes)
+    move = _request(frame.fields, frame.data, frame.media_type, owner=principal.key_id)
+    service = NextMoveService(core=core, sessions=core.sessions)
+    outcome = await run_in_threadpool(
+        service.handle, move, render=lambda result: _response(result, metrics).model_dump(mode="json")
+    )
+    headers = {"Idempotent-Replay": "true"} if outcome.replayed else None
+    return JSONResponse(outcome.reply, headers=headers)
+
+
 @router.get("/sessions/{session_id}")
-def get_session(session_id: str, core: CoreDep) -> SessionPublic:
-    record = core.sessions.get(session_id=session_id)
+def get_session(session_id: str, core: CoreDep, principal: Caller) -> SessionPublic:
+    record = owned(core.sessions.get(session_id=session_id), key_id=principal.key_id)
     state = record.state
     return SessionPublic(
         session_id=record.id,
@@ -112,12 +154,14 @@ def get_session(session_id: str, core: CoreDep) -> SessionPublic:
         step=int(state.get("moves", 0)),
         frames=int(state.get("frames", 0)),
         version=record.version,
+        seq=record.seq,
         expires_in_s=max(0.0, record.expires_at - time.time()),
         last_decision=record.last_decision,
     )
 
 
 @router.delete("/sessions/{session_id}", status_code=status.HTTP_204_NO_CONTENT)
-def delete_session(session_id: str, core: CoreDep) -> Response:
+def delete_session(session_id: str, core: CoreDep, principal: Caller) -> Response:
+    owned(core.sessions.get(session_id=session_id), key_id=principal.key_id)
     core.sessions.delete(session_id=session_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
