@@ -15,7 +15,7 @@ Every answer the service refuses is an :class:`APIError`, built from the service
     │   └── ServerError          5xx (model_unavailable, backend_unavailable, internal_error, ...)
     └── TransportError           connect / timeout / protocol failure, or an answer the SDK cannot decode
 
-Branch on ``.code`` (stable, documented in ``service.errors``) rather than on ``.message`` (prose).
+Branch on ``.code`` (stable, documented in ``common.errors``) rather than on ``.message`` (prose).
 Other 4xx statuses (405, 408, ...) raise a plain :class:`APIError`. Misusing the SDK itself (sending on a
 closed client, an unsupported image type) raises ``RuntimeError`` / ``TypeError``, not these.
 
