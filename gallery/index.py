@@ -1,36 +1,114 @@
-"""Exact nearest-neighbour search over every enrolled face. The only module that imports ``faiss``.
+"""Nearest-neighbour search over every enrolled face. The only module that imports ``faiss``.
 
-Exact, not approximate: a gallery of a few thousand to a few hundred thousand 128-d vectors is searched
-brute force in milliseconds, and an approximate index would trade recall — a missed enrolled person is a
-wrong answer to a robot — for speed we do not need. Keeping faiss behind this module means swapping it
-(or adding an IVF index for very large galleries) touches nothing else.
+Two kinds of index behind one :class:`FaceIndex` surface, chosen by :class:`IndexConfig`:
 
-faiss addresses vectors by ``int64`` labels, so the index keeps its own map between labels and the
-gallery's string face ids. Labels come from a counter and are never reused, so a stale label can never
-point at a different face.
+* ``exact`` (``IndexFlatL2``): brute force, every answer exact. At one thread it takes 0.3 ms per query
+  at 10k faces and about 10 ms at 100k, growing linearly (106 ms at one million).
+* ``hnsw`` (``IndexHNSWFlat``): a navigable small-world graph over the same float32 vectors, sub-millisecond
+  at a million faces. It can miss the true nearest face; ``docs/results/gallery_scale.md`` measures how
+  often (``bench/gallery_scale.py``), and ``auto`` uses it only past :data:`DEFAULT_APPROXIMATE_FROM` faces,
+  where exact search stops fitting a robot's frame budget.
+
+The kind is chosen when the index is (re)built, from the number of faces loaded; faces added afterwards
+go into the same kind until the next rebuild (a restart, a refresh, a follower reload).
+
+Labels: faiss addresses vectors by ``int64`` labels, which here are positions in the current build (the
+n-th face added is label n). An HNSW graph cannot drop a node, so a removed face becomes a tombstone: its
+label is filtered out of every search by an ``IDSelector`` and its slot is reclaimed at the next rebuild.
+Labels are never reused within a build, and a rebuild swaps maps and index together, so a stale label
+can never point at a different face.
+
+A built index can be saved and loaded (:meth:`FaceIndex.save`, :meth:`FaceIndex.load`): loading a million
+faces from a snapshot takes seconds where building the graph takes minutes.
 """
 
 from __future__ import annotations
 
+import json
+import logging
+import os
+import shutil
+import tempfile
 import threading
-from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
-from typing import Any
+import time
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
 
 import faiss
 import numpy as np
 import numpy.typing as npt
 
 from gallery._checks import unit_rows
-from gallery.models import FaceSample
+from gallery.models import FaceBatch, FaceSample
 
-__all__ = ["FaceIndex", "Hit", "set_search_threads"]
+__all__ = [
+    "DEFAULT_APPROXIMATE_FROM",
+    "FaceIndex",
+    "Hit",
+    "IndexConfig",
+    "IndexKind",
+    "LoadProgress",
+    "set_search_threads",
+]
+
+logger = logging.getLogger(__name__)
+
+IndexKind = Literal["exact", "hnsw"]
+
+#: ``auto`` switches to HNSW at this many faces. Measured (docs/results/gallery_scale.md): exact search
+#: at one thread costs ~0.1 ms per 1000 faces, so 50k faces is ~5 ms per query, the point where a robot
+#: frame with several faces starts to spend more time in search than in the SFace embedding (~8 ms).
+DEFAULT_APPROXIMATE_FROM = 50_000
 
 # search_persons first asks faiss for this many faces per wanted person; it widens the search only for
 # queries whose nearest faces are dominated by a few well-enrolled persons.
 _PERSON_OVERFETCH = 8
-# Faces added to faiss per call while rebuilding: bounds the temporary float32 batch (~2 MB at 128-d).
+# Faces added to faiss per call while rebuilding from samples: bounds the temporary float32 batch.
 _REBUILD_BATCH = 4096
+# Snapshot layout version; a snapshot of another version is ignored (and rebuilt).
+_SNAPSHOT_FORMAT = 1
+
+#: Called while a build loads faces: ``(faces loaded so far, faces expected)``.
+LoadProgress = Callable[[int, int], None]
+
+
+@dataclass(frozen=True, slots=True)
+class IndexConfig:
+    """Which index to build, and how.
+
+    * ``kind`` — ``"auto"`` (exact below ``approximate_from`` faces, HNSW from there), or force
+      ``"exact"`` / ``"hnsw"`` whatever the size.
+    * ``hnsw_m`` — graph neighbours per node (memory: ``8·m`` bytes per face on top of the vector).
+    * ``ef_construction`` / ``ef_search`` — candidate list lengths while building / searching: larger is
+      slower and finds the true nearest face more often. Chosen on the measurements in
+      docs/results/gallery_scale.md.
+    * ``build_threads`` — OpenMP threads while building a graph (``0`` = faiss's default, every core).
+      Searches keep the process-wide setting of :func:`set_search_threads`.
+    """
+
+    kind: Literal["auto", "exact", "hnsw"] = "auto"
+    approximate_from: int = DEFAULT_APPROXIMATE_FROM
+    hnsw_m: int = 16
+    ef_construction: int = 40
+    ef_search: int = 64
+    build_threads: int = 0
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("auto", "exact", "hnsw"):
+            raise ValueError(f"index kind must be auto, exact or hnsw, got {self.kind!r}")
+        if self.approximate_from < 1 or self.hnsw_m < 2 or self.ef_construction < 1 or self.ef_search < 1:
+            raise ValueError("approximate_from, ef_construction and ef_search must be >= 1, hnsw_m >= 2")
+        if self.build_threads < 0:
+            raise ValueError(f"build_threads must be >= 0, got {self.build_threads}")
+
+    def kind_for(self, faces: int) -> IndexKind:
+        """The kind a build of ``faces`` faces uses."""
+        if self.kind != "auto":
+            return self.kind
+        return "hnsw" if faces >= self.approximate_from else "exact"
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,11 +122,25 @@ class Hit:
 
 @dataclass(slots=True)
 class _State:
-    """Everything a rebuild replaces at once: the faiss index and the label maps that describe it."""
+    """Everything a rebuild replaces at once: the faiss index and the label maps that describe it.
 
-    index: Any  # faiss.IndexIDMap2 (faiss ships no type stubs)
-    label_of: dict[str, int]
-    entry_of: dict[int, tuple[str, str]]  # label -> (face_id, person_id)
+    ``face_of[label]`` / ``person_of[label]`` describe label ``label``; ``face_of`` holds ``None`` for a
+    removed face (an HNSW tombstone, or a gap left in the exact index). Lists, not a dict of tuples: at a
+    million faces the per-entry objects of a dict cost more memory than the vectors.
+    """
+
+    kind: IndexKind
+    index: Any  # faiss.IndexIDMap2 over IndexFlatL2, or IndexHNSWFlat (faiss ships no type stubs)
+    label_of: dict[str, int] = field(default_factory=dict)
+    face_of: list[str | None] = field(default_factory=list)
+    person_of: list[str] = field(default_factory=list)
+    # HNSW only: removed labels, and the search parameters that filter them (rebuilt when they change).
+    tombstones: set[int] = field(default_factory=set)
+    params: Any = None
+    # Keeps the selector objects alive as long as ``params`` refers to them (faiss holds raw pointers).
+    selectors: tuple[Any, ...] = ()
+    # Person id strings, one object per person: a million faces of 200k persons hold 200k strings.
+    persons: dict[str, str] = field(default_factory=dict)
 
 
 def set_search_threads(threads: int) -> None:
@@ -63,34 +155,53 @@ def set_search_threads(threads: int) -> None:
 
 
 class FaceIndex:
-    """In-memory exact L2 index of unit embeddings, keyed by face id. Thread-safe.
+    """In-memory L2 index of unit embeddings, keyed by face id; exact or HNSW (see the module doc).
 
     Usage::
 
-        index = FaceIndex(dim=128)
-        index.rebuild(faces=store.iter_all_faces())
+        index = FaceIndex(dim=128, config=IndexConfig(kind="auto"))
+        index.rebuild_batches(batches=store.iter_face_batches(), total=store.count_faces())
         index.add(faces=[sample])
         hits = index.search(queries=probes, k=5)            # per probe row: the 5 nearest faces
         people = index.search_persons(queries=probes, k=2)  # per probe row: best face of 2 nearest persons
         index.remove(face_ids=[sample.id])                  # gone from the next search
+        index.save(path)                                    # FaceIndex.load(path, ...) at the next start
 
     Vectors (added and queried) are scaled to unit length here, so every distance is in ``[0, 2]`` and
     compares with SFace's L2 threshold. One re-entrant lock guards all state: faiss allows concurrent
-    searches but not a search during ``add``/``remove``, and searches of a flat index take microseconds
-    per face, so a single lock costs little and cannot be got wrong.
+    searches but not a search during ``add``/``remove``; a search takes well under a millisecond with
+    either kind at the sizes each is chosen for, so a single lock costs little and cannot be got wrong.
     """
 
-    def __init__(self, *, dim: int = 128) -> None:
+    def __init__(self, *, dim: int = 128, config: IndexConfig | None = None) -> None:
         if dim <= 0:
             raise ValueError(f"dim must be positive, got {dim}")
         self._dim = dim
+        self._config = config or IndexConfig()
         self._lock = threading.RLock()
-        self._state = self._empty_state()
-        self._next_label = 0
+        self._state = self._empty_state(self._config.kind_for(0))
+        # Bumped by every change; save() records it so a caller can tell whether a snapshot is stale.
+        self._version = 0
 
     @property
     def dim(self) -> int:
         return self._dim
+
+    @property
+    def config(self) -> IndexConfig:
+        return self._config
+
+    @property
+    def kind(self) -> IndexKind:
+        """The kind of the current build."""
+        with self._lock:
+            return self._state.kind
+
+    @property
+    def version(self) -> int:
+        """Changes applied since this object was made (any add, remove or rebuild)."""
+        with self._lock:
+            return self._version
 
     def __len__(self) -> int:
         with self._lock:
@@ -101,7 +212,12 @@ class FaceIndex:
             return face_id in self._state.label_of
 
     def __repr__(self) -> str:
-        return f"FaceIndex(dim={self._dim}, faces={len(self)})"
+        return f"FaceIndex(dim={self._dim}, kind={self.kind}, faces={len(self)})"
+
+    def face_ids(self) -> set[str]:
+        """Every indexed face id (a copy)."""
+        with self._lock:
+            return set(self._state.label_of)
 
     def add(self, *, faces: Iterable[FaceSample]) -> None:
         """Add samples; all or nothing. ``ValueError`` for a face id already indexed or a bad vector."""
@@ -110,7 +226,8 @@ class FaceIndex:
             return
         vectors = unit_rows(np.stack([f.embedding for f in batch]), dim=self._dim)
         with self._lock:
-            self._insert(self._state, batch, vectors)
+            self._insert(self._state, [f.id for f in batch], [f.person_id for f in batch], vectors)
+            self._version += 1
 
     def remove(self, *, face_ids: Iterable[str]) -> int:
         """Remove faces by id, effective for every search that starts after this returns.
@@ -122,30 +239,68 @@ class FaceIndex:
             labels = [state.label_of[f] for f in dict.fromkeys(face_ids) if f in state.label_of]
             if not labels:
                 return 0
-            removed = int(state.index.remove_ids(np.asarray(labels, dtype=np.int64)))
+            if state.kind == "exact":
+                removed = int(state.index.remove_ids(np.asarray(labels, dtype=np.int64)))
+                if removed != len(labels):  # the maps and faiss disagreeing would be a bug, not bad input
+                    raise RuntimeError(f"faiss removed {removed} of {len(labels)} faces; index inconsistent")
+            else:
+                state.tombstones.update(labels)
+                _refresh_filter(state, self._config)
             for label in labels:
-                face_id, _ = state.entry_of.pop(label)
+                face_id = state.face_of[label]
+                assert face_id is not None
+                state.face_of[label] = None
                 del state.label_of[face_id]
-            if removed != len(labels):  # the maps and faiss disagreeing would be a bug here, not bad input
-                raise RuntimeError(f"faiss removed {removed} of {len(labels)} faces; index is inconsistent")
-            return removed
+            self._version += 1
+            return len(labels)
 
-    def rebuild(self, *, faces: Iterable[FaceSample]) -> None:
-        """Replace the whole content with ``faces``.
+    def rebuild(self, *, faces: Iterable[FaceSample], total: int | None = None) -> None:
+        """Replace the whole content with ``faces`` (see :meth:`rebuild_batches`)."""
 
-        The new index is built aside and swapped in, so searches keep answering from the old content while
-        a large gallery loads; if ``faces`` raises, the old content stays. An ``add``/``remove`` made while
-        a rebuild runs is lost at the swap, so callers serialise writes with rebuilds (``Gallery`` does).
+        def batches() -> Iterator[FaceBatch]:
+            for chunk in _chunks(faces, _REBUILD_BATCH):
+                yield FaceBatch(
+                    face_ids=[f.id for f in chunk],
+                    person_ids=[f.person_id for f in chunk],
+                    vectors=np.stack([f.embedding for f in chunk]),
+                )
+
+        self.rebuild_batches(batches=batches(), total=total)
+
+    def rebuild_batches(
+        self, *, batches: Iterable[FaceBatch], total: int | None = None, progress: LoadProgress | None = None
+    ) -> None:
+        """Replace the whole content with the faces in ``batches`` (the stores' bulk read).
+
+        ``total`` — how many faces to expect — chooses the kind (:meth:`IndexConfig.kind_for`); without it
+        the batches are read first and the kind follows their count. ``progress`` is called after each
+        batch. The new index is built aside and swapped in, so searches keep answering from the old
+        content while a large gallery loads; if ``batches`` raises, the old content stays. An
+        ``add``/``remove`` made while a rebuild runs is lost at the swap, so callers serialise writes with
+        rebuilds (``Gallery`` does).
         """
-        with self._lock:
-            # Labels keep counting across rebuilds: an id from before the swap never aliases a new face.
-            state = self._empty_state()
-        for chunk in _chunks(faces, _REBUILD_BATCH):
-            vectors = unit_rows(np.stack([f.embedding for f in chunk]), dim=self._dim)
-            with self._lock:
-                self._insert(state, chunk, vectors)
+        started = time.perf_counter()
+        if total is None:
+            listed = list(batches)
+            total = sum(len(b.face_ids) for b in listed)
+            batches = listed
+        kind = self._config.kind_for(total)
+        state = self._empty_state(kind)
+        loaded = 0
+        with _build_threads(self._config.build_threads if kind == "hnsw" else None):
+            for batch in batches:
+                if not batch.face_ids:
+                    continue
+                vectors = unit_rows(batch.vectors, dim=self._dim)
+                # ``state`` is private until the swap, so the slow part runs without the lock.
+                self._insert(state, list(batch.face_ids), list(batch.person_ids), vectors)
+                loaded += len(batch.face_ids)
+                if progress is not None:
+                    progress(loaded, max(total, loaded))
         with self._lock:
             self._state = state
+            self._version += 1
+        logger.info("index built: %d faces, %s, in %.1f s", loaded, kind, time.perf_counter() - started)
 
     def search(self, *, queries: npt.ArrayLike, k: int = 1) -> list[list[Hit]]:
         """The ``k`` nearest faces to each query row (``(n, dim)``), nearest first.
@@ -159,15 +314,16 @@ class FaceIndex:
             total = len(state.label_of)
             if total == 0 or len(q) == 0:
                 return [[] for _ in range(len(q))]
-            distances, labels = state.index.search(q, min(k, total))
-            return [list(self._hits(state, d, ls)) for d, ls in zip(distances, labels, strict=True)]
+            distances, labels = self._faiss_search(state, q, min(k, total))
+            return [list(_hits(state, d, ls)) for d, ls in zip(distances, labels, strict=True)]
 
     def search_persons(self, *, queries: npt.ArrayLike, k: int = 1) -> list[list[Hit]]:
         """For each query row, the best (nearest) face of each of the ``k`` nearest *distinct* persons.
 
         This is what a recogniser needs for a confidence margin: the gap between the best and second-best
         *person*, which plain :meth:`search` hides when one person has many samples near the query.
-        Exact: faiss is asked for more faces until ``k`` persons are found or every face was considered.
+        faiss is asked for more faces until ``k`` persons are found or every face was considered (exact
+        with the exact kind; with HNSW each round is an approximate search of that many faces).
         """
         _check_k(k)
         q = unit_rows(queries, dim=self._dim, what="queries")
@@ -180,12 +336,12 @@ class FaceIndex:
             pending = np.arange(len(q))
             fetch = min(total, k * _PERSON_OVERFETCH)
             while len(pending):
-                distances, labels = state.index.search(q[pending], fetch)
+                distances, labels = self._faiss_search(state, q[pending], fetch)
                 short = []
                 for row, query in enumerate(pending):
                     best: dict[str, Hit] = {}
                     # faiss returns ascending distances, so the first hit per person is its best one.
-                    for hit in self._hits(state, distances[row], labels[row]):
+                    for hit in _hits(state, distances[row], labels[row]):
                         best.setdefault(hit.person_id, hit)
                         if len(best) == k:
                             break
@@ -196,34 +352,172 @@ class FaceIndex:
                 fetch = min(total, fetch * 4)
         return results
 
-    # --- internals ----------------------------------------------------------------------------------------
-    def _empty_state(self) -> _State:
-        # IndexFlatL2: exact search. IndexIDMap2 adds our labels and supports remove_ids.
-        return _State(index=faiss.IndexIDMap2(faiss.IndexFlatL2(self._dim)), label_of={}, entry_of={})
+    # --- snapshots ----------------------------------------------------------------------------------------
+    def save(self, path: Path, *, fingerprint: str) -> None:
+        """Write the current build to the folder ``path`` (replaced atomically), tagged with ``fingerprint``.
 
-    def _insert(self, state: _State, faces: list[FaceSample], vectors: npt.NDArray[np.float32]) -> None:
-        """Add to ``state`` after checking every id, so a rejected batch changes nothing. Lock held."""
-        ids = [f.id for f in faces]
-        if len(set(ids)) != len(ids):
+        Holds the lock while faiss writes (about a second per million faces): searches wait meanwhile,
+        so call it at startup or shutdown, not per request.
+        """
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        work = Path(tempfile.mkdtemp(prefix=path.name + ".", dir=path.parent))
+        try:
+            with self._lock:
+                state = self._state
+                faiss.write_index(state.index, str(work / "index.faiss"))
+                np.save(work / "faces.npy", np.asarray([f or "" for f in state.face_of], dtype=np.str_))
+                np.save(work / "persons.npy", np.asarray(state.person_of, dtype=np.str_))
+                meta = {
+                    "format": _SNAPSHOT_FORMAT,
+                    "kind": state.kind,
+                    "dim": self._dim,
+                    "fingerprint": fingerprint,
+                    "faces": len(state.label_of),
+                    "config": asdict(self._config),
+                }
+            (work / "meta.json").write_text(json.dumps(meta), encoding="utf-8")
+            old = path.with_name(path.name + ".old")
+            shutil.rmtree(old, ignore_errors=True)
+            if path.exists():
+                os.replace(path, old)
+            os.replace(work, path)
+            shutil.rmtree(old, ignore_errors=True)
+        except BaseException:
+            shutil.rmtree(work, ignore_errors=True)
+            raise
+
+    @classmethod
+    def load(
+        cls, path: Path, *, dim: int, fingerprint: str, config: IndexConfig | None = None
+    ) -> FaceIndex | None:
+        """The index saved at ``path``, or ``None`` (logged) if absent, unreadable, or made for another
+        embedder, dimension or index configuration. The caller reconciles it with the store."""
+        config = config or IndexConfig()
+        path = Path(path)
+        meta_path = path / "meta.json"
+        if not meta_path.is_file():
+            return None
+        try:
+            meta = json.loads(meta_path.read_text(encoding="utf-8"))
+            expected = {"format": _SNAPSHOT_FORMAT, "dim": dim, "fingerprint": fingerprint}
+            stale = [key for key, value in expected.items() if meta.get(key) != value]
+            saved_config = IndexConfig(**meta["config"])
+            if saved_config.kind != config.kind or (
+                meta["kind"] == "hnsw"
+                and (saved_config.hnsw_m, saved_config.ef_construction)
+                != (config.hnsw_m, config.ef_construction)
+            ):
+                stale.append("config")
+            if stale:
+                logger.info("index snapshot %s ignored: its %s differ from this run's", path, stale)
+                return None
+            raw = faiss.read_index(str(path / "index.faiss"))
+            faces = np.load(path / "faces.npy").tolist()
+            persons = np.load(path / "persons.npy").tolist()
+        except (OSError, ValueError, KeyError, TypeError, RuntimeError) as exc:
+            # faiss raises RuntimeError for a truncated file. A bad snapshot only costs a rebuild.
+            logger.warning("index snapshot %s unreadable (%s); rebuilding", path, exc)
+            return None
+        index = cls(dim=dim, config=config)
+        state = _State(kind=meta["kind"], index=raw)
+        for label, (face_id, person_id) in enumerate(zip(faces, persons, strict=True)):
+            state.person_of.append(state.persons.setdefault(person_id, person_id))
+            if face_id:
+                state.face_of.append(face_id)
+                state.label_of[face_id] = label
+            else:
+                state.face_of.append(None)
+                if state.kind == "hnsw":
+                    state.tombstones.add(label)
+        if raw.ntotal != len(state.face_of) and state.kind == "hnsw":
+            logger.warning("index snapshot %s is inconsistent; rebuilding", path)
+            return None
+        _refresh_filter(state, config)
+        index._state = state
+        return index
+
+    # --- internals ----------------------------------------------------------------------------------------
+    def _empty_state(self, kind: IndexKind) -> _State:
+        if kind == "exact":
+            # IndexFlatL2: exact search. IndexIDMap2 adds our labels and supports remove_ids.
+            return _State(kind=kind, index=faiss.IndexIDMap2(faiss.IndexFlatL2(self._dim)))
+        graph = faiss.IndexHNSWFlat(self._dim, self._config.hnsw_m)
+        graph.hnsw.efConstruction = self._config.ef_construction
+        state = _State(kind=kind, index=graph)
+        _refresh_filter(state, self._config)
+        return state
+
+    def _insert(
+        self, state: _State, face_ids: list[str], person_ids: list[str], vectors: npt.NDArray[np.float32]
+    ) -> None:
+        """Add to ``state`` after checking every id, so a rejected batch changes nothing."""
+        if len(set(face_ids)) != len(face_ids):
             raise ValueError("duplicate face ids in one batch")
-        taken = [face_id for face_id in ids if face_id in state.label_of]
+        taken = [face_id for face_id in face_ids if face_id in state.label_of]
         if taken:
             raise ValueError(f"faces already indexed: {taken[:5]}")
-        labels = np.arange(self._next_label, self._next_label + len(faces), dtype=np.int64)
-        self._next_label += len(faces)
-        state.index.add_with_ids(vectors, labels)
-        for label, face in zip(labels.tolist(), faces, strict=True):
-            state.label_of[face.id] = label
-            state.entry_of[label] = (face.id, face.person_id)
+        first = len(state.face_of)
+        if state.kind == "exact":
+            state.index.add_with_ids(vectors, np.arange(first, first + len(face_ids), dtype=np.int64))
+        else:
+            state.index.add(vectors)  # HNSW labels are insertion positions, which is what ours are
+        for offset, (face_id, person_id) in enumerate(zip(face_ids, person_ids, strict=True)):
+            state.label_of[face_id] = first + offset
+            state.face_of.append(face_id)
+            state.person_of.append(state.persons.setdefault(person_id, person_id))
 
-    @staticmethod
-    def _hits(state: _State, distances: npt.NDArray[Any], labels: npt.NDArray[Any]) -> Iterator[Hit]:
-        # faiss reports SQUARED L2, and rounding can make it slightly negative for identical vectors.
-        for squared, label in zip(distances.tolist(), labels.tolist(), strict=True):
-            if label < 0:  # faiss pads with -1 when it has fewer than k results
-                continue
-            face_id, person_id = state.entry_of[label]
-            yield Hit(face_id=face_id, person_id=person_id, distance=float(np.sqrt(max(squared, 0.0))))
+    def _faiss_search(
+        self, state: _State, q: npt.NDArray[np.float32], k: int
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int64]]:
+        if state.kind == "exact":
+            distances, labels = state.index.search(q, k)
+        else:
+            state.params.efSearch = max(self._config.ef_search, k)
+            distances, labels = state.index.search(q, k, params=state.params)
+        return distances, labels
+
+
+def _refresh_filter(state: _State, config: IndexConfig) -> None:
+    """(Re)make the HNSW search parameters, filtering the current tombstones."""
+    params = faiss.SearchParametersHNSW()
+    params.efSearch = config.ef_search
+    if state.tombstones:
+        removed = faiss.IDSelectorBatch(np.fromiter(state.tombstones, dtype=np.int64))
+        keep = faiss.IDSelectorNot(removed)
+        params.sel = keep
+        state.selectors = (removed, keep)
+    else:
+        state.selectors = ()
+    state.params = params
+
+
+def _hits(state: _State, distances: npt.NDArray[Any], labels: npt.NDArray[Any]) -> Iterator[Hit]:
+    # faiss reports SQUARED L2, and rounding can make it slightly negative for identical vectors.
+    for squared, label in zip(distances.tolist(), labels.tolist(), strict=True):
+        if label < 0:  # faiss pads with -1 when it has fewer than k results
+            continue
+        face_id = state.face_of[label]
+        if face_id is None:  # removed (never returned by faiss; kept as a guard)
+            continue
+        yield Hit(
+            face_id=face_id, person_id=state.person_of[label], distance=float(np.sqrt(max(squared, 0.0)))
+        )
+
+
+@contextmanager
+def _build_threads(threads: int | None) -> Iterator[None]:
+    """Build a graph with ``threads`` OpenMP threads (``0`` = every core), then restore the search
+    setting; ``None`` changes nothing (an exact build is a copy, threads do not help it)."""
+    if threads is None:
+        yield
+        return
+    before = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(threads or os.cpu_count() or 1)
+    try:
+        yield
+    finally:
+        faiss.omp_set_num_threads(before)
 
 
 def _check_k(k: int) -> None:

@@ -20,6 +20,7 @@ from service.vision.types import Pose
 __all__ = [
     "NAME_MAX_LENGTH",
     "PERSON_ID_PATTERN",
+    "FaceBatch",
     "FaceSample",
     "Match",
     "Person",
@@ -66,6 +67,20 @@ class FaceSample:
     image_digest: str
     created_at: datetime
     has_image: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class FaceBatch:
+    """Many faces as the index needs them, read in bulk (``GalleryStore.iter_face_batches``).
+
+    Row ``i`` is face ``face_ids[i]`` of person ``person_ids[i]`` with embedding ``vectors[i]``
+    (``(n, dim)`` float32). No pose, digest or dates: building one object per face would cost more time
+    and memory than the vectors themselves at a million faces.
+    """
+
+    face_ids: list[str]
+    person_ids: list[str]
+    vectors: npt.NDArray[np.float32] = field(repr=False)
 
 
 @dataclass(frozen=True, slots=True)

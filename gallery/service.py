@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -35,7 +36,7 @@ from gallery._checks import (
     unit_rows,
     unit_vector,
 )
-from gallery.index import FaceIndex, Hit
+from gallery.index import FaceIndex, Hit, IndexConfig, LoadProgress
 from gallery.models import FaceSample, Match, Person, Pose
 from gallery.store._common import face_not_found
 from gallery.store.base import GalleryStore
@@ -47,6 +48,10 @@ logger = logging.getLogger(__name__)
 
 #: Embedding size of SFace, the embedder ActiveFace ships.
 DEFAULT_DIM = 128
+
+# Faces added since a snapshot that are read one by one; past this (or a tenth of the gallery) the
+# snapshot is dropped and the index rebuilt from the bulk read.
+_RECONCILE_ONE_BY_ONE = 10_000
 
 #: What ``reembed`` calls per stored image: the raw uploaded bytes in, one ``(dim,)`` embedding out.
 #: It should raise a ``ServiceError`` (``NoFace``, ``InvalidImage``, ...) for an image it cannot embed.
@@ -180,14 +185,32 @@ class Gallery:
         self._names = dict(names)
         self._write_lock = threading.Lock()
         self._closed = False
+        # Where close() saves the index (Gallery.open sets both), and the index version last saved.
+        self._snapshot: Path | None = None
+        self._saved_version = -1
 
     @classmethod
-    def open(cls, *, store: GalleryStore, embedder_fingerprint: str, dim: int = DEFAULT_DIM) -> Gallery:
+    def open(
+        cls,
+        *,
+        store: GalleryStore,
+        embedder_fingerprint: str,
+        dim: int = DEFAULT_DIM,
+        index_config: IndexConfig | None = None,
+        snapshot: Path | None = None,
+        progress: LoadProgress | None = None,
+    ) -> Gallery:
         """Check that ``store`` was built by this embedder, load every face into the index.
 
         A new (empty, unmarked) store is marked with ``embedder_fingerprint``. Raises ``EmbedderMismatch``
         if the store records another fingerprint — its message says how to re-embed — and then leaves
         ``store`` open for :func:`reembed_store`. On success the gallery owns the store and closes it.
+
+        ``index_config`` chooses the index (exact or HNSW, :class:`~gallery.index.IndexConfig`).
+        ``snapshot`` is a folder for a saved index: when it holds one made by this embedder and
+        configuration, it is loaded and reconciled with the store by face id instead of rebuilding (a
+        million-face graph takes minutes to build, seconds to load); the index is saved there after a
+        rebuild and again by :meth:`close`. ``progress(loaded, total)`` is called while faces load.
         """
         _check_fingerprint(embedder_fingerprint)
         started = time.perf_counter()
@@ -209,9 +232,15 @@ class Gallery:
                 + _how_to_reembed(embedder_fingerprint),
                 detail={"stored_fingerprint": stored, "expected_fingerprint": embedder_fingerprint},
             )
-        index = FaceIndex(dim=dim)
         try:
-            index.rebuild(faces=store.iter_all_faces())
+            index, from_snapshot = _open_index(
+                store,
+                dim=dim,
+                fingerprint=embedder_fingerprint,
+                config=index_config or IndexConfig(),
+                snapshot=snapshot,
+                progress=progress,
+            )
         except ValueError as exc:
             raise EmbedderMismatch(
                 f"the gallery in {store!r} holds embeddings that are not valid {dim}-d vectors ({exc}). "
@@ -220,14 +249,19 @@ class Gallery:
             ) from exc
         names = {p.id: p.name for p in store.iter_all_persons()}
         logger.info(
-            "gallery opened from %r: %d persons, %d faces, embedder %r, in %.2f s",
+            "gallery opened from %r: %d persons, %d faces (%s index%s), embedder %r, in %.2f s",
             store,
             len(names),
             len(index),
+            index.kind,
+            ", from snapshot" if from_snapshot else "",
             embedder_fingerprint,
             time.perf_counter() - started,
         )
-        return cls(store=store, index=index, fingerprint=embedder_fingerprint, names=names)
+        gallery = cls(store=store, index=index, fingerprint=embedder_fingerprint, names=names)
+        gallery._snapshot = snapshot
+        gallery._saved_version = index.version
+        return gallery
 
     @property
     def fingerprint(self) -> str:
@@ -424,9 +458,8 @@ class Gallery:
             report = reembed_store(
                 store=self._store, embed=embed, embedder_fingerprint=embedder_fingerprint, dim=self.dim
             )
-            self._index.rebuild(faces=self._store.iter_all_faces())
-            self._names = {p.id: p.name for p in self._store.iter_all_persons()}
             self._fingerprint = embedder_fingerprint
+            self._reload()
         return report
 
     def close(self) -> None:
@@ -435,6 +468,12 @@ class Gallery:
             if self._closed:
                 return
             self._closed = True
+            if self._snapshot is not None and self._index.version != self._saved_version:
+                try:
+                    self._index.save(self._snapshot, fingerprint=self._fingerprint)
+                except OSError:
+                    # Only the next start's speed depends on it: it reconciles or rebuilds.
+                    logger.exception("could not save the index snapshot to %s", self._snapshot)
         self._store.close()
 
     # --- internals ----------------------------------------------------------------------------------------
@@ -444,7 +483,7 @@ class Gallery:
 
     def _reload(self) -> None:
         """Replace index and names with the store's content. Write lock held."""
-        self._index.rebuild(faces=self._store.iter_all_faces())
+        self._index.rebuild_batches(batches=self._store.iter_face_batches(), total=self._store.count_faces())
         self._names = {p.id: p.name for p in self._store.iter_all_persons()}
 
     @contextmanager
@@ -480,6 +519,67 @@ class Gallery:
                 )
             out.append(row)
         return out
+
+
+def _open_index(
+    store: GalleryStore,
+    *,
+    dim: int,
+    fingerprint: str,
+    config: IndexConfig,
+    snapshot: Path | None,
+    progress: LoadProgress | None,
+) -> tuple[FaceIndex, bool]:
+    """The index of ``store``'s faces: the snapshot reconciled with the store, or a fresh build.
+
+    Reconciling compares face ids only: ids never change meaning (a face's vector changes only with a
+    re-embedding, which changes the fingerprint and so discards the snapshot). Faces deleted since the
+    snapshot are removed, faces added since are read one by one, unless they are so many that a bulk
+    rebuild is cheaper. Returns the index and whether it came from the snapshot.
+    """
+    total = store.count_faces()
+    index = None
+    if snapshot is not None:
+        index = FaceIndex.load(snapshot, dim=dim, fingerprint=fingerprint, config=config)
+        if index is not None and index.kind != config.kind_for(total):
+            logger.info(
+                "index snapshot is %s but %d faces call for %s; rebuilding",
+                index.kind,
+                total,
+                config.kind_for(total),
+            )
+            index = None
+    if index is not None:
+        stored = store.all_face_ids()
+        indexed = index.face_ids()
+        added = stored - indexed
+        if len(added) <= max(_RECONCILE_ONE_BY_ONE, total // 10):
+            index.remove(face_ids=indexed - stored)
+            faces = []
+            for face_id in added:
+                try:
+                    faces.append(store.get_face(face_id=face_id))
+                except FaceNotFound:
+                    continue  # deleted since all_face_ids read it
+            index.add(faces=faces)
+            logger.info(
+                "index snapshot loaded: %d faces, %d removed and %d added since it was saved",
+                len(index),
+                len(indexed - stored),
+                len(faces),
+            )
+            if progress is not None:
+                progress(len(index), len(index))
+            return index, True
+        logger.info("index snapshot is %d faces behind the store; rebuilding", len(added))
+    index = FaceIndex(dim=dim, config=config)
+    index.rebuild_batches(batches=store.iter_face_batches(), total=total, progress=progress)
+    if snapshot is not None:
+        try:
+            index.save(snapshot, fingerprint=fingerprint)
+        except OSError:
+            logger.exception("could not save the index snapshot to %s", snapshot)
+    return index, False
 
 
 def _check_fingerprint(fingerprint: str) -> None:

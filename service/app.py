@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
 import uuid
@@ -17,7 +18,7 @@ from service.api.routes import health, metrics, next_move, persons, recognize, s
 from service.api.security import Security
 from service.auth import KeyRing, RateLimiter
 from service.config import Settings, get_settings
-from service.core import Core, build_core
+from service.core import Core, GalleryLoading, build_core
 from service.observability import Metrics
 
 __all__ = ["create_app"]
@@ -42,14 +43,33 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        owned = core is None
         if not keyring.enabled:
             app_logger.warning("no API keys configured: the API is open to every client of %s", settings.host)
-        app.state.core = core or await run_in_threadpool(build_core, settings)
+        if core is not None:
+            app.state.core = core
+            try:
+                yield
+            finally:
+                app.state.core = None
+            return
+        loading = app.state.loading = GalleryLoading()
+
+        async def build() -> None:
+            app.state.core = await run_in_threadpool(build_core, settings, loading=loading)
+
+        if not settings.serve_while_loading:
+            await build()
+            building = None
+        else:
+            # Listen at once; requests get 503 "still starting" and /readyz "loading n / N" meanwhile.
+            building = asyncio.get_running_loop().create_task(build())
         try:
             yield
         finally:
-            if owned:
+            if building is not None:
+                # The build thread cannot be interrupted; wait for it so its core is closed too.
+                await asyncio.gather(building, return_exceptions=True)
+            if app.state.core is not None:
                 app.state.core.close()
             app.state.core = None
 
@@ -61,6 +81,7 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
         generate_unique_id_function=_operation_id,
     )
     app.state.core = None
+    app.state.loading = None
     app.state.security = Security(
         keyring=keyring, limiter=RateLimiter(rate=settings.rate_limit_per_s, burst=settings.rate_limit_burst)
     )

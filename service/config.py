@@ -7,6 +7,7 @@ environment) or ``Settings(...)`` directly in tests; there is no module-level in
 
 from __future__ import annotations
 
+import hashlib
 import ipaddress
 from pathlib import Path
 from typing import Literal
@@ -14,6 +15,7 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from gallery.index import DEFAULT_APPROXIMATE_FROM, IndexConfig
 from service.vision.embedder import SFACE_L2_THRESHOLD
 
 __all__ = ["Settings", "get_settings"]
@@ -77,13 +79,27 @@ class Settings(BaseSettings):
     rate_limit_per_s: float = Field(0.0, ge=0.0)
     rate_limit_burst: int = Field(20, ge=1)
 
+    # --- Gallery scale (issue 13): index kind, saved index snapshot, serving while the gallery loads ---
+    # "auto" = exact search below index_approximate_from faces, HNSW from there; or force one kind.
+    index_kind: Literal["auto", "exact", "hnsw"] = "auto"
+    index_approximate_from: int = Field(DEFAULT_APPROXIMATE_FROM, ge=1)
+    # HNSW candidate list per search: larger finds the true nearest face more often, slower.
+    index_ef_search: int = Field(64, ge=1, le=4096)
+    # Save the built index here and load it at the next start (seconds instead of a rebuild);
+    # None = <data_dir>/index; index_snapshot=false disables it.
+    index_snapshot: bool = True
+    index_snapshot_dir: Path | None = None
+    # Accept connections while the gallery loads (/readyz answers 503 "loading n / N" meanwhile) instead
+    # of starting to listen only once it is loaded.
+    serve_while_loading: bool = False
+
     # glibc malloc arenas for the server process (service.__main__.limit_malloc_arenas); 0 = glibc default.
     malloc_arenas: int = Field(2, ge=0, le=64)
 
     log_level: str = "INFO"
     log_json: bool = True
 
-    @field_validator("data_dir", "model_cache_dir", mode="after")
+    @field_validator("data_dir", "model_cache_dir", "index_snapshot_dir", mode="after")
     @classmethod
     def _expand(cls, value: Path | None) -> Path | None:
         return value.expanduser() if value is not None else None
@@ -110,6 +126,23 @@ class Settings(BaseSettings):
     @property
     def models_dir(self) -> Path:
         return self.model_cache_dir or self.data_dir / "models"
+
+    @property
+    def index_config(self) -> IndexConfig:
+        return IndexConfig(
+            kind=self.index_kind,
+            approximate_from=self.index_approximate_from,
+            ef_search=self.index_ef_search,
+        )
+
+    @property
+    def index_snapshot_path(self) -> Path | None:
+        """This gallery's snapshot folder: named by a hash of the gallery URL, so two galleries never
+        share one, and the URL (which may carry credentials) never appears in a file name."""
+        if not self.index_snapshot:
+            return None
+        digest = hashlib.sha256(self.resolved_gallery_url.encode("utf-8")).hexdigest()[:16]
+        return (self.index_snapshot_dir or self.data_dir / "index") / f"gallery-{digest}"
 
     @property
     def resolved_gallery_url(self) -> str:

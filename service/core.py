@@ -29,7 +29,7 @@ from service.vision.synthesis import ViewSynthesizer
 if TYPE_CHECKING:
     from gallery.sync import GallerySync
 
-__all__ = ["Core", "build_core", "build_pipeline"]
+__all__ = ["Core", "GalleryLoading", "build_core", "build_pipeline"]
 
 logger = logging.getLogger(__name__)
 
@@ -90,10 +90,29 @@ def build_pipeline(settings: Settings) -> VisionPipeline:
     return VisionPipeline(detector=detector, embedder=embedder, pose=HeadPoseEstimator())
 
 
+@dataclass(slots=True)
+class GalleryLoading:
+    """How far the gallery has loaded (for readiness): updated by :meth:`Gallery.open`'s progress calls."""
+
+    loaded: int = 0
+    total: int = 0
+    started: bool = False
+
+    def __call__(self, loaded: int, total: int) -> None:
+        self.loaded, self.total = loaded, total
+
+
 def build_core(
-    settings: Settings, *, pipeline: VisionPipeline | None = None, synthesizer: ViewSynthesizer | None = None
+    settings: Settings,
+    *,
+    pipeline: VisionPipeline | None = None,
+    synthesizer: ViewSynthesizer | None = None,
+    loading: GalleryLoading | None = None,
 ) -> Core:
-    """Load models and open the gallery; ``pipeline``/``synthesizer`` may be shared (tests, tools)."""
+    """Load models and open the gallery; ``pipeline``/``synthesizer`` may be shared (tests, tools).
+
+    ``loading`` is told how many faces are loaded as the gallery opens.
+    """
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     set_search_threads(settings.search_threads)
     pipeline = pipeline or build_pipeline(settings)
@@ -110,8 +129,15 @@ def build_core(
         assert isinstance(store, PostgresStore)
         # Read the change position BEFORE loading the index, so no change between the two is missed.
         since = store.last_change_seq()
+    if loading is not None:
+        loading.started = True
     gallery = Gallery.open(
-        store=store, embedder_fingerprint=pipeline.embedder.fingerprint, dim=pipeline.embedder.dim
+        store=store,
+        embedder_fingerprint=pipeline.embedder.fingerprint,
+        dim=pipeline.embedder.dim,
+        index_config=settings.index_config,
+        snapshot=settings.index_snapshot_path,
+        progress=loading,
     )
     gallery_sync = None
     if since is not None:

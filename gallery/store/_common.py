@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import uuid
+from collections.abc import Sequence
 from datetime import UTC, datetime
+from typing import Any
 
+import numpy as np
+
+from gallery.models import FaceBatch
 from service.errors import FaceNotFound, IdentityExists, IdentityNotFound
 
 
@@ -33,3 +38,15 @@ def face_not_found(face_id: str, *, person_id: str | None = None) -> FaceNotFoun
         f"person {person_id!r} has no face with id {face_id!r}",
         detail={"face_id": face_id, "person_id": person_id},
     )
+
+
+def check_batch_size(batch_size: int) -> None:
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+
+
+def batch_of(rows: Sequence[Sequence[Any]]) -> FaceBatch:
+    """A :class:`FaceBatch` from ``(position, face id, person id, little-endian float32 blob)`` rows."""
+    blob = b"".join(bytes(row[3]) for row in rows)
+    vectors = np.frombuffer(blob, dtype="<f4").astype(np.float32).reshape(len(rows), -1)
+    return FaceBatch(face_ids=[row[1] for row in rows], person_ids=[row[2] for row in rows], vectors=vectors)

@@ -21,7 +21,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
-from gallery.models import FaceSample, Person, Pose
+from gallery.models import FaceBatch, FaceSample, Person, Pose
 
 __all__ = ["GalleryStore"]
 
@@ -110,6 +110,15 @@ class GalleryStore(Protocol):
     def iter_all_faces(self) -> Iterator[FaceSample]:
         """Every sample (for rebuilding the index), in batches, without holding a transaction open while
         the caller works on an item (re-embedding one image can take tens of milliseconds)."""
+        ...
+
+    def iter_face_batches(self, *, batch_size: int = 10_000) -> Iterator[FaceBatch]:
+        """Every face's id, person and vector, ``batch_size`` at a time (the index's bulk load): no per-face
+        objects, each batch one short read, in insertion order."""
+        ...
+
+    def all_face_ids(self) -> set[str]:
+        """The id of every stored face (to reconcile a saved index snapshot with the store)."""
         ...
 
     def count_faces(self) -> int: ...

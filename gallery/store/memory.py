@@ -12,8 +12,15 @@ import numpy as np
 import numpy.typing as npt
 
 from gallery._checks import copy_metadata, frozen_vector
-from gallery.models import FaceSample, Person, Pose
-from gallery.store._common import face_not_found, new_id, person_exists, person_not_found, utcnow
+from gallery.models import FaceBatch, FaceSample, Person, Pose
+from gallery.store._common import (
+    check_batch_size,
+    face_not_found,
+    new_id,
+    person_exists,
+    person_not_found,
+    utcnow,
+)
 
 __all__ = ["MemoryStore"]
 
@@ -171,6 +178,22 @@ class MemoryStore:
             self._check_open()
             snapshot = list(self._faces.values())
         yield from snapshot
+
+    def iter_face_batches(self, *, batch_size: int = 10_000) -> Iterator[FaceBatch]:
+        check_batch_size(batch_size)
+        faces = list(self.iter_all_faces())
+        for start in range(0, len(faces), batch_size):
+            chunk = faces[start : start + batch_size]
+            yield FaceBatch(
+                face_ids=[f.id for f in chunk],
+                person_ids=[f.person_id for f in chunk],
+                vectors=np.stack([f.embedding for f in chunk]),
+            )
+
+    def all_face_ids(self) -> set[str]:
+        with self._lock:
+            self._check_open()
+            return set(self._faces)
 
     def count_faces(self) -> int:
         with self._lock:

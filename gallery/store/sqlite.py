@@ -37,8 +37,16 @@ import numpy as np
 import numpy.typing as npt
 
 from gallery._checks import copy_metadata, frozen_vector
-from gallery.models import FaceSample, Person, Pose
-from gallery.store._common import face_not_found, new_id, person_exists, person_not_found, utcnow
+from gallery.models import FaceBatch, FaceSample, Person, Pose
+from gallery.store._common import (
+    batch_of,
+    check_batch_size,
+    face_not_found,
+    new_id,
+    person_exists,
+    person_not_found,
+    utcnow,
+)
 from service.errors import BackendUnavailable
 
 __all__ = ["SCHEMA_VERSION", "SqliteStore"]
@@ -304,6 +312,26 @@ class SqliteStore:
             if len(rows) < _BATCH:
                 return
             after = rows[-1][0]
+
+    def iter_face_batches(self, *, batch_size: int = 10_000) -> Iterator[FaceBatch]:
+        check_batch_size(batch_size)
+        after = 0
+        while True:
+            with self._read() as conn:
+                rows = conn.execute(
+                    "SELECT rowid, id, person_id, embedding FROM faces "
+                    "WHERE rowid > ? ORDER BY rowid LIMIT ?",
+                    (after, batch_size),
+                ).fetchall()
+            if rows:
+                yield batch_of(rows)
+            if len(rows) < batch_size:
+                return
+            after = rows[-1][0]
+
+    def all_face_ids(self) -> set[str]:
+        with self._read() as conn:
+            return {row[0] for row in conn.execute("SELECT id FROM faces")}
 
     def count_faces(self) -> int:
         with self._read() as conn:

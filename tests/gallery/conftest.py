@@ -9,6 +9,7 @@ failure so a broken CI service cannot pass silently.
 
 from __future__ import annotations
 
+import functools
 import os
 import uuid
 import zlib
@@ -19,6 +20,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import gallery.index
+import gallery.service
+from gallery.index import IndexConfig
 from gallery.store import GalleryStore, MemoryStore, SqliteStore
 
 BACKENDS = [
@@ -28,6 +32,17 @@ BACKENDS = [
 ]
 
 POSTGRES_URL = os.environ.get("ACTIVEFACE_TEST_POSTGRES_URL", "postgresql://postgres@127.0.0.1:5432/test")
+
+
+@pytest.fixture(params=["exact", "hnsw"])
+def index_kind(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Run a test with each index kind forced, whatever the gallery's size (modules opt in with
+    ``pytestmark = pytest.mark.usefixtures("index_kind")``): the approximate index must keep every
+    contract of the exact one at test sizes, where HNSW with these settings finds every true neighbour."""
+    forced = functools.partial(IndexConfig, kind=request.param)
+    monkeypatch.setattr(gallery.index, "IndexConfig", forced)
+    monkeypatch.setattr(gallery.service, "IndexConfig", forced)
+    return str(request.param)
 
 
 def backend_missing(what: str, reason: str) -> None:

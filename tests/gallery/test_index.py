@@ -14,6 +14,8 @@ from gallery.models import FaceSample, Pose
 from tests.factories import near, unit_embedding, unit_embeddings
 from tests.gallery.helpers import run_threads
 
+pytestmark = pytest.mark.usefixtures("index_kind")
+
 _T0 = datetime(2024, 1, 1, tzinfo=UTC)
 
 
@@ -48,7 +50,9 @@ def loaded(rng: np.random.Generator) -> tuple[FaceIndex, npt.NDArray[np.float32]
 
 
 def test_search_matches_brute_force(
-    loaded: tuple[FaceIndex, npt.NDArray[np.float32], list[str]], rng: np.random.Generator
+    loaded: tuple[FaceIndex, npt.NDArray[np.float32], list[str]],
+    rng: np.random.Generator,
+    index_kind: str,
 ) -> None:
     index, vectors, _ = loaded
     queries = unit_embeddings(rng, 25)
@@ -60,10 +64,27 @@ def test_search_matches_brute_force(
     for q, hits in enumerate(results):
         assert len(hits) == 10
         got = np.array([h.distance for h in hits])
-        # Compare distance lists (robust to near-ties) and each hit's own distance (ids are right).
-        np.testing.assert_allclose(got, np.sort(truth[q])[:10], atol=1e-4)
+        # Each hit's own distance is right (ids map to the right vectors), nearest first.
         np.testing.assert_allclose(got, [truth[q, int(h.face_id[1:])] for h in hits], atol=1e-4)
         assert list(got) == sorted(got)
+        if index_kind == "exact":
+            # Compare distance lists (robust to near-ties). Random queries among random vectors have
+            # no near neighbour, the one case HNSW is measured to miss (docs/results/gallery_scale.md).
+            np.testing.assert_allclose(got, np.sort(truth[q])[:10], atol=1e-4)
+
+
+def test_finds_the_enrolled_face_near_each_query(
+    loaded: tuple[FaceIndex, npt.NDArray[np.float32], list[str]], rng: np.random.Generator
+) -> None:
+    # A probe of an enrolled face (what recognition searches for) is found by either kind.
+    index, vectors, persons = loaded
+    picked = rng.choice(len(vectors), size=50, replace=False)
+    probes = np.stack([near(rng, vectors[i], noise=0.6) for i in picked])
+
+    best = index.search_persons(queries=probes, k=2)
+
+    assert [hits[0].face_id for hits in best] == [f"f{i}" for i in picked]
+    assert [hits[0].person_id for hits in best] == [persons[i] for i in picked]
 
 
 def test_distance_is_euclidean_not_squared() -> None:

@@ -32,6 +32,8 @@ from tests.factories import (
 from tests.gallery.conftest import Backend
 from tests.gallery.helpers import run_threads
 
+pytestmark = pytest.mark.usefixtures("index_kind")
+
 FP = "sface-2021dec:test"
 
 

@@ -29,6 +29,8 @@ from gallery.sync import GallerySync
 from service.errors import BackendUnavailable
 from tests.factories import FakeEmbedder, enroll, face_kwargs, unit_embedding
 
+pytestmark = pytest.mark.usefixtures("index_kind")
+
 FP = "sface-2021dec:test"
 # Generous enough for a loaded CI machine, far below the 1 s promise when the notification is lost.
 WITHIN_S = 1.0

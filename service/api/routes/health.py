@@ -25,7 +25,11 @@ def readyz(request: Request) -> JSONResponse:
     """
     core = getattr(request.app.state, "core", None)
     if core is None:
-        body = HealthPublic(status="not_ready", checks={"models": "loading"})
+        loading = getattr(request.app.state, "loading", None)
+        checks = {"models": "loading"}
+        if loading is not None and loading.started:
+            checks = {"models": "ok", "index": f"loading {loading.loaded} / {loading.total}"}
+        body = HealthPublic(status="not_ready", checks=checks)
         return JSONResponse(body.model_dump(), status_code=503)
     checks = {"models": "ok", "index": f"ok ({core.gallery.indexed_faces} faces)"}
     for name, probe in (("gallery_store", core.gallery.count_faces), ("sessions", core.sessions.count)):
