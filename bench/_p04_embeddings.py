@@ -52,9 +52,7 @@ def pointing04_embeddings(*, cache_dir: Path, data_dir: Path) -> RealEmbeddings:
         vectors.append(face.embedding / np.linalg.norm(face.embedding))
         identities.append(image.identity)
         series.append(image.series)
-    result = RealEmbeddings(
-        np.asarray(vectors, dtype=np.float32), np.asarray(identities), np.asarray(series)
-    )
+    result = RealEmbeddings(np.asarray(vectors, dtype=np.float32), np.asarray(identities), np.asarray(series))
     cache_dir.mkdir(parents=True, exist_ok=True)
     np.savez(cache, vectors=result.vectors, identities=result.identities, series=result.series)
     return result

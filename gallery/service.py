@@ -389,6 +389,11 @@ class Gallery:
         """Faces searchable right now (the in-memory index; reads no backend, so it works in an outage)."""
         return len(self._index)
 
+    @property
+    def index_kind(self) -> str:
+        """Which index answers searches now: ``"exact"`` or ``"hnsw"`` (see :class:`IndexConfig`)."""
+        return self._index.kind
+
     # --- search -------------------------------------------------------------------------------------------
     def search(self, *, embeddings: npt.ArrayLike, k: int = 1) -> list[list[Match]]:
         """For each row of ``embeddings`` (``(n, dim)``), the ``k`` nearest faces, nearest first.

@@ -16,7 +16,7 @@ from starlette.concurrency import run_in_threadpool
 from service.api.errors import install_error_handlers
 from service.api.routes import health, metrics, next_move, persons, recognize, synthesize
 from service.api.security import Security
-from service.auth import KeyRing, RateLimiter
+from service.auth import KeyRing, Limiter, RateLimiter
 from service.config import Settings, get_settings
 from service.core import Core, GalleryLoading, build_core
 from service.observability import Metrics
@@ -31,6 +31,21 @@ def _operation_id(route: APIRoute) -> str:
     # Stable OpenAPI operation ids (SDK generators and schemathesis reports key on them).
     tag = route.tags[0] if route.tags else "default"
     return f"{tag}-{route.name}"
+
+
+def _limiter(settings: Settings) -> Limiter:
+    """One bucket per key in this process, or in Redis (shared by the fleet) when sessions live there."""
+    scheme = (settings.sessions_url or "").split(":", 1)[0].lower()
+    if scheme in ("redis", "rediss") and settings.rate_limit_per_s > 0:
+        from service.rate_limit_redis import RedisRateLimiter
+
+        return RedisRateLimiter(
+            settings.sessions_url,
+            rate=settings.rate_limit_per_s,
+            burst=settings.rate_limit_burst,
+            key_prefix=settings.rate_limit_key_prefix,
+        )
+    return RateLimiter(rate=settings.rate_limit_per_s, burst=settings.rate_limit_burst)
 
 
 def create_app(settings: Settings | None = None, *, core: Core | None = None) -> FastAPI:
@@ -72,6 +87,7 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
             if app.state.core is not None:
                 app.state.core.close()
             app.state.core = None
+            app.state.security.limiter.close()
 
     app = FastAPI(
         title="ActiveFace",
@@ -82,9 +98,7 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
     )
     app.state.core = None
     app.state.loading = None
-    app.state.security = Security(
-        keyring=keyring, limiter=RateLimiter(rate=settings.rate_limit_per_s, burst=settings.rate_limit_burst)
-    )
+    app.state.security = Security(keyring=keyring, limiter=_limiter(settings))
 
     def _gallery_size() -> tuple[int, int]:
         current: Core | None = app.state.core

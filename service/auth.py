@@ -19,6 +19,7 @@ import threading
 import time
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import Protocol
 
 from service.errors import Forbidden, RateLimited, Unauthorized
 
@@ -26,6 +27,7 @@ __all__ = [
     "ANONYMOUS",
     "ApiKey",
     "KeyRing",
+    "Limiter",
     "Principal",
     "RateLimiter",
     "Role",
@@ -143,6 +145,16 @@ class KeyRing:
             )
 
 
+class Limiter(Protocol):
+    """A per-key rate limit: :class:`RateLimiter` (one process) or ``RedisRateLimiter`` (a fleet)."""
+
+    def check(self, key_id: str, *, now: float | None = None) -> None:
+        """Take one token for ``key_id`` or raise :class:`RateLimited`."""
+        ...
+
+    def close(self) -> None: ...
+
+
 class RateLimiter:
     """Token bucket per key id: ``rate`` requests/s sustained, ``burst`` at once. Thread-safe.
 
@@ -177,3 +189,6 @@ class RateLimiter:
                 idle = t - 60.0
                 for k in [k for k, (_, seen) in self._buckets.items() if seen < idle]:
                     del self._buckets[k]
+
+    def close(self) -> None:
+        """Nothing to release (the buckets live in this process); part of the :class:`Limiter` surface."""

@@ -78,6 +78,9 @@ class Settings(BaseSettings):
     # Per-key token bucket; 0 disables the limit.
     rate_limit_per_s: float = Field(0.0, ge=0.0)
     rate_limit_burst: int = Field(20, ge=1)
+    # Fleet-wide rate limit (issue 13): with sessions_url in Redis the buckets live there too, one budget
+    # per key across every replica; this prefix names them.
+    rate_limit_key_prefix: str = "activeface:ratelimit:"
 
     # --- Gallery scale (issue 13): index kind, saved index snapshot, serving while the gallery loads ---
     # "auto" = exact search below index_approximate_from faces, HNSW from there; or force one kind.

@@ -11,7 +11,7 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from service.auth import KeyRing, Principal, RateLimiter, Role
+from service.auth import KeyRing, Limiter, Principal, Role
 
 __all__ = ["AdminKey", "OperatorKey", "RobotKey", "Security", "require_role"]
 
@@ -21,7 +21,7 @@ class Security:
     """What the app checks on each request; built from Settings in ``create_app``."""
 
     keyring: KeyRing
-    limiter: RateLimiter
+    limiter: Limiter
 
 
 def _presented_key(request: Request) -> str | None:
