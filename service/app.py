@@ -35,12 +35,13 @@ def _operation_id(route: APIRoute) -> str:
 
 def _limiter(settings: Settings) -> Limiter:
     """One bucket per key in this process, or in Redis (shared by the fleet) when sessions live there."""
-    scheme = (settings.sessions_url or "").split(":", 1)[0].lower()
+    url = settings.sessions_url or ""
+    scheme = url.split(":", 1)[0].lower()
     if scheme in ("redis", "rediss") and settings.rate_limit_per_s > 0:
         from service.rate_limit_redis import RedisRateLimiter
 
         return RedisRateLimiter(
-            settings.sessions_url,
+            url,
             rate=settings.rate_limit_per_s,
             burst=settings.rate_limit_burst,
             key_prefix=settings.rate_limit_key_prefix,

@@ -46,24 +46,26 @@ def test_one_budget_per_key_across_three_replicas(replicas: list[Replica]) -> No
     # Every replica is asked as fast as it answers, for SECONDS; an anonymous (loopback) caller is one key.
     # Per-replica buckets would grant about 3 × (BURST + RATE × SECONDS); one shared bucket grants one.
     counts = {"allowed": 0, "limited": 0}
+    sent: list[float] = []
     lock = threading.Lock()
     deadline = time.monotonic() + SECONDS
 
     def hammer(url: str) -> None:
         with httpx.Client(base_url=url, timeout=5.0) as client:
             while time.monotonic() < deadline:
+                at = time.monotonic()
                 status = client.get("/v1/persons", params={"limit": 1}).status_code
                 with lock:
+                    sent.append(at)
                     counts["limited" if status == 429 else "allowed"] += 1
 
     threads = [threading.Thread(target=hammer, args=(r.url,)) for r in replicas for _ in range(2)]
-    started = time.monotonic()
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    elapsed = time.monotonic() - started
-    budget = BURST + RATE * elapsed
+    # The bucket starts full at the first request and refills until the last one.
+    budget = BURST + RATE * (max(sent) - min(sent))
     print(f"allowed {counts['allowed']} of {sum(counts.values())}, one-bucket budget {budget:.0f}")
     assert counts["limited"] > 0, counts
     assert abs(counts["allowed"] - budget) <= 0.1 * budget, (counts, budget)
