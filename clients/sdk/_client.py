@@ -64,6 +64,9 @@ _RETRY_ERRORS: tuple[type[httpx.TransportError], ...] = (
     httpx.RemoteProtocolError,
 )
 
+# Failures before a connection existed: the request cannot have reached a handler.
+_NEVER_SENT: tuple[type[httpx.TransportError], ...] = (httpx.ConnectError, httpx.ConnectTimeout)
+
 AuthScheme: TypeAlias = Literal["api-key", "bearer"]
 T = TypeVar("T")
 M = TypeVar("M", bound=pydantic.BaseModel)
@@ -245,10 +248,14 @@ class _Endpoints:
         threshold_t: float | None,
         fusion: str | None,
         side: str | None,
+        seq: int | None,
     ) -> _Call[NextMoveResponse]:
+        if seq is not None and seq < 1:
+            raise ValueError(f"seq is the frame's number in its session (1 for the first), got {seq}")
         fields = _form(
             {
                 "session_id": session_id,
+                "seq": seq,
                 "moved_deg": moved_deg,
                 # Only sent when false: the server assumes the robot made the asked move.
                 "moved": None if moved else False,
@@ -260,12 +267,15 @@ class _Endpoints:
                 "side": side,
             }
         )
-        # Not idempotent: each frame advances the session's state machine.
+        # Each frame advances the session's state machine, so a frame is replayed only when it carries
+        # its number: the server then answers an already-applied frame from the session instead of
+        # applying it again. The first frame (no session yet) is never replayed: a replay after a lost
+        # answer would open a second session.
         return _Call(
             "POST",
             "/v1/next-move",
             _model(NextMoveResponse),
-            retry=False,
+            retry=seq is not None and session_id is not None,
             files=_image_files(image),
             data=fields,
         )
@@ -279,6 +289,14 @@ class _Endpoints:
     def delete_session(session_id: str) -> _Call[None]:
         path = f"/v1/sessions/{_segment(session_id, 'session_id')}"
         return _Call("DELETE", path, _no_content, retry=True, ok=frozenset({204}))
+
+
+def _checked_url(base_url: str) -> str:
+    url = httpx.URL(base_url)
+    if url.scheme not in ("http", "https") or not url.host:
+        raise ValueError(f"base_url must be an http(s) URL with a host, got {base_url!r}")
+    # Keep a path prefix (a reverse proxy mounting the API under /activeface) but no trailing slash.
+    return str(url).rstrip("/")
 
 
 def _retry_after(response: httpx.Response) -> float | None:
@@ -329,12 +347,15 @@ class _BaseClient:
         auth_scheme: AuthScheme,
         timeout: httpx.Timeout,
         retry: RetryPolicy,
+        failover_urls: Sequence[str] = (),
     ) -> None:
-        url = httpx.URL(base_url)
-        if url.scheme not in ("http", "https") or not url.host:
-            raise ValueError(f"base_url must be an http(s) URL with a host, got {base_url!r}")
-        # Keep a path prefix (a reverse proxy mounting the API under /activeface) but no trailing slash.
-        self._base_url = str(url).rstrip("/")
+        if isinstance(failover_urls, str):
+            raise TypeError("failover_urls is a sequence of URLs, not one string")
+        self._urls = tuple(_checked_url(u) for u in (base_url, *failover_urls))
+        if len(set(self._urls)) != len(self._urls):
+            raise ValueError("base_url and failover_urls must all differ")
+        # The replica calls go to; moved on (and kept there) when it refuses a connection or answers 503.
+        self._current = 0
         self._timeout = timeout
         self._retry = retry
         self._headers = {"User-Agent": _USER_AGENT, "Accept": "application/json"}
@@ -348,23 +369,29 @@ class _BaseClient:
 
     @property
     def base_url(self) -> str:
-        return self._base_url
+        """The URL calls go to now (the first one until a failover)."""
+        return self._urls[self._current]
+
+    @property
+    def urls(self) -> tuple[str, ...]:
+        """Every URL this client may call: ``base_url`` first, then ``failover_urls``."""
+        return self._urls
 
     def __repr__(self) -> str:
         # Never show the API key.
-        return f"<{type(self).__name__} base_url={self._base_url!r}>"
+        return f"<{type(self).__name__} base_url={self.base_url!r}>"
 
     def _check_open(self) -> None:
         if self._closed:
             raise RuntimeError(f"{type(self).__name__} is closed; create a new client")
 
     def _build(
-        self, http: httpx.Client | httpx.AsyncClient, call: _Call[Any], request_id: str
+        self, http: httpx.Client | httpx.AsyncClient, call: _Call[Any], request_id: str, replica: int
     ) -> httpx.Request:
         # build_request (not httpx.Request) so headers/cookies of a caller-supplied http_client still apply.
         return http.build_request(
             call.method,
-            self._base_url + call.path,
+            self._urls[replica] + call.path,
             params=dict(call.params) if call.params else None,
             json=call.json,
             files=call.files,
@@ -378,12 +405,31 @@ class _BaseClient:
         # One id per logical call, shared by its retries, so the service's log shows them as one.
         return uuid.uuid4().hex
 
-    def _delay_after_response(self, call: _Call[Any], attempt: int, response: httpx.Response) -> float | None:
+    def _attempts(self) -> int:
+        # Every replica gets at least one try, however few attempts the policy allows.
+        return max(self._retry.attempts, len(self._urls))
+
+    def _fail_over(self, replica: int, attempt: int) -> bool:
+        """Move to the next URL after ``replica`` failed; True when that one is untried in this call, so
+        the retry goes out at once (another replica is no reason to wait)."""
+        if len(self._urls) == 1:
+            return False
+        if self._current == replica:  # another thread may already have moved on
+            self._current = (replica + 1) % len(self._urls)
+            logger.warning("%s unavailable; failing over to %s", self._urls[replica], self.base_url)
+        return attempt + 1 < len(self._urls)
+
+    def _delay_after_response(
+        self, call: _Call[Any], attempt: int, response: httpx.Response, replica: int
+    ) -> float | None:
         """Seconds to wait before retrying, or None when ``response`` is final."""
         if response.status_code in call.ok or not call.retry:
             return None
-        if response.status_code not in _RETRY_STATUSES or attempt + 1 >= self._retry.attempts:
+        if response.status_code not in _RETRY_STATUSES or attempt + 1 >= self._attempts():
             return None
+        # 503: this replica cannot serve now, another may. 429 is fleet-wide: wait, on the same one.
+        if response.status_code == 503 and self._fail_over(replica, attempt):
+            return 0.0
         delay = self._retry.delay(attempt, retry_after=_retry_after(response), rng=self._rng)
         if delay is None:
             return None
@@ -393,16 +439,23 @@ class _BaseClient:
             call.path,
             response.status_code,
             attempt + 1,
-            self._retry.attempts - 1,
+            self._attempts() - 1,
             delay,
         )
         return delay
 
-    def _delay_after_error(self, call: _Call[Any], attempt: int, error: httpx.HTTPError) -> float:
+    def _delay_after_error(
+        self, call: _Call[Any], attempt: int, error: httpx.HTTPError, replica: int
+    ) -> float:
         """Seconds to wait before retrying after a transport failure; raises when not retrying."""
-        retryable = call.retry and isinstance(error, _RETRY_ERRORS)
-        if not retryable or attempt + 1 >= self._retry.attempts:
-            raise TransportError(f"{call.method} {self._base_url}{call.path} failed: {error!r}") from error
+        # A connection that was never made carried no request: any call may go to another replica.
+        never_sent = isinstance(error, _NEVER_SENT) and len(self._urls) > 1
+        retryable = (call.retry and isinstance(error, _RETRY_ERRORS)) or never_sent
+        url = self._urls[replica]
+        if not retryable or attempt + 1 >= self._attempts():
+            raise TransportError(f"{call.method} {url}{call.path} failed: {error!r}") from error
+        if self._fail_over(replica, attempt):
+            return 0.0
         delay = self._retry.delay(attempt, retry_after=None, rng=self._rng) or 0.0
         logger.info(
             "%s %s failed (%s); retry %d/%d in %.2fs",
@@ -410,7 +463,7 @@ class _BaseClient:
             call.path,
             type(error).__name__,
             attempt + 1,
-            self._retry.attempts - 1,
+            self._attempts() - 1,
             delay,
         )
         return delay
@@ -452,6 +505,11 @@ class ActiveFaceClient(_BaseClient):
         api_key: sent as ``X-API-Key`` (or ``Authorization: Bearer`` with ``auth_scheme="bearer"``).
         timeout: per-request ``httpx.Timeout``; default :data:`DEFAULT_TIMEOUT`.
         retry: how idempotent calls are retried on 429/503/connection failures; see :class:`RetryPolicy`.
+        failover_urls: more replicas of the same service (sharing gallery and sessions). A call that
+            may be replayed moves to the next URL, at once, when a connection fails or a replica answers
+            503, and later calls stay there; every URL gets a try before the retry policy's waits
+            start. ``next_move`` is replayed only with ``seq`` (the server then answers a frame it
+            already applied from the session, instead of applying it twice).
         transport: an ``httpx.BaseTransport`` for the client the SDK creates (``httpx.MockTransport``
             in tests).
         http_client: an existing ``httpx.Client`` to send through instead, e.g. a
@@ -470,13 +528,19 @@ class ActiveFaceClient(_BaseClient):
         auth_scheme: AuthScheme = "api-key",
         timeout: httpx.Timeout = DEFAULT_TIMEOUT,
         retry: RetryPolicy = _DEFAULT_RETRY,
+        failover_urls: Sequence[str] = (),
         transport: httpx.BaseTransport | None = None,
         http_client: httpx.Client | None = None,
     ) -> None:
         if transport is not None and http_client is not None:
             raise ValueError("give transport= or http_client=, not both")
         super().__init__(
-            base_url=base_url, api_key=api_key, auth_scheme=auth_scheme, timeout=timeout, retry=retry
+            base_url=base_url,
+            api_key=api_key,
+            auth_scheme=auth_scheme,
+            timeout=timeout,
+            retry=retry,
+            failover_urls=failover_urls,
         )
         self._owns_http = http_client is None
         self._http = http_client if http_client is not None else httpx.Client(transport=transport)
@@ -500,12 +564,13 @@ class ActiveFaceClient(_BaseClient):
         self._check_open()
         request_id = self._new_request_id()
         for attempt in itertools.count():
+            replica = self._current
             try:
-                response = self._http.send(self._build(self._http, call, request_id))
+                response = self._http.send(self._build(self._http, call, request_id, replica))
             except httpx.HTTPError as exc:
-                time.sleep(self._delay_after_error(call, attempt, exc))
+                time.sleep(self._delay_after_error(call, attempt, exc, replica))
                 continue
-            delay = self._delay_after_response(call, attempt, response)
+            delay = self._delay_after_response(call, attempt, response, replica)
             if delay is None:
                 return self._finish(call, response)
             response.close()
@@ -602,8 +667,14 @@ class ActiveFaceClient(_BaseClient):
         threshold_t: float | None = None,
         fusion: str | None = None,
         side: str | None = None,
+        seq: int | None = None,
     ) -> NextMoveResponse:
-        """``POST /v1/next-move``: one robot frame; omit ``session_id`` on the first (never retried).
+        """``POST /v1/next-move``: one robot frame; omit ``session_id`` on the first.
+
+        ``seq`` is the frame's number in its session (the first frame is 1): with it, a frame of an open
+        session is replayed on connection failures and 503, on another replica if ``failover_urls`` are
+        set, and the server answers an already-applied frame from the session instead of applying it
+        twice. Without it (or on the first frame) a frame is sent once.
 
         ``moved_deg`` reports the observed-yaw change actually made since the last frame, ``moved=False``
         that the asked move was impossible. ``policy``/``theta_deg``/``max_steps``/``threshold_t``/
@@ -621,6 +692,7 @@ class ActiveFaceClient(_BaseClient):
                 threshold_t=threshold_t,
                 fusion=fusion,
                 side=side,
+                seq=seq,
             )
         )
 
@@ -659,13 +731,19 @@ class AsyncActiveFaceClient(_BaseClient):
         auth_scheme: AuthScheme = "api-key",
         timeout: httpx.Timeout = DEFAULT_TIMEOUT,
         retry: RetryPolicy = _DEFAULT_RETRY,
+        failover_urls: Sequence[str] = (),
         transport: httpx.AsyncBaseTransport | None = None,
         http_client: httpx.AsyncClient | None = None,
     ) -> None:
         if transport is not None and http_client is not None:
             raise ValueError("give transport= or http_client=, not both")
         super().__init__(
-            base_url=base_url, api_key=api_key, auth_scheme=auth_scheme, timeout=timeout, retry=retry
+            base_url=base_url,
+            api_key=api_key,
+            auth_scheme=auth_scheme,
+            timeout=timeout,
+            retry=retry,
+            failover_urls=failover_urls,
         )
         self._owns_http = http_client is None
         self._http = http_client if http_client is not None else httpx.AsyncClient(transport=transport)
@@ -689,12 +767,13 @@ class AsyncActiveFaceClient(_BaseClient):
         self._check_open()
         request_id = self._new_request_id()
         for attempt in itertools.count():
+            replica = self._current
             try:
-                response = await self._http.send(self._build(self._http, call, request_id))
+                response = await self._http.send(self._build(self._http, call, request_id, replica))
             except httpx.HTTPError as exc:
-                await anyio.sleep(self._delay_after_error(call, attempt, exc))
+                await anyio.sleep(self._delay_after_error(call, attempt, exc, replica))
                 continue
-            delay = self._delay_after_response(call, attempt, response)
+            delay = self._delay_after_response(call, attempt, response, replica)
             if delay is None:
                 return self._finish(call, response)
             await response.aclose()
@@ -768,6 +847,7 @@ class AsyncActiveFaceClient(_BaseClient):
         threshold_t: float | None = None,
         fusion: str | None = None,
         side: str | None = None,
+        seq: int | None = None,
     ) -> NextMoveResponse:
         return await self._send(
             _Endpoints.next_move(
@@ -781,6 +861,7 @@ class AsyncActiveFaceClient(_BaseClient):
                 threshold_t=threshold_t,
                 fusion=fusion,
                 side=side,
+                seq=seq,
             )
         )
 
