@@ -1,0 +1,151 @@
+"""The SDK alone survives a replica going away: 16 robots, 3 replicas, one killed mid-session.
+
+Each robot is one :class:`ActiveFaceClient` given all three URLs (its own first, so the load spreads)
+and numbers its frames (``seq``). When its replica dies the client moves to the next one and replays the
+frame; the server answers a frame it had already applied from the session (``Idempotent-Replay``)
+instead of applying it again. Checked: every session completes with the single-process decisions, and
+the session's frame count equals the frames the robot sent — no frame counted twice.
+
+Needs the server side of ``seq`` (the hostile-input work, branch i14); skipped until the service's
+``NextMoveResponse`` carries ``seq``.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from clients.datasets import Dataset
+from clients.sdk import ActiveFaceClient, RetryPolicy
+from clients.simulator import VirtualRobot
+from service.api.schemas import NextMoveResponse
+from tests.scaleout import scenarios as sc
+from tests.scaleout.fleet import RobotSpec, Step, robot_specs
+
+pytestmark = [
+    pytest.mark.postgres,
+    pytest.mark.redis,
+    pytest.mark.skipif(
+        "seq" not in NextMoveResponse.model_fields,
+        reason="the service does not implement next-move's seq contract yet (branch i14)",
+    ),
+]
+
+ROBOTS = 16
+MAX_FRAMES = 12
+# Fail over at once, then a few short waits: a kill is over in milliseconds, the survivors are up.
+RETRY = RetryPolicy(attempts=6, backoff_s=0.05, max_backoff_s=0.5)
+
+
+@pytest.fixture(scope="module")
+def specs(fixture_dataset: Dataset) -> list[RobotSpec]:
+    return robot_specs(fixture_dataset, ROBOTS)
+
+
+@pytest.fixture(scope="module")
+def expected(
+    tmp_path_factory: pytest.TempPathFactory,
+    scaleout_models: Path,
+    fixture_dataset: Dataset,
+    specs: list[RobotSpec],
+) -> dict[str, tuple[Step, ...]]:
+    return sc.baseline(
+        run_dir=tmp_path_factory.mktemp("single"),
+        models_dir=scaleout_models,
+        dataset=fixture_dataset,
+        specs=specs,
+    )
+
+
+@pytest.fixture(scope="module")
+def cluster(
+    tmp_path_factory: pytest.TempPathFactory,
+    scaleout_models: Path,
+    fixture_dataset: Dataset,
+    needs_postgres: str,
+    needs_redis: str,
+) -> Iterator[sc.Cluster]:
+    with sc.start_cluster(
+        run_dir=tmp_path_factory.mktemp("sdk_failover"),
+        models_dir=scaleout_models,
+        replicas=3,
+        dataset=fixture_dataset,
+        postgres_url=needs_postgres,
+        redis_url=needs_redis,
+    ) as started:
+        yield started
+
+
+def _drive(
+    client: ActiveFaceClient, dataset: Dataset, spec: RobotSpec, on_frame: threading.Event
+) -> tuple[str, tuple[Step, ...], int]:
+    """One session to done through the SDK alone; returns (session id, decisions, frames sent)."""
+    start = dataset.lookup(spec.identity, spec.series, tilt_deg=0, yaw_deg=spec.yaw_deg)
+    assert start is not None
+    robot = VirtualRobot(dataset, start=start)
+    session_id: str | None = None
+    moved: float | None = None
+    blocked = False
+    steps: list[Step] = []
+    for seq in range(1, MAX_FRAMES + 1):
+        first = session_id is None
+        answer = client.next_move(
+            robot.current.path,
+            session_id=session_id,
+            moved_deg=moved,
+            moved=not blocked,
+            policy=spec.policy if first else None,
+            max_steps=spec.max_steps if first else None,
+            threshold_t=spec.threshold_t if first else None,
+            seq=seq,
+        )
+        assert answer.model_dump().get("seq") == seq
+        on_frame.set()
+        session_id = answer.session_id
+        steps.append(Step.from_response(answer))
+        if answer.done:
+            return session_id, tuple(steps), seq
+        move = robot.move(answer.yaw_change_deg)
+        moved, blocked = (None if move.could_not_move else move.moved_deg), move.could_not_move
+    raise AssertionError(f"{spec.key}: not done after {MAX_FRAMES} frames")
+
+
+def test_sixteen_robots_survive_a_killed_replica_with_no_frame_counted_twice(
+    cluster: sc.Cluster,
+    fixture_dataset: Dataset,
+    specs: list[RobotSpec],
+    expected: dict[str, tuple[Step, ...]],
+) -> None:
+    urls = cluster.urls
+    victim = cluster.replicas[1]
+    results: dict[str, tuple[str, tuple[Step, ...], int]] = {}
+    errors: list[BaseException] = []
+    first_frames = [threading.Event() for _ in specs]
+
+    def robot(i: int, spec: RobotSpec) -> None:
+        own = urls[i % len(urls) :] + urls[: i % len(urls)]
+        try:
+            with ActiveFaceClient(own[0], failover_urls=own[1:], retry=RETRY) as client:
+                results[spec.key] = _drive(client, fixture_dataset, spec, first_frames[i])
+        except BaseException as exc:  # reported below, with the robot it happened to
+            errors.append(exc)
+
+    threads = [threading.Thread(target=robot, args=(i, s)) for i, s in enumerate(specs)]
+    for t in threads:
+        t.start()
+    # Kill once every robot has a session: the dead replica holds sessions' next frames for certain.
+    for event in first_frames:
+        event.wait(timeout=120)
+    victim.kill()
+    for t in threads:
+        t.join(timeout=300)
+
+    assert errors == []
+    assert set(results) == {s.key for s in specs}
+    assert {key: steps for key, (_, steps, _) in results.items()} == {s.key: expected[s.key] for s in specs}
+    with cluster.client(0) as client:
+        for session_id, _, sent in results.values():
+            assert client.get_session(session_id).frames == sent
