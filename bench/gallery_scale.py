@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -247,6 +248,12 @@ def main() -> None:
     parser.add_argument("--index", choices=("auto", "exact", "hnsw"), default="auto")
     parser.add_argument("--build-threads", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--snapshot-cache",
+        type=Path,
+        help="keep the built index here and start from it next time (same --faces/--seed/--index: the "
+        "gallery is the same, so the snapshot reconciles with no change and the graph is not rebuilt)",
+    )
     # Internal: the measuring child process.
     parser.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--work", type=Path, help=argparse.SUPPRESS)
@@ -290,6 +297,10 @@ def main() -> None:
         del g
         print(f"wrote the {args.store} store in {time.perf_counter() - t0:.1f} s", file=log)
         try:
+            cached = _cache_dir(args)
+            if cached is not None and (cached / "meta.json").is_file():
+                shutil.copytree(cached, work / "snapshot")
+                print(f"starting from the snapshot in {cached}", file=log)
             # First open: builds the index and saves the snapshot (one-off per gallery).
             t0 = time.perf_counter()
             set_search_threads(1)
@@ -301,6 +312,8 @@ def main() -> None:
                 snapshot=work / "snapshot",
             ).close()
             print(f"build (first open, saves the snapshot): {time.perf_counter() - t0:.1f} s", file=log)
+            if cached is not None and not (cached / "meta.json").is_file():
+                shutil.copytree(work / "snapshot", cached)
             child = subprocess.run(
                 [sys.executable, __file__, "--serve", "--faces", str(args.faces), "--store", args.store,
                  "--index", args.index, "--build-threads", str(args.build_threads), "--work", str(work),
@@ -323,6 +336,12 @@ def main() -> None:
             f"{r['search_p50_ms']:.2f} ms | {r['search_p99_ms']:.2f} ms | {r['recall_at_1']:.4f} | "
             f"{r['rss_mb']:.0f} MB |"
         )
+
+
+def _cache_dir(args: argparse.Namespace) -> Path | None:
+    if args.snapshot_cache is None:
+        return None
+    return args.snapshot_cache / f"faces{args.faces}-seed{args.seed}-{args.index}"
 
 
 def _drop_schema(url: str, schema: str) -> None:

@@ -414,15 +414,21 @@ class FaceIndex:
                 return None
             raw = faiss.read_index(str(path / "index.faiss"))
             faces = np.load(path / "faces.npy").tolist()
-            persons = np.load(path / "persons.npy").tolist()
+            # One string per person, not per face (np.unique's inverse maps every face to its person).
+            persons, person_index = np.unique(np.load(path / "persons.npy"), return_inverse=True)
         except (OSError, ValueError, KeyError, TypeError, RuntimeError) as exc:
             # faiss raises RuntimeError for a truncated file. A bad snapshot only costs a rebuild.
             logger.warning("index snapshot %s unreadable (%s); rebuilding", path, exc)
             return None
         index = cls(dim=dim, config=config)
         state = _State(kind=meta["kind"], index=raw)
-        for label, (face_id, person_id) in enumerate(zip(faces, persons, strict=True)):
-            state.person_of.append(state.persons.setdefault(person_id, person_id))
+        names = persons.tolist()
+        state.persons = {name: name for name in names}
+        state.person_of = [names[i] for i in person_index.tolist()]
+        if len(state.person_of) != len(faces):
+            logger.warning("index snapshot %s is inconsistent; rebuilding", path)
+            return None
+        for label, face_id in enumerate(faces):
             if face_id:
                 state.face_of.append(face_id)
                 state.label_of[face_id] = label
