@@ -141,6 +141,8 @@ class _State:
     selectors: tuple[Any, ...] = ()
     # Person id strings, one object per person: a million faces of 200k persons hold 200k strings.
     persons: dict[str, str] = field(default_factory=dict)
+    # HNSW only: each person's live labels, so a search for the next person can exclude the ones found.
+    labels_of_person: dict[str, list[int]] = field(default_factory=dict)
 
 
 def set_search_threads(threads: int) -> None:
@@ -251,6 +253,11 @@ class FaceIndex:
                 assert face_id is not None
                 state.face_of[label] = None
                 del state.label_of[face_id]
+                if state.kind == "hnsw":
+                    owned = state.labels_of_person[state.person_of[label]]
+                    owned.remove(label)
+                    if not owned:
+                        del state.labels_of_person[state.person_of[label]]
             self._version += 1
             return len(labels)
 
@@ -334,7 +341,11 @@ class FaceIndex:
             if total == 0 or len(q) == 0:
                 return results
             pending = np.arange(len(q))
-            fetch = min(total, k * _PERSON_OVERFETCH)
+            fetch = k * _PERSON_OVERFETCH
+            if state.kind == "hnsw":
+                # A graph search walks ef_search candidates whatever k is: returning all of them is free.
+                fetch = max(fetch, self._config.ef_search)
+            fetch = min(total, fetch)
             while len(pending):
                 distances, labels = self._faiss_search(state, q[pending], fetch)
                 short = []
@@ -347,10 +358,45 @@ class FaceIndex:
                             break
                     results[query] = list(best.values())
                     if len(best) < k and fetch < total:
-                        short.append(query)
+                        if state.kind == "hnsw":
+                            results[query] = self._more_persons(state, q[query], best, k)
+                        else:
+                            short.append(query)
                 pending = np.asarray(short, dtype=np.int64)
                 fetch = min(total, fetch * 4)
         return results
+
+    def _more_persons(
+        self, state: _State, query: npt.NDArray[np.float32], best: dict[str, Hit], k: int
+    ) -> list[Hit]:
+        """HNSW: find the persons still missing by searching again *without* the persons found so far.
+
+        Widening the search instead (as for the exact kind) costs a graph search of hundreds of faces when
+        one person has many samples near the query; excluding that person's faces keeps each round as
+        cheap as the first. Lock held.
+        """
+        while len(best) < k:
+            excluded = [label for person in best for label in state.labels_of_person.get(person, ())]
+            if len(excluded) >= len(state.label_of):
+                break
+            skip = faiss.IDSelectorBatch(np.asarray(excluded + list(state.tombstones), dtype=np.int64))
+            keep = faiss.IDSelectorNot(skip)
+            params = faiss.SearchParametersHNSW()
+            # The excluded faces are the ones nearest the query and still fill the candidate list while
+            # the graph is walked: widen it by as many, up to double (a graph search's cost grows faster
+            # than its list: 0.13 ms at 64, 0.75 ms at 181, 10 ms at 400 on a million faces).
+            params.efSearch = self._config.ef_search + min(len(excluded), self._config.ef_search)
+            params.sel = keep
+            fetch = (k - len(best)) * _PERSON_OVERFETCH
+            distances, labels = state.index.search(query[None, :], fetch, params=params)
+            found = len(best)
+            for hit in _hits(state, distances[0], labels[0]):
+                best.setdefault(hit.person_id, hit)
+                if len(best) == k:
+                    break
+            if len(best) == found:  # the graph offers no other person: as many as exist, or reachable
+                break
+        return sorted(best.values(), key=lambda h: h.distance)
 
     # --- snapshots ----------------------------------------------------------------------------------------
     def save(self, path: Path, *, fingerprint: str) -> None:
@@ -429,6 +475,8 @@ class FaceIndex:
             logger.warning("index snapshot %s is inconsistent; rebuilding", path)
             return None
         for label, face_id in enumerate(faces):
+            if face_id and state.kind == "hnsw":
+                state.labels_of_person.setdefault(state.person_of[label], []).append(label)
             if face_id:
                 state.face_of.append(face_id)
                 state.label_of[face_id] = label
@@ -472,6 +520,8 @@ class FaceIndex:
             state.label_of[face_id] = first + offset
             state.face_of.append(face_id)
             state.person_of.append(state.persons.setdefault(person_id, person_id))
+            if state.kind == "hnsw":
+                state.labels_of_person.setdefault(state.person_of[-1], []).append(first + offset)
 
     def _faiss_search(
         self, state: _State, q: npt.NDArray[np.float32], k: int
