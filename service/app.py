@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -14,9 +15,9 @@ from service.api.errors import install_error_handlers
 from service.api.middleware import BodyLimits, RequestGuard, RouteRule
 from service.api.routes import health, metrics, next_move, persons, recognize, synthesize
 from service.api.security import Security
-from service.auth import KeyRing, RateLimiter
+from service.auth import KeyRing, Limiter, RateLimiter
 from service.config import Settings, get_settings
-from service.core import Core, build_core
+from service.core import Core, GalleryLoading, build_core
 from service.observability import Metrics
 
 __all__ = ["create_app"]
@@ -30,6 +31,22 @@ def _operation_id(route: APIRoute) -> str:
     return f"{tag}-{route.name}"
 
 
+def _limiter(settings: Settings) -> Limiter:
+    """One bucket per key in this process, or in Redis (shared by the fleet) when sessions live there."""
+    url = settings.sessions_url or ""
+    scheme = url.split(":", 1)[0].lower()
+    if scheme in ("redis", "rediss") and settings.rate_limit_per_s > 0:
+        from service.rate_limit_redis import RedisRateLimiter
+
+        return RedisRateLimiter(
+            url,
+            rate=settings.rate_limit_per_s,
+            burst=settings.rate_limit_burst,
+            key_prefix=settings.rate_limit_key_prefix,
+        )
+    return RateLimiter(rate=settings.rate_limit_per_s, burst=settings.rate_limit_burst)
+
+
 def create_app(settings: Settings | None = None, *, core: Core | None = None) -> FastAPI:
     """Build the app. ``core`` lets tests inject a prebuilt core (its lifecycle stays the caller's).
 
@@ -40,16 +57,36 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        owned = core is None
         if not keyring.enabled:
             app_logger.warning("no API keys configured: the API is open to every client of %s", settings.host)
-        app.state.core = core or await run_in_threadpool(build_core, settings)
+        if core is not None:
+            app.state.core = core
+            try:
+                yield
+            finally:
+                app.state.core = None
+            return
+        loading = app.state.loading = GalleryLoading()
+
+        async def build() -> None:
+            app.state.core = await run_in_threadpool(build_core, settings, loading=loading)
+
+        if not settings.serve_while_loading:
+            await build()
+            building = None
+        else:
+            # Listen at once; requests get 503 "still starting" and /readyz "loading n / N" meanwhile.
+            building = asyncio.get_running_loop().create_task(build())
         try:
             yield
         finally:
-            if owned:
+            if building is not None:
+                # The build thread cannot be interrupted; wait for it so its core is closed too.
+                await asyncio.gather(building, return_exceptions=True)
+            if app.state.core is not None:
                 app.state.core.close()
             app.state.core = None
+            app.state.security.limiter.close()
 
     app = FastAPI(
         title="ActiveFace",
@@ -59,9 +96,8 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
         generate_unique_id_function=_operation_id,
     )
     app.state.core = None
-    app.state.security = Security(
-        keyring=keyring, limiter=RateLimiter(rate=settings.rate_limit_per_s, burst=settings.rate_limit_burst)
-    )
+    app.state.loading = None
+    app.state.security = Security(keyring=keyring, limiter=_limiter(settings))
 
     def _gallery_size() -> tuple[int, int]:
         current: Core | None = app.state.core

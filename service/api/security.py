@@ -14,7 +14,7 @@ from typing import Annotated, Any
 
 from fastapi import Depends, Request
 
-from service.auth import KeyRing, Principal, RateLimiter, Role
+from service.auth import KeyRing, Limiter, Principal, Role
 
 __all__ = [
     "Caller",
@@ -34,7 +34,7 @@ class Security:
     """What the app checks on each request; built from Settings in ``create_app``."""
 
     keyring: KeyRing
-    limiter: RateLimiter
+    limiter: Limiter
 
 
 def presented_key(headers: Mapping[str, str]) -> str | None:
