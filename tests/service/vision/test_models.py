@@ -25,6 +25,14 @@ def test_prepare_converts_once_and_caches(tmp_path: Path) -> None:
     assert not any(n.op_type in ("DequantizeLinear", "PRelu") for n in model.graph.node)
 
 
+def test_converted_models_are_readable_by_other_users(tmp_path: Path) -> None:
+    # The image converts as root and runs as uid 10001: the cached model and its digest must be
+    # world-readable (mkstemp alone creates 0600 files).
+    path = prepare_model(DETECTOR, cache_dir=tmp_path)
+    for written in (path, path.with_suffix(".sha256")):
+        assert written.stat().st_mode & 0o777 == 0o644
+
+
 def test_conversion_is_reproducible_across_caches(tmp_path: Path) -> None:
     # Same source + converter version → same bytes, so a cache can be rebuilt or shared and still match.
     for spec in (DETECTOR, EMBEDDER):
