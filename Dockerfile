@@ -6,12 +6,16 @@
 # It binds 0.0.0.0, which the service refuses without API keys (ACTIVEFACE_API_KEYS or _FILE). One process
 # per container: scale with replicas (deploy/), not workers — every process holds its own in-memory index,
 # and with the default in-memory sessions two workers would not see each other's sessions.
-FROM python:3.11-slim AS runtime
+# BASE_IMAGE: any Debian-like image with Python >= 3.11 and its venv module. The default is the official
+# slim image; CI substitutes a debootstrapped Debian bookworm (no registry is reachable there).
+ARG BASE_IMAGE=python:3.11-slim
+FROM ${BASE_IMAGE} AS runtime
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PATH=/opt/venv/bin:$PATH \
     ACTIVEFACE_DATA_DIR=/data \
     ACTIVEFACE_MODEL_CACHE_DIR=/opt/activeface/models \
     ACTIVEFACE_HOST=0.0.0.0 \
@@ -25,11 +29,14 @@ COPY pyproject.toml README.md ./
 COPY service ./service
 COPY gallery ./gallery
 COPY clients ./clients
+# A venv, so the same steps work on the slim image and on a distribution Python (Debian's refuses
+# system-wide pip installs, PEP 668).
 # [scale]: psycopg and redis-py, without which ACTIVEFACE_GALLERY_URL=postgresql://... and
 # ACTIVEFACE_SESSIONS_URL=redis://... cannot be used (the replicas of deploy/ need both).
 # The converted models are written once here, owned by root and only read at run time, so the root
 # filesystem can be mounted read-only.
-RUN pip install '.[scale]' \
+RUN python3 -m venv /opt/venv \
+ && pip install '.[scale]' \
  && python -c "from pathlib import Path; from service.vision.models import MANIFEST, prepare_model; [prepare_model(s, cache_dir=Path('/opt/activeface/models')) for s in MANIFEST.values()]" \
  && mkdir -p /data && chown -R app:app /data
 

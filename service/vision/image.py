@@ -53,6 +53,21 @@ def _looks_truncated(data: bytes, fmt: str) -> bool:
     return False
 
 
+_TEXT_CONTROL = frozenset(b"\t\n\r\f")
+
+
+def _looks_like_text(data: bytes) -> bool:
+    """UTF-8 with no control characters but whitespace in its first 4 KiB (no image format starts so)."""
+    head = data[:4096]
+    try:
+        head.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        # A multi-byte character cut by the 4 KiB window is still text.
+        if len(data) <= len(head) or exc.start < len(head) - 3:
+            return False
+    return not any(byte < 0x20 and byte not in _TEXT_CONTROL for byte in head) and 0x7F not in head
+
+
 def decode_image(
     data: bytes,
     *,
@@ -70,7 +85,7 @@ def decode_image(
 
     Raises:
         InvalidImage: empty, unidentifiable, truncated or undecodable bytes (400).
-        UnsupportedMediaType: a declared non-image type, or an image format we do not decode (415).
+        UnsupportedMediaType: a declared non-image type, text, or an image format we do not decode (415).
         PayloadTooLarge: too many bytes or pixels (413).
     """
     if len(data) == 0:
@@ -93,6 +108,12 @@ def decode_image(
                 fmt = str(header.format)
                 width, height = header.size
     except UnidentifiedImageError as exc:
+        if _looks_like_text(data):
+            # A text file (a wrong path, an HTML error page saved as .jpg) is the wrong media type, not a
+            # damaged image: 415, as documented, even when the client declared no type.
+            raise UnsupportedMediaType(
+                "the upload is text, not an image", detail={"supported": sorted(SUPPORTED_FORMATS)}
+            ) from exc
         raise InvalidImage("the bytes are not a recognisable image") from exc
     except Image.DecompressionBombError as exc:
         raise PayloadTooLarge(f"the image has too many pixels: {exc}") from exc

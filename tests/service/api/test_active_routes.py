@@ -69,7 +69,7 @@ def test_synthesize_png_single_view_and_errors(client: TestClient) -> None:
         ({"files": _upload("person02146+0+0.jpg"), "data": {"yaw_deltas": "abc"}}, 422),
         ({"files": _upload("person02146+0+0.jpg"), "data": {"yaw_deltas": "500"}}, 422),
         ({"files": _upload("person02146+0+0.jpg"), "data": {"face_index": "3"}}, 422),
-        ({"files": {"image": ("x.jpg", b"garbage", "image/jpeg")}}, 400),
+        ({"files": {"image": ("x.jpg", b"\x01\x02garbage", "image/jpeg")}}, 400),
         (
             {
                 "files": {

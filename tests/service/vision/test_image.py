@@ -62,6 +62,16 @@ def test_garbage(data: bytes, error: type[Exception]) -> None:
         decode_image(data, **LIMITS)
 
 
+@pytest.mark.parametrize(
+    "data",
+    [b"hello, this is a note\n", "grüße\r\n".encode() * 2000, b"<!doctype html><html></html>", b"{}"],
+)
+@pytest.mark.parametrize("declared", [None, "application/octet-stream", "image/jpeg"])
+def test_text_is_unsupported_media_type_whatever_was_declared(data: bytes, declared: str | None) -> None:
+    with pytest.raises(UnsupportedMediaType, match="text, not an image"):
+        decode_image(data, media_type=declared, **LIMITS)
+
+
 def test_truncated_jpeg_and_png(jpeg: bytes, astronaut: np.ndarray) -> None:
     with pytest.raises(InvalidImage):
         decode_image(jpeg[: len(jpeg) // 2], **LIMITS)
