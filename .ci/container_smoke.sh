@@ -81,7 +81,9 @@ for line in out.splitlines():
     for word in value.split():
         path = word.removeprefix("file://")
         if path.startswith("/") and os.path.exists(path):
-            paths.add(os.path.realpath(path))
+            path = os.path.realpath(path)
+            # A local "simple" index links its files relative to itself (../../files/…): mount its parent.
+            paths.add(os.path.dirname(path) if os.path.basename(path) == "simple" else path)
 with open(sys.argv[1], "w") as fh:
     merged.write(fh)
 print(f"{sys.argv[1]}:/etc/pip.conf:ro")
@@ -95,9 +97,11 @@ echo "container smoke: podman build (base $BASE)"
 podman build "${build_args[@]}" -f Dockerfile . >"$WORK/build.log" 2>&1 || { tail -n 40 "$WORK/build.log"; exit 1; }
 
 # Nothing of the build-time pip settings may be left in the image.
-# (podman may leave an empty mount point behind; content is what must not be there.)
+# (podman leaves an empty mount point behind; content is what must not be there. A path the base image
+# has itself, e.g. Debian's own CA bundle, is the base's.)
 for m in "${mounts[@]}"; do
   target=${m#*:}; target=${target%:ro}
+  if podman run --rm --network none "$BASE" test -s "$target"; then continue; fi
   podman run --rm --network none --entrypoint /bin/sh "$TAG" -c \
     "test ! -s '$target' && { test ! -d '$target' || test -z \"\$(ls -A '$target')\"; }" \
     || { echo "container smoke: build-time pip setting $target is in the image"; exit 1; }

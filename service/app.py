@@ -13,8 +13,10 @@ from fastapi.routing import APIRoute
 from starlette.concurrency import run_in_threadpool
 
 from service.api.errors import install_error_handlers
-from service.api.routes import health, metrics, next_move, persons, recognize, synthesize
+from service.api.openapi import build_openapi
+from service.api.routes import health, metrics, next_move, persons, recognize, synthesize, verify
 from service.api.security import Security
+from service.api.web import install_web
 from service.auth import KeyRing, RateLimiter
 from service.config import Settings, get_settings
 from service.core import Core, build_core
@@ -24,6 +26,30 @@ __all__ = ["create_app"]
 
 logger = logging.getLogger("service.access")
 app_logger = logging.getLogger("service.app")
+
+
+_DESCRIPTION = """\
+A robot POSTs the frame its camera sees; the service detects and recognizes the face against the enrolled
+gallery and answers **stay / left / right** (`/v1/next-move`) so its next real photo is more recognizable.
+
+* **Keys**: send `Authorization: Bearer <key>` or `X-API-Key: <key>` (the *Authorize* button). Roles:
+  `robot` (recognize, verify, synthesize, next-move, sessions) < `operator` (+ the gallery) < `admin`
+  (+ `/metrics`). With no keys configured on a loopback bind every route is open.
+* **Images**: multipart field `image`, or JSON `{"image_base64": …}` with the other fields beside it.
+* **Errors**: one shape, `{"error": {"code", "message", "detail"}, "request_id"}`; each operation lists the
+  codes it can answer.
+* **Console**: the operator console is at [`/console/`](/console/).
+"""
+
+_TAGS = [
+    {"name": "recognition", "description": "Who is in a frame (1:N), or is it this person (1:1)."},
+    {"name": "active", "description": "Robot sessions: one frame in, where to move next out."},
+    {"name": "synthesis", "description": "The face as the robot would see it after moving around the head."},
+    {"name": "gallery", "description": "Enrolled persons and their face samples (operator role)."},
+    {"name": "health", "description": "Liveness and readiness probes (no key)."},
+    {"name": "observability", "description": "Prometheus metrics (admin role)."},
+    {"name": "meta", "description": "Links to the console and these docs."},
+]
 
 
 def _operation_id(route: APIRoute) -> str:
@@ -56,10 +82,16 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
     app = FastAPI(
         title="ActiveFace",
         version="0.1.0",
-        description="Active face recognition for robots: recognize, synthesize rotated views, decide where to move.",  # noqa: E501
+        summary="Active face recognition for robots: recognize, synthesize rotated views, decide where to move.",  # noqa: E501
+        description=_DESCRIPTION,
+        openapi_tags=_TAGS,
         lifespan=lifespan,
         generate_unique_id_function=_operation_id,
+        # Served from the fastapi-offline package by service.api.web, not from a CDN.
+        docs_url=None,
+        redoc_url=None,
     )
+    app.openapi = lambda: build_openapi(app)  # type: ignore[method-assign]
     app.state.core = None
     app.state.security = Security(
         keyring=keyring, limiter=RateLimiter(rate=settings.rate_limit_per_s, burst=settings.rate_limit_burst)
@@ -105,6 +137,7 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
         )
         return response
 
-    for module in (health, persons, recognize, synthesize, next_move, metrics):
+    for module in (health, persons, recognize, verify, synthesize, next_move, metrics):
         app.include_router(module.router)
+    install_web(app)
     return app

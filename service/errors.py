@@ -18,11 +18,13 @@ Anything that is not a ``ServiceError`` is a bug: it is logged with the request 
     │   └── SessionNotFound     404 session_expired
     ├── Conflict                409 conflict
     │   ├── IdentityExists      409 identity_exists
+    │   ├── DuplicateFace       409 duplicate_face
     │   ├── SessionConflict     409 session_conflict
     │   └── SessionDone         409 session_done
     ├── PayloadTooLarge         413 payload_too_large
     ├── UnsupportedMediaType    415 unsupported_media_type
     ├── Unprocessable           422 unprocessable
+    │   ├── RequestInvalid      422 validation_error
     │   ├── NoFace              422 no_face
     │   └── TooManyFaces        422 too_many_faces
     ├── RateLimited             429 rate_limited
@@ -38,6 +40,7 @@ from typing import Any, ClassVar
 __all__ = [
     "BackendUnavailable",
     "Conflict",
+    "DuplicateFace",
     "EmbedderMismatch",
     "FaceNotFound",
     "Forbidden",
@@ -49,6 +52,7 @@ __all__ = [
     "NotFound",
     "PayloadTooLarge",
     "RateLimited",
+    "RequestInvalid",
     "ServiceError",
     "SessionConflict",
     "SessionDone",
@@ -113,6 +117,12 @@ class IdentityExists(Conflict):
     code = "identity_exists"
 
 
+class DuplicateFace(Conflict):
+    """This person already has a sample of exactly these image bytes; ``detail.existing_face`` is it."""
+
+    code = "duplicate_face"
+
+
 class SessionConflict(Conflict):
     """Two frames of one session were processed at once; the later writer must resend."""
 
@@ -145,6 +155,12 @@ class UnsupportedMediaType(ServiceError):
 class Unprocessable(ServiceError):
     status_code = 422
     code = "unprocessable"
+
+
+class RequestInvalid(Unprocessable):
+    """The request does not match the route's schema (FastAPI's validation); ``detail`` lists each error."""
+
+    code = "validation_error"
 
 
 class NoFace(Unprocessable):

@@ -1,4 +1,6 @@
-"""Render every error as the one JSON shape of :class:`service.api.schemas.ErrorResponse`."""
+"""Render every error as the one JSON shape of :class:`service.api.schemas.ErrorResponse`.
+
+Which errors each route declares in OpenAPI is :data:`service.api.openapi.ROUTE_ERRORS`."""
 
 from __future__ import annotations
 
@@ -11,29 +13,11 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.api.schemas import ErrorResponse
-from service.errors import RateLimited, ServiceError
+from service.errors import RateLimited, RequestInvalid, ServiceError
 
-__all__ = ["ERROR_RESPONSES", "error_response", "install_error_handlers"]
+__all__ = ["error_response", "install_error_handlers"]
 
 logger = logging.getLogger(__name__)
-
-# Declared on routers so OpenAPI documents the error shape.
-ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
-    code: {"model": ErrorResponse, "description": text}
-    for code, text in {
-        400: "Invalid input (e.g. undecodable image)",
-        404: "Unknown id",
-        409: "Conflict",
-        413: "Too many bytes or pixels",
-        415: "Unsupported media type",
-        401: "Missing or invalid API key",
-        403: "The key's role does not allow this",
-        422: "Validation error or unusable image (no face / too many faces)",
-        429: "Rate limit exceeded (see Retry-After)",
-        503: "A backend or model is unavailable",
-    }.items()
-}
 
 _HTTP_CODES = {401: "unauthorized", 403: "forbidden", 404: "not_found", 405: "method_not_allowed"}
 
@@ -83,8 +67,8 @@ async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     ]
     return error_response(
         request,
-        status=422,
-        code="validation_error",
+        status=RequestInvalid.status_code,
+        code=RequestInvalid.code,
         message="the request does not match the schema",
         detail=errors,
     )

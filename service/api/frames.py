@@ -21,6 +21,7 @@ __all__ = [
     "float_list_field",
     "frame_openapi",
     "int_field",
+    "read_extra_image",
     "read_frame",
     "str_field",
 ]
@@ -104,6 +105,28 @@ async def read_frame(request: Request, *, max_bytes: int) -> Frame:
         f"content type {content_type!r} is not accepted; send multipart/form-data or application/json",
         detail={"accepted": ["multipart/form-data", "application/json"]},
     )
+
+
+async def read_extra_image(request: Request, frame: Frame, name: str, *, max_bytes: int) -> Frame | None:
+    """A second image of the same request (after :func:`read_frame`): multipart file ``name`` or JSON
+    ``<name>_base64``; ``None`` when absent. Its bytes are decoded later, under the same limits."""
+    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if content_type == "multipart/form-data":
+        upload = (await request.form()).get(name)  # starlette caches the form read_frame parsed
+        if upload is None:
+            return None
+        if not isinstance(upload, UploadFile):
+            raise Unprocessable(f"multipart field {name!r} must be a file")
+        return Frame(data=await upload.read(max_bytes + 1), media_type=upload.content_type, fields={})
+    encoded = frame.fields.get(f"{name}_base64")
+    if encoded is None:
+        return None
+    if not isinstance(encoded, str) or not encoded:
+        raise Unprocessable(f"field '{name}_base64' must be a non-empty string")
+    try:
+        return Frame(data=base64.b64decode(encoded, validate=True), media_type=None, fields={})
+    except (binascii.Error, ValueError) as exc:
+        raise InvalidImage(f"{name}_base64 is not valid base64") from exc
 
 
 def float_field(fields: dict[str, Any], name: str, *, default: float | None = None) -> float | None:

@@ -22,6 +22,7 @@ __all__ = [
     "PosePublic",
     "RecognizeResponse",
     "RecognizedFacePublic",
+    "VerifyResponse",
 ]
 
 
@@ -183,3 +184,24 @@ class SessionPublic(BaseModel):
     version: int
     expires_in_s: float
     last_decision: dict[str, Any] | None
+
+
+class VerifyReferencePublic(BaseModel):
+    """What the probe was compared with: a second image's face, or an enrolled person's nearest sample."""
+
+    kind: str = Field(description="image | person")
+    box: list[float] | None = Field(default=None, description="[x, y, w, h] of the reference image's face.")
+    person_id: str | None = None
+    name: str | None = None
+    face_id: str | None = Field(default=None, description="The person's sample nearest the probe.")
+
+
+class VerifyResponse(BaseModel):
+    same_person: bool = Field(description="distance < threshold (the recognition threshold).")
+    distance: float = Field(description="L2 distance between the unit embeddings.")
+    frc: float = Field(description="1 - distance / threshold, clamped to [0, 1], as in /v1/recognize.")
+    threshold: float
+    face: RecognizedFacePublic = Field(description="The probe's largest face (identity: the reference's).")
+    faces_in_image: int = Field(description="Faces found in the probe; the largest is compared.")
+    reference: VerifyReferencePublic
+    timings_ms: dict[str, float]

@@ -18,7 +18,7 @@ from PIL import Image, UnidentifiedImageError
 
 from service.errors import InvalidImage, PayloadTooLarge, UnsupportedMediaType
 
-__all__ = ["SUPPORTED_FORMATS", "DecodedImage", "decode_image"]
+__all__ = ["SUPPORTED_FORMATS", "DecodedImage", "decode_image", "media_type_of"]
 
 SUPPORTED_FORMATS = frozenset({"JPEG", "PNG", "WEBP", "BMP", "TIFF"})
 _IMAGE_MEDIA_PREFIX = "image/"
@@ -135,3 +135,13 @@ def decode_image(
     if pixels is None or pixels.size == 0:
         raise InvalidImage(f"the {fmt} data could not be decoded")
     return DecodedImage(pixels=pixels, format=fmt, sha256=hashlib.sha256(data).hexdigest())
+
+
+def media_type_of(data: bytes) -> str:
+    """The ``image/…`` type of already-accepted image bytes (e.g. a stored sample), from its header."""
+    try:
+        with warnings.catch_warnings(), Image.open(io.BytesIO(data)) as header:
+            warnings.simplefilter("ignore")
+            return Image.MIME.get(str(header.format), "application/octet-stream")
+    except Exception:  # bytes stored before validation existed: let the client sniff them
+        return "application/octet-stream"

@@ -3,7 +3,7 @@
 Each operation gets positive (schema-valid) and negative (schema-violating) generated requests, sent
 in-process to the real app (converted models, SQLite gallery on ``tmp_path``). Every answer must be
 below 500 and conform to what the route declares: status code, content type and body schema. The
-routes declare their error responses (``responses=ERROR_RESPONSES``) and their multipart / JSON frame
+routes declare their error responses (``service.api.openapi.ROUTE_ERRORS``) and their multipart / JSON frame
 bodies (``openapi_extra``), so a mismatch here is a bug in the route or in its declaration.
 
 Generation is derandomized with no example database, so every run sends the same requests; a failure
@@ -53,7 +53,7 @@ def _operations() -> list[tuple[str, str]]:
 
 OPERATIONS = _operations()
 #: Operations without parameters or body: hypothesis can only generate one distinct request.
-NO_INPUT = {("GET", "/healthz"), ("GET", "/readyz"), ("GET", "/metrics")}
+NO_INPUT = {("GET", "/"), ("GET", "/healthz"), ("GET", "/readyz"), ("GET", "/metrics")}
 
 
 @pytest.fixture

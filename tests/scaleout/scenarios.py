@@ -762,8 +762,8 @@ class _Burst:
                     with self.lock:
                         self.persons.add(person.id)
                         self.sent.setdefault(person.id, set())
-                    for _ in range(2):
-                        k = local.randrange(len(self.images))
+                    # Two different images: one image twice is refused (409 duplicate_face).
+                    for k in local.sample(range(len(self.images)), 2):
                         with self.lock:
                             self.sent[person.id].add(self.digests[k])
                         face = client.add_face(person.id, self.images[k])

@@ -9,7 +9,6 @@ from starlette.concurrency import run_in_threadpool
 
 from service.active import Identity
 from service.api.deps import CoreDep, MetricsDep
-from service.api.errors import ERROR_RESPONSES
 from service.api.frames import bool_field, float_field, frame_openapi, int_field, read_frame, str_field
 from service.api.routes.recognize import recognized_public
 from service.api.schemas import IdentityPublic, NextMoveResponse, SessionPublic, ViewFRCPublic
@@ -19,7 +18,7 @@ from service.next_move import NextMoveRequest, NextMoveService
 from service.recognition import Score
 
 router = APIRouter(
-    prefix="/v1", tags=["active"], responses=ERROR_RESPONSES, dependencies=[Depends(require_role(Role.robot))]
+    prefix="/v1", tags=["active"], dependencies=[Depends(require_role(Role.robot))]
 )
 
 _FIELDS = {

@@ -7,7 +7,6 @@ from starlette.concurrency import run_in_threadpool
 
 from gallery.models import FaceSample, Person
 from service.api.deps import CoreDep, GalleryDep
-from service.api.errors import ERROR_RESPONSES
 from service.api.frames import FRAME_OPENAPI, read_frame
 from service.api.schemas import (
     FacePublic,
@@ -21,11 +20,11 @@ from service.api.schemas import (
 from service.api.security import require_role
 from service.auth import Role
 from service.enrollment import enroll_face
+from service.vision.image import media_type_of
 
 router = APIRouter(
     prefix="/v1/persons",
     tags=["gallery"],
-    responses=ERROR_RESPONSES,
     dependencies=[Depends(require_role(Role.operator))],
 )
 
@@ -100,6 +99,21 @@ async def add_face(person_id: str, request: Request, core: CoreDep) -> FacePubli
 def list_faces(person_id: str, gallery: GalleryDep) -> FacesPublic:
     faces = gallery.list_faces(person_id=person_id)
     return FacesPublic(items=[face_public(f) for f in faces], total=len(faces))
+
+
+@router.get(
+    "/{person_id}/faces/{face_id}/image",
+    summary="The enrolled image of one sample",
+    response_class=Response,
+    responses={200: {"content": {"image/*": {}}, "description": "The bytes as uploaded at enrollment."}},
+)
+def get_face_image(person_id: str, face_id: str, gallery: GalleryDep) -> Response:
+    """The image a sample was enrolled from, as uploaded (the console's thumbnails). Operator role: a
+    robot key can recognize people but never read their stored photos. 404 `face_not_found` also when
+    the service was configured not to keep images (`ACTIVEFACE_STORE_FACE_IMAGES=false`)."""
+    data = gallery.get_face_image(person_id=person_id, face_id=face_id)
+    # private: the photo of a person must not sit in a shared cache; ids never change content.
+    return Response(data, media_type=media_type_of(data), headers={"Cache-Control": "private, max-age=3600"})
 
 
 @router.delete("/{person_id}/faces/{face_id}", status_code=status.HTTP_204_NO_CONTENT)

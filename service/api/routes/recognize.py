@@ -8,7 +8,6 @@ from fastapi import APIRouter, Depends, Request
 from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import CoreDep, MetricsDep
-from service.api.errors import ERROR_RESPONSES
 from service.api.frames import FRAME_OPENAPI, read_frame
 from service.api.schemas import IdentityPublic, PosePublic, RecognizedFacePublic, RecognizeResponse
 from service.api.security import require_role
@@ -19,7 +18,6 @@ from service.vision.pipeline import AnalyzedFace
 router = APIRouter(
     prefix="/v1",
     tags=["recognition"],
-    responses=ERROR_RESPONSES,
     dependencies=[Depends(require_role(Role.robot))],
 )
 

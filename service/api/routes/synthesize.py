@@ -9,7 +9,6 @@ from fastapi import APIRouter, Depends, Request, Response
 from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import CoreDep, MetricsDep
-from service.api.errors import ERROR_RESPONSES
 from service.api.frames import bool_field, float_list_field, frame_openapi, int_field, read_frame, str_field
 from service.api.schemas import IdentityPublic, PosePublic, SynthesizedViewPublic, SynthesizeResponse
 from service.api.security import require_role
@@ -20,7 +19,6 @@ from service.synthesize import SynthesisResult, synthesize_frame
 router = APIRouter(
     prefix="/v1",
     tags=["synthesis"],
-    responses=ERROR_RESPONSES,
     dependencies=[Depends(require_role(Role.robot))],
 )
 

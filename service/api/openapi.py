@@ -1,0 +1,203 @@
+"""The OpenAPI document: per-route error responses (one table), security schemes and recorded examples.
+
+:data:`ROUTE_ERRORS` is the one place that says which errors each operation can answer; the document's
+4xx/5xx responses are generated from it, grouped by status, each listing its codes. Tests keep it honest:
+every route has an entry, every ``ServiceError`` subclass is either listed somewhere or named in
+:data:`NOT_ROUTE_ERRORS`, and the schema fuzzer (``tests/hardening``) fails on any status a route answers
+but does not declare. The response examples are real answers recorded against a running app by
+``tests/service/api/test_openapi.py`` into ``examples.json`` beside this file.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+
+from service.api.schemas import ErrorResponse
+from service.errors import (
+    BackendUnavailable,
+    Conflict,
+    DuplicateFace,
+    EmbedderMismatch,
+    FaceNotFound,
+    Forbidden,
+    IdentityExists,
+    IdentityNotFound,
+    InvalidImage,
+    ModelError,
+    NoFace,
+    NotFound,
+    PayloadTooLarge,
+    RateLimited,
+    RequestInvalid,
+    ServiceError,
+    SessionConflict,
+    SessionDone,
+    SessionNotFound,
+    TooManyFaces,
+    Unauthorized,
+    Unprocessable,
+    UnsupportedMediaType,
+)
+
+__all__ = ["EXAMPLES_PATH", "NOT_ROUTE_ERRORS", "ROUTE_ERRORS", "SECURITY_SCHEMES", "build_openapi"]
+
+Errors = tuple[type[ServiceError], ...]
+
+# Building blocks. A robot route accepts every role, so it can never answer 403.
+_ROBOT: Errors = (Unauthorized, RateLimited)
+_OPERATOR: Errors = (Unauthorized, Forbidden, RateLimited)
+_ADMIN: Errors = _OPERATOR
+_STARTING: Errors = (ModelError,)  # the core is still loading (503 + Retry-After)
+_STORE: Errors = (BackendUnavailable,)
+_FRAME: Errors = (InvalidImage, PayloadTooLarge, UnsupportedMediaType, Unprocessable)
+_JSON_BODY: Errors = (RequestInvalid, Unprocessable)
+
+#: operationId (``<tag>-<function>``, see ``service.app``) → every error that operation can answer.
+ROUTE_ERRORS: Mapping[str, Errors] = {
+    "health-healthz": (),
+    "health-readyz": (),  # its 503 is a HealthPublic body, declared on the route
+    "meta-root": (),
+    "gallery-create_person": _OPERATOR + _JSON_BODY + _STARTING + _STORE,
+    "gallery-list_persons": _OPERATOR + (RequestInvalid,) + _STARTING + _STORE,
+    "gallery-get_person": _OPERATOR + (IdentityNotFound,) + _STARTING + _STORE,
+    "gallery-update_person": _OPERATOR + _JSON_BODY + (IdentityNotFound,) + _STARTING + _STORE,
+    "gallery-delete_person": _OPERATOR + (IdentityNotFound,) + _STARTING + _STORE,
+    "gallery-add_face": _OPERATOR
+    + _FRAME
+    + (IdentityNotFound, NoFace, TooManyFaces, DuplicateFace)
+    + _STARTING
+    + _STORE,
+    "gallery-list_faces": _OPERATOR + (IdentityNotFound,) + _STARTING + _STORE,
+    "gallery-get_face_image": _OPERATOR + (IdentityNotFound, FaceNotFound) + _STARTING + _STORE,
+    "gallery-delete_face": _OPERATOR + (IdentityNotFound, FaceNotFound) + _STARTING + _STORE,
+    "recognition-recognize": _ROBOT + _FRAME + _STARTING,
+    "recognition-verify_faces": _ROBOT + _FRAME + (NoFace, IdentityNotFound) + _STARTING + _STORE,
+    "synthesis-synthesize": _ROBOT + _FRAME + (NoFace,) + _STARTING,
+    "active-next_move": _ROBOT
+    + _FRAME
+    + (SessionNotFound, SessionConflict, SessionDone)
+    + _STARTING
+    + _STORE,
+    "active-get_session": _ROBOT + (SessionNotFound,) + _STARTING + _STORE,
+    "active-delete_session": _ROBOT + (SessionNotFound,) + _STARTING + _STORE,
+    "observability-metrics": _ADMIN,
+}
+
+#: Errors no route answers: abstract parents, and start-up refusals (the process exits instead).
+NOT_ROUTE_ERRORS: frozenset[type[ServiceError]] = frozenset(
+    {ServiceError, NotFound, Conflict, IdentityExists, EmbedderMismatch}
+)
+
+SECURITY_SCHEMES: dict[str, Any] = {
+    "bearer": {
+        "type": "http",
+        "scheme": "bearer",
+        "description": "`Authorization: Bearer <key>`: an API key (see README, Keys).",
+    },
+    "apiKey": {
+        "type": "apiKey",
+        "in": "header",
+        "name": "X-API-Key",
+        "description": "The same API key in the `X-API-Key` header.",
+    },
+}
+
+EXAMPLES_PATH = Path(__file__).with_name("examples.json")
+
+_STATUS_TEXT = {
+    400: "Invalid input",
+    401: "Missing or invalid API key",
+    403: "The key's role does not allow this",
+    404: "Unknown id",
+    409: "Conflict",
+    413: "Too many bytes or pixels",
+    415: "Not an image",
+    422: "Unusable request",
+    429: "Rate limit exceeded (see `Retry-After`)",
+    503: "Not available yet or a backend is down (see `Retry-After`)",
+}
+
+
+def _error_responses(errors: Errors) -> dict[str, Any]:
+    by_status: dict[int, list[type[ServiceError]]] = {}
+    for error in errors:
+        by_status.setdefault(error.status_code, []).append(error)
+    responses: dict[str, Any] = {}
+    for status in sorted(by_status):
+        codes = [e.code for e in by_status[status]]
+        listed = ", ".join(f"`{c}`" for c in codes)
+        responses[str(status)] = {
+            "description": f"{_STATUS_TEXT.get(status, 'Error')}: {listed}",
+            "content": {
+                "application/json": {
+                    "schema": {"$ref": "#/components/schemas/ErrorResponse"},
+                    "examples": {
+                        code: {
+                            "value": {
+                                "error": {"code": code, "message": "…", "detail": {}},
+                                "request_id": "5f0c…",
+                            }
+                        }
+                        for code in codes
+                    },
+                }
+            },
+        }
+    return responses
+
+
+@cache
+def _recorded_examples() -> dict[str, dict[str, Any]]:
+    if not EXAMPLES_PATH.is_file():
+        return {}
+    loaded: dict[str, dict[str, Any]] = json.loads(EXAMPLES_PATH.read_text(encoding="utf-8"))
+    return loaded
+
+
+def build_openapi(app: FastAPI) -> dict[str, Any]:
+    """FastAPI's document plus error responses from :data:`ROUTE_ERRORS`, security and examples."""
+    if app.openapi_schema:
+        return app.openapi_schema
+    document = get_openapi(
+        title=app.title,
+        version=app.version,
+        summary=app.summary,
+        description=app.description,
+        routes=app.routes,
+        tags=app.openapi_tags,
+    )
+    components = document.setdefault("components", {})
+    schemas = components.setdefault("schemas", {})
+    error_schema = ErrorResponse.model_json_schema(ref_template="#/components/schemas/{model}")
+    schemas.update(error_schema.pop("$defs", {}))
+    schemas["ErrorResponse"] = error_schema
+    # FastAPI's own 422 body (HTTPValidationError) is never sent: validation errors use ErrorResponse.
+    for name in ("HTTPValidationError", "ValidationError"):
+        schemas.pop(name, None)
+    components["securitySchemes"] = SECURITY_SCHEMES
+    examples = _recorded_examples()
+    for item in document["paths"].values():
+        for operation in item.values():
+            op_id = operation["operationId"]
+            errors = ROUTE_ERRORS[op_id]  # a KeyError here means a route is missing from the table
+            responses = operation.setdefault("responses", {})
+            for status in [s for s in responses if s.isdigit() and int(s) >= 400 and s != "503"]:
+                del responses[status]
+            if op_id != "health-readyz":
+                responses.pop("503", None)
+            responses.update(_error_responses(errors))
+            if Unauthorized in errors:
+                operation["security"] = [{"bearer": []}, {"apiKey": []}]
+            for status, body in examples.get(op_id, {}).items():
+                content = responses.get(status, {}).get("content", {}).get("application/json")
+                if content is not None:
+                    content["example"] = body
+    app.openapi_schema = document
+    return document

@@ -1,0 +1,102 @@
+"""1:1 verification: is the face of a probe image the same person as a reference image or an enrolled person?
+
+The answer uses the recognizer's own rule — Euclidean distance between unit embeddings against the one
+recognition threshold, FRC = 1 − distance / threshold — so ``/v1/verify`` and ``/v1/recognize`` agree.
+Each image contributes its largest face (the first the pipeline returns). Nothing here imports FastAPI.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.active import frc_from_distance
+from service.core import Core
+from service.errors import NoFace
+from service.vision.pipeline import AnalyzedFace
+
+__all__ = ["Verification", "verify"]
+
+
+@dataclass(frozen=True, slots=True)
+class Verification:
+    """The probe's face, what it was compared with, and the verdict."""
+
+    face: AnalyzedFace
+    faces_in_image: int
+    same_person: bool
+    distance: float
+    frc: float
+    threshold: float
+    # Set when compared with an image:
+    reference_face: AnalyzedFace | None
+    # Set when compared with an enrolled person: the nearest of its samples.
+    person_id: str | None
+    person_name: str | None
+    face_id: str | None
+    timings_ms: dict[str, float]
+
+
+def _largest_face(core: Core, data: bytes, media_type: str | None, *, which: str) -> tuple[AnalyzedFace, int]:
+    image = core.decode(data, media_type=media_type)
+    faces = core.pipeline.analyze(image.pixels).faces
+    if not faces:
+        raise NoFace(f"no face was found in the {which} image", detail={"image": which, "faces_found": 0})
+    return faces[0], len(faces)
+
+
+def verify(
+    core: Core,
+    *,
+    probe: bytes,
+    probe_media_type: str | None = None,
+    reference: bytes | None = None,
+    reference_media_type: str | None = None,
+    person_id: str | None = None,
+) -> Verification:
+    """Compare the probe's largest face with ``reference``'s largest face, or with ``person_id``'s samples.
+
+    Exactly one of ``reference`` and ``person_id`` must be given (the route checks it).
+
+    Raises:
+        IdentityNotFound: unknown ``person_id`` (checked before any model runs).
+        NoFace: an image without a face, or a person without enrolled samples (422).
+        InvalidImage / UnsupportedMediaType / PayloadTooLarge: as :func:`service.vision.image.decode_image`.
+    """
+    if (reference is None) == (person_id is None):
+        raise ValueError("give exactly one of reference and person_id")
+    threshold = core.recognizer.threshold
+    t0 = time.perf_counter()
+    person = core.gallery.get_person(person_id=person_id) if person_id is not None else None
+    face, count = _largest_face(core, probe, probe_media_type, which="probe")
+    reference_face = None
+    face_id = None
+    if reference is not None:
+        reference_face, _ = _largest_face(core, reference, reference_media_type, which="reference")
+        distance = float(np.linalg.norm(face.embedding - reference_face.embedding))
+    else:
+        assert person is not None
+        samples = core.gallery.list_faces(person_id=person.id)
+        if not samples:
+            raise NoFace(
+                f"person {person.id!r} has no enrolled face to compare with",
+                detail={"person_id": person.id, "faces_enrolled": 0},
+            )
+        distances = [float(np.linalg.norm(face.embedding - s.embedding)) for s in samples]
+        best = int(np.argmin(distances))
+        distance, face_id = distances[best], samples[best].id
+    return Verification(
+        face=face,
+        faces_in_image=count,
+        same_person=distance < threshold,
+        distance=distance,
+        frc=frc_from_distance(distance, threshold),
+        threshold=threshold,
+        reference_face=reference_face,
+        person_id=person.id if person else None,
+        person_name=person.name if person else None,
+        face_id=face_id,
+        timings_ms={"total": (time.perf_counter() - t0) * 1e3},
+    )
