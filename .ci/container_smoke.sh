@@ -103,7 +103,7 @@ for m in "${mounts[@]}"; do
   target=${m#*:}; target=${target%:ro}
   if podman run --rm --network none "$BASE" test -s "$target"; then continue; fi
   podman run --rm --network none --entrypoint /bin/sh "$TAG" -c \
-    "test ! -s '$target' && { test ! -d '$target' || test -z \"\$(ls -A '$target')\"; }" \
+    "if test -d '$target'; then test -z \"\$(ls -A '$target')\"; else test ! -s '$target'; fi" \
     || { echo "container smoke: build-time pip setting $target is in the image"; exit 1; }
 done
 

@@ -3,7 +3,7 @@
     activeface serve [--host 127.0.0.1] [--port 8080]
     activeface calibrate DIR [--target-far 0.001]
     activeface eval [--dataset pointing04] [--protocol a] [--out out/eval]
-    activeface enroll DIR [--reuse] [--progress-every 10] [--json]       DIR/<person>/<images>
+    activeface enroll DIR [--new] [--progress-every 10] [--json]         DIR/<person>/<images>
     activeface recognize IMAGE [--json]
     activeface persons [--json]
     activeface loadtest [--robots 2] (--duration S | --requests M) [--images DIR|GLOB]
@@ -135,6 +135,7 @@ class _PersonResult:
     person_id: str
     reused: bool
     enrolled: int = 0
+    duplicates: int = 0  # images this person already had (409 duplicate_face): nothing to do
     rejected: list[tuple[str, str, str]] = field(default_factory=list)  # image, code, message
 
 
@@ -152,7 +153,7 @@ def _person_folders(root: Path) -> list[tuple[str, list[Path]]]:
 
 
 def _cmd_enroll(args: argparse.Namespace) -> int:
-    from clients.sdk import APIError, InvalidInput, ServerError, TransportError
+    from clients.sdk import APIError, Conflict, InvalidInput, ServerError, TransportError
 
     root = Path(args.folder)
     if not root.is_dir():
@@ -169,12 +170,18 @@ def _cmd_enroll(args: argparse.Namespace) -> int:
     with _client(args) as client:
         try:
             existing: dict[str, PersonPublic] = {}
-            if args.reuse:
+            if not args.new:
                 # Oldest first, so with duplicate names the first-enrolled person is the one reused.
                 for person in client.iter_persons():
                     existing.setdefault(person.name, person)
             for name, images in folders:
                 found = existing.get(name)
+                if found is not None:
+                    print(
+                        f"{name}: adding to the existing person {found.id} ({found.face_count} faces); "
+                        "--new creates another person of the same name",
+                        file=sys.stderr,
+                    )
                 person = found or client.create_person(name)
                 result = _PersonResult(name=name, person_id=person.id, reused=found is not None)
                 results.append(result)
@@ -182,6 +189,10 @@ def _cmd_enroll(args: argparse.Namespace) -> int:
                     try:
                         client.add_face(result.person_id, image)
                         result.enrolled += 1
+                    except Conflict as exc:
+                        if exc.code != "duplicate_face":
+                            raise
+                        result.duplicates += 1  # already enrolled (a re-run): not an error
                     except (InvalidInput, ServerError) as exc:
                         # Refusals of this image (no_face, too_many_faces, invalid_image, ...) and a crash on
                         # it (500) are the report, not a reason to stop. A 503, a 401/403 or losing the
@@ -210,6 +221,7 @@ def _cmd_enroll(args: argparse.Namespace) -> int:
                     "id": r.person_id,
                     "reused": r.reused,
                     "enrolled": r.enrolled,
+                    "already_enrolled": r.duplicates,
                     "rejected": len(r.rejected),
                 }
                 for r in results
@@ -220,10 +232,10 @@ def _cmd_enroll(args: argparse.Namespace) -> int:
         print(json.dumps(summary, indent=2))
     else:
         person_rows = [
-            (r.name, r.person_id, "reused" if r.reused else "new", r.enrolled, len(r.rejected))
+            (r.name, r.person_id, "reused" if r.reused else "new", r.enrolled, r.duplicates, len(r.rejected))
             for r in results
         ]
-        print(_table(person_rows, ("person", "id", "status", "enrolled", "rejected")))
+        print(_table(person_rows, ("person", "id", "status", "enrolled", "already enrolled", "rejected")))
         if rejected_rows:
             print(f"\nrejected {len(rejected_rows)} of {done} images:")
             print(_table(rejected_rows, ("image", "code", "message")))
@@ -329,7 +341,11 @@ def _add_sdk_commands(sub: Any) -> None:
 
     enroll = sub.add_parser("enroll", help="enroll a folder of DIR/<person>/<images> through the API")
     enroll.add_argument("folder", help="DIR/<person>/<images>; one person per folder, named after it")
-    enroll.add_argument("--reuse", action="store_true", help="add to an existing person with the same name")
+    enroll.add_argument(
+        "--new",
+        action="store_true",
+        help="always create a new person (default: add to the oldest existing person of the folder's name)",
+    )
     enroll.add_argument(
         "--progress-every", type=_positive_int, default=10, metavar="N", help="progress line every N"
     )

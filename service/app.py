@@ -139,5 +139,5 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
 
     for module in (health, persons, recognize, verify, synthesize, next_move, metrics):
         app.include_router(module.router)
-    install_web(app)
+    install_web(app, eval_dir=settings.console_eval_dir)
     return app

@@ -80,6 +80,10 @@ class Settings(BaseSettings):
     # glibc malloc arenas for the server process (service.__main__.limit_malloc_arenas); 0 = glibc default.
     malloc_arenas: int = Field(2, ge=0, le=64)
 
+    # [console] Folder of `activeface eval` output whose PNG plots the console's Evaluation page shows
+    # (e.g. out/eval); None = no plots.
+    console_eval_dir: Path | None = None
+
     log_level: str = "INFO"
     log_json: bool = True
 

@@ -8,10 +8,11 @@ console is plain HTML/JS/CSS in ``service/console/`` with no build step.
 
 from __future__ import annotations
 
+from collections.abc import Awaitable, Callable
 from importlib.resources import files
 from pathlib import Path
 
-from fastapi import APIRouter, FastAPI, Request
+from fastapi import APIRouter, FastAPI, Request, Response
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
 from fastapi.responses import HTMLResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
@@ -22,6 +23,15 @@ __all__ = ["CONSOLE_DIR", "DOCS_ASSETS_DIR", "install_web"]
 CONSOLE_DIR = Path(__file__).resolve().parents[1] / "console"
 DOCS_ASSETS_DIR = Path(str(files("fastapi_offline") / "static"))
 _ASSETS = "/docs-assets"
+_PAGES = ("/docs", "/redoc", "/console")
+# The browser may load nothing from another host. ReDoc's bundle hard-codes a footer logo from its CDN;
+# this policy blocks it before any request leaves. Swagger UI's and ReDoc's pages use inline scripts and
+# styles (FastAPI's HTML), ReDoc a blob: worker; the console needs none of that but blob: images.
+_CSP = (
+    "default-src 'self'; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; "
+    "img-src 'self' data: blob:; worker-src 'self' blob:; connect-src 'self'; media-src 'self' blob:; "
+    "frame-ancestors 'self'; base-uri 'self'; form-action 'self'"
+)
 
 router = APIRouter(tags=["meta"])
 
@@ -49,16 +59,41 @@ def root(request: Request) -> RootPublic:
     )
 
 
-def install_web(app: FastAPI) -> None:
-    """Mount the console and the offline docs on ``app`` (created with ``docs_url=redoc_url=None``)."""
+class PlotsPublic(BaseModel):
+    plots: list[str]
+
+
+def install_web(app: FastAPI, *, eval_dir: Path | None = None) -> None:
+    """Mount the console and the offline docs on ``app`` (created with ``docs_url=redoc_url=None``).
+
+    ``eval_dir``: a folder of ``activeface eval`` output; its PNG plots appear on the console's
+    Evaluation page (aggregate numbers only, so like the console's own files they need no key).
+    """
     app.include_router(router)
-    app.mount(_ASSETS, StaticFiles(directory=DOCS_ASSETS_DIR), name="docs-assets")
-    app.mount("/console", StaticFiles(directory=CONSOLE_DIR, html=True), name="console")
     oauth_redirect = "/docs/oauth2-redirect"
+
+    @app.middleware("http")
+    async def same_origin_only(
+        request: Request, call_next: Callable[[Request], Awaitable[Response]]
+    ) -> Response:
+        response = await call_next(request)
+        if request.url.path.startswith(_PAGES):
+            response.headers["Content-Security-Policy"] = _CSP
+        return response
 
     @app.get("/console", include_in_schema=False)
     def console_slash() -> RedirectResponse:
         return RedirectResponse("console/")
+
+    @app.get("/console/eval/index.json", include_in_schema=False)
+    def plots() -> PlotsPublic:
+        found = sorted(p.name for p in eval_dir.glob("*.png")) if eval_dir and eval_dir.is_dir() else []
+        return PlotsPublic(plots=found)
+
+    if eval_dir is not None:
+        app.mount("/console/eval", StaticFiles(directory=eval_dir, check_dir=False), name="console-eval")
+    app.mount(_ASSETS, StaticFiles(directory=DOCS_ASSETS_DIR), name="docs-assets")
+    app.mount("/console", StaticFiles(directory=CONSOLE_DIR, html=True), name="console")
 
     @app.get("/docs", include_in_schema=False)
     def swagger_ui(request: Request) -> HTMLResponse:
@@ -71,7 +106,12 @@ def install_web(app: FastAPI) -> None:
             swagger_css_url=f"{prefix}{_ASSETS}/swagger-ui.css",
             swagger_favicon_url=f"{prefix}{_ASSETS}/favicon.png",
             # The key typed into "Authorize" survives a reload of the page (browser storage only).
-            swagger_ui_parameters={"persistAuthorization": True, "displayRequestDuration": True},
+            # No validator badge: it would send the document to validator.swagger.io.
+            swagger_ui_parameters={
+                "persistAuthorization": True,
+                "displayRequestDuration": True,
+                "validatorUrl": None,
+            },
         )
 
     @app.get(oauth_redirect, include_in_schema=False)

@@ -44,13 +44,15 @@ def test_enroll_reports_rejections_then_reuses(
     assert "no_face" in rejected_line
     assert "notes.txt" not in out and "Empty" not in out
 
-    code = main(["enroll", str(enroll_dir), "--reuse", "--json"], http_client=client)
-    summary = json.loads(capsys.readouterr().out)
+    # A second run reuses the persons by name (and says so) and skips the images they already have.
+    code = main(["enroll", str(enroll_dir), "--json"], http_client=client)
+    out, err = capsys.readouterr()
+    summary = json.loads(out)
     assert code == 1
-    assert [(p["name"], p["reused"], p["enrolled"], p["rejected"]) for p in summary["persons"]] == [
-        ("Person01", True, 2, 0),
-        ("Person02", True, 2, 1),
-    ]
+    assert "Person01: adding to the existing person" in err
+    assert [
+        (p["name"], p["reused"], p["enrolled"], p["already_enrolled"], p["rejected"]) for p in summary["persons"]
+    ] == [("Person01", True, 0, 2, 0), ("Person02", True, 0, 2, 1)]
     assert summary["rejected"] == [
         {"image": "Person02/blank.png", "code": "no_face", "message": summary["rejected"][0]["message"]}
     ]
@@ -58,7 +60,7 @@ def test_enroll_reports_rejections_then_reuses(
 
     assert main(["persons", "--json"], http_client=client) == 0
     persons = json.loads(capsys.readouterr().out)
-    assert sorted((p["name"], p["face_count"]) for p in persons) == [("Person01", 4), ("Person02", 4)]
+    assert sorted((p["name"], p["face_count"]) for p in persons) == [("Person01", 2), ("Person02", 2)]
     assert main(["persons"], http_client=client) == 0
     assert "2 person(s)" in capsys.readouterr().out
 
@@ -73,6 +75,17 @@ def test_enroll_clean_folder_exits_zero(client: TestClient, tmp_path: Path) -> N
     (tmp_path / "solo").mkdir()
     shutil.copy(fixture_image("person03146+0+0.jpg"), tmp_path / "solo" / "a.jpg")
     assert main(["enroll", str(tmp_path)], http_client=client) == 0
+
+
+def test_enroll_new_creates_a_second_person_of_the_same_name(client: TestClient, tmp_path: Path) -> None:
+    (tmp_path / "solo").mkdir()
+    shutil.copy(fixture_image("person03146+0+0.jpg"), tmp_path / "solo" / "a.jpg")
+    assert main(["enroll", str(tmp_path)], http_client=client) == 0
+    assert main(["enroll", str(tmp_path)], http_client=client) == 0  # reused; the image is already there
+    assert len(client.get("/v1/persons").json()["items"]) == 1
+    assert main(["enroll", str(tmp_path), "--new"], http_client=client) == 0
+    names = [p["name"] for p in client.get("/v1/persons").json()["items"]]
+    assert names == ["solo", "solo"]
 
 
 def test_usage_and_service_errors(
@@ -113,7 +126,7 @@ def test_existing_commands_still_parse(monkeypatch: pytest.MonkeyPatch) -> None:
     assert calibrate.folder == "dir" and calibrate.target_far == 0.01
     assert parser.parse_args(["eval"]).command == "eval"
     enroll = parser.parse_args(["enroll", "d"])
-    assert enroll.url == "http://127.0.0.1:8080" and enroll.progress_every == 10 and not enroll.reuse
+    assert enroll.url == "http://127.0.0.1:8080" and enroll.progress_every == 10 and not enroll.new
     assert enroll.api_key == "from-env"
 
 

@@ -23,7 +23,12 @@ IMAGE = {"image": ("a.jpg", fixture_image("person01146+0+0.jpg").read_bytes(), "
 ENDPOINTS: list[tuple[str, str, dict[str, object], str | None]] = [
     ("GET", "/healthz", {}, None),
     ("GET", "/readyz", {}, None),
+    ("GET", "/", {}, None),
+    ("GET", "/docs", {}, None),
+    ("GET", "/redoc", {}, None),
+    ("GET", "/console/", {}, None),
     ("POST", "/v1/recognize", {"files": IMAGE}, "robot"),
+    ("POST", "/v1/verify", {"files": IMAGE, "data": {"person_id": "none"}}, "robot"),
     ("POST", "/v1/synthesize", {"files": IMAGE}, "robot"),
     ("POST", "/v1/next-move", {"files": IMAGE}, "robot"),
     ("GET", "/v1/sessions/none", {}, "robot"),
@@ -35,6 +40,8 @@ ENDPOINTS: list[tuple[str, str, dict[str, object], str | None]] = [
     ("DELETE", "/v1/persons/none", {}, "operator"),
     ("POST", "/v1/persons/none/faces", {"files": IMAGE}, "operator"),
     ("GET", "/v1/persons/none/faces", {}, "operator"),
+    # A robot can recognize people but never read their stored photos.
+    ("GET", "/v1/persons/none/faces/none/image", {}, "operator"),
     ("DELETE", "/v1/persons/none/faces/none", {}, "operator"),
     ("GET", "/metrics", {}, "admin"),
 ]

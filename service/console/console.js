@@ -1,0 +1,407 @@
+// ActiveFace operator console: plain JavaScript over the public API, the same routes and keys as any client.
+// The API key lives in sessionStorage only (gone when the tab closes). Every value from the API is put into
+// the page with textContent, never as HTML.
+"use strict";
+
+const ROOT = new URL("..", window.location.href); // the service root, also behind a path prefix
+const KEY_STORAGE = "activeface.apiKey";
+const $ = (selector) => document.querySelector(selector);
+
+function el(tag, attrs = {}, ...children) {
+  const node = document.createElement(tag);
+  for (const [name, value] of Object.entries(attrs)) {
+    if (name === "class") node.className = value;
+    else if (name.startsWith("on")) node.addEventListener(name.slice(2), value);
+    else node.setAttribute(name, value);
+  }
+  for (const child of children) node.append(child instanceof Node ? child : String(child));
+  return node;
+}
+
+// ---- API ------------------------------------------------------------------------------------------------
+class ApiError extends Error {
+  constructor(status, body) {
+    const error = (body && body.error) || {};
+    super(`${status} ${error.code || "error"}: ${error.message || "request failed"}`);
+    this.status = status;
+    this.code = error.code;
+  }
+}
+
+function headers() {
+  const key = sessionStorage.getItem(KEY_STORAGE);
+  return key ? { "X-API-Key": key } : {};
+}
+
+async function api(method, path, { json, form, raw } = {}) {
+  const init = { method, headers: headers() };
+  if (json !== undefined) {
+    init.body = JSON.stringify(json);
+    init.headers["Content-Type"] = "application/json";
+  } else if (form !== undefined) {
+    init.body = form;
+  }
+  const response = await fetch(new URL(path, ROOT), init);
+  if (!response.ok) {
+    let body = null;
+    try { body = await response.json(); } catch (_) { /* not JSON */ }
+    throw new ApiError(response.status, body);
+  }
+  if (raw) return response;
+  return response.status === 204 ? null : response.json();
+}
+
+function imageForm(blob, filename, fields = {}) {
+  const form = new FormData();
+  form.append("image", blob, filename);
+  for (const [name, value] of Object.entries(fields)) {
+    if (value !== undefined && value !== null && value !== "") form.append(name, String(value));
+  }
+  return form;
+}
+
+function say(text, kind = "info") {
+  const box = $("#message");
+  box.textContent = text;
+  box.className = kind;
+  box.hidden = !text;
+}
+
+async function guarded(action) {
+  try {
+    say("");
+    return await action();
+  } catch (error) {
+    say(error.message, "error");
+    return undefined;
+  }
+}
+
+// ---- key ------------------------------------------------------------------------------------------------
+function showKeyState() {
+  $("#key-state").textContent = sessionStorage.getItem(KEY_STORAGE) ? "key set for this tab" : "no key";
+}
+
+$("#key-form").addEventListener("submit", (event) => {
+  event.preventDefault();
+  const key = $("#api-key").value.trim();
+  if (key) sessionStorage.setItem(KEY_STORAGE, key);
+  else sessionStorage.removeItem(KEY_STORAGE);
+  $("#api-key").value = "";
+  showKeyState();
+  route();
+});
+
+// ---- pages ----------------------------------------------------------------------------------------------
+const pages = { persons: loadPersons, recognize: () => {}, sessions: () => {}, evaluation: loadPlots };
+
+function route() {
+  const name = (window.location.hash || "#persons").slice(1);
+  const page = name in pages ? name : "persons";
+  for (const section of document.querySelectorAll(".page")) section.hidden = section.id !== `page-${page}`;
+  for (const link of document.querySelectorAll("nav a[data-page]")) {
+    link.classList.toggle("active", link.dataset.page === page);
+  }
+  pages[page]();
+}
+window.addEventListener("hashchange", route);
+
+// ---- persons --------------------------------------------------------------------------------------------
+const thumbnails = new Map(); // face id -> object URL (faces never change content)
+
+async function allPersons() {
+  const persons = [];
+  for (let offset = 0; ; offset += 500) {
+    const page = await api("GET", `v1/persons?offset=${offset}&limit=500`);
+    persons.push(...page.items);
+    if (persons.length >= page.total || page.items.length === 0) return persons;
+  }
+}
+
+async function thumbnail(personId, face) {
+  if (!thumbnails.has(face.id)) {
+    const response = await api("GET", `v1/persons/${personId}/faces/${face.id}/image`, { raw: true });
+    thumbnails.set(face.id, URL.createObjectURL(await response.blob()));
+  }
+  return thumbnails.get(face.id);
+}
+
+async function loadPersons() {
+  await guarded(async () => {
+    const persons = await allPersons();
+    const query = $("#person-search").value.trim().toLowerCase();
+    const shown = persons.filter((p) => !query || p.name.toLowerCase().includes(query));
+    $("#person-count").textContent = `${shown.length} of ${persons.length} person(s)`;
+    const list = $("#person-list");
+    list.replaceChildren(...shown.map(personCard));
+    await Promise.all(shown.map((p) => fillFaces(p)));
+  });
+}
+
+function personCard(person) {
+  const nameInput = el("input", { value: person.name, maxlength: "200", "aria-label": "name" });
+  const card = el(
+    "li",
+    { class: "card person", "data-person-id": person.id },
+    el("div", { class: "person-head" },
+      el("strong", { class: "person-name" }, person.name),
+      el("span", { class: "muted" }, ` ${person.face_count} sample(s) · ${person.id}`)),
+    el("div", { class: "faces" }),
+    el("div", { class: "actions" },
+      el("label", { class: "file" }, "Add photo ",
+        el("input", { type: "file", accept: "image/*", class: "enrol-file", onchange: (e) => enrolFiles(person, e.target) })),
+      el("button", { type: "button", class: "secondary", onclick: () => openCamera(person) }, "Camera"),
+      el("form", { class: "inline", onsubmit: (e) => { e.preventDefault(); rename(person, nameInput.value); } },
+        nameInput, el("button", { type: "submit", class: "secondary" }, "Rename")),
+      el("button", { type: "button", class: "danger", onclick: () => removePerson(person) }, "Delete")),
+  );
+  return card;
+}
+
+async function fillFaces(person) {
+  const box = document.querySelector(`li[data-person-id="${person.id}"] .faces`);
+  if (!box) return;
+  const faces = (await api("GET", `v1/persons/${person.id}/faces`)).items;
+  const items = await Promise.all(
+    faces.map(async (face) => {
+      const img = el("img", { class: "thumb", alt: `sample of ${person.name}`, title: `yaw ${face.pose.yaw.toFixed(0)}°` });
+      try {
+        img.src = await thumbnail(person.id, face);
+      } catch (error) {
+        img.alt = error.code === "face_not_found" ? "image not kept" : "unavailable";
+      }
+      const remove = el("button", { type: "button", class: "remove", title: "remove this sample",
+        onclick: () => guarded(async () => {
+          await api("DELETE", `v1/persons/${person.id}/faces/${face.id}`);
+          await loadPersons();
+        }) }, "×");
+      return el("figure", { class: "face" }, img, remove);
+    }),
+  );
+  box.replaceChildren(...items);
+}
+
+async function enrol(person, blob, filename) {
+  try {
+    await api("POST", `v1/persons/${person.id}/faces`, { form: imageForm(blob, filename) });
+    say(`Enrolled a photo of ${person.name}.`, "ok");
+  } catch (error) {
+    if (error.code === "duplicate_face") say(`${person.name} already has this photo.`, "error");
+    else throw error;
+  }
+}
+
+async function enrolFiles(person, input) {
+  await guarded(async () => {
+    for (const file of input.files) await enrol(person, file, file.name);
+    await loadPersons();
+  });
+}
+
+async function rename(person, name) {
+  await guarded(async () => {
+    await api("PATCH", `v1/persons/${person.id}`, { json: { name: name.trim() } });
+    await loadPersons();
+  });
+}
+
+async function removePerson(person) {
+  if (!window.confirm(`Delete ${person.name} and all ${person.face_count} sample(s)?`)) return;
+  await guarded(async () => {
+    await api("DELETE", `v1/persons/${person.id}`);
+    say(`Deleted ${person.name}.`, "ok");
+    await loadPersons();
+  });
+}
+
+$("#create-person").addEventListener("submit", (event) => {
+  event.preventDefault();
+  guarded(async () => {
+    const name = $("#new-person-name").value.trim();
+    await api("POST", "v1/persons", { json: { name } });
+    $("#new-person-name").value = "";
+    say(`Created ${name}.`, "ok");
+    await loadPersons();
+  });
+});
+$("#person-search").addEventListener("input", () => loadPersons());
+
+// Camera enrolment (getUserMedia works on localhost and https origins).
+let cameraPerson = null;
+async function openCamera(person) {
+  await guarded(async () => {
+    if (!navigator.mediaDevices || !navigator.mediaDevices.getUserMedia) {
+      throw new Error("this browser gives no camera here (it needs https or localhost)");
+    }
+    const stream = await navigator.mediaDevices.getUserMedia({ video: true, audio: false });
+    cameraPerson = person;
+    $("#camera-video").srcObject = stream;
+    $("#camera-target").textContent = person.name;
+    $("#camera-panel").hidden = false;
+  });
+}
+function closeCamera() {
+  const stream = $("#camera-video").srcObject;
+  if (stream) stream.getTracks().forEach((track) => track.stop());
+  $("#camera-video").srcObject = null;
+  $("#camera-panel").hidden = true;
+  cameraPerson = null;
+}
+$("#camera-close").addEventListener("click", closeCamera);
+$("#camera-capture").addEventListener("click", () => guarded(async () => {
+  const video = $("#camera-video");
+  const canvas = el("canvas", { width: video.videoWidth, height: video.videoHeight });
+  canvas.getContext("2d").drawImage(video, 0, 0);
+  const blob = await new Promise((resolve) => canvas.toBlob(resolve, "image/jpeg", 0.92));
+  await enrol(cameraPerson, blob, "camera.jpg");
+  await loadPersons();
+}));
+
+// ---- recognize ------------------------------------------------------------------------------------------
+function pct(value) {
+  return value === null || value === undefined ? "–" : value.toFixed(2);
+}
+
+function drawFaces(canvas, image, faces) {
+  const scale = Math.min(1, 960 / image.width);
+  canvas.width = Math.round(image.width * scale);
+  canvas.height = Math.round(image.height * scale);
+  const ctx = canvas.getContext("2d");
+  ctx.drawImage(image, 0, 0, canvas.width, canvas.height);
+  ctx.lineWidth = 2;
+  ctx.font = "bold 14px sans-serif";
+  faces.forEach((face, i) => {
+    const [x, y, w, h] = face.box.map((v) => v * scale);
+    const known = Boolean(face.identity);
+    ctx.strokeStyle = known ? "#1a7f37" : "#c62828";
+    ctx.strokeRect(x, y, w, h);
+    ctx.fillStyle = "#ffb300";
+    for (const [lx, ly] of face.landmarks) {
+      ctx.beginPath();
+      ctx.arc(lx * scale, ly * scale, 2.5, 0, 2 * Math.PI);
+      ctx.fill();
+    }
+    const label = `${i + 1}: ${known ? face.identity.name : "unknown"}  frc ${pct(face.frc)}`;
+    const width = ctx.measureText(label).width + 8;
+    ctx.fillStyle = known ? "#1a7f37" : "#c62828";
+    ctx.fillRect(x, Math.max(0, y - 20), width, 20);
+    ctx.fillStyle = "#fff";
+    ctx.fillText(label, x + 4, Math.max(14, y - 5));
+  });
+}
+
+function candidatesText(face) {
+  if (!Array.isArray(face.candidates) || face.candidates.length === 0) return "–";
+  return face.candidates
+    .map((c) => `${c.name || c.person_id} (${pct(c.confidence !== undefined ? c.confidence : c.distance)})`)
+    .join(", ");
+}
+
+$("#recognize-file").addEventListener("change", (event) => guarded(async () => {
+  const file = event.target.files[0];
+  if (!file) return;
+  const result = await api("POST", "v1/recognize", { form: imageForm(file, file.name) });
+  const image = await createImageBitmap(file);
+  drawFaces($("#recognize-canvas"), image, result.faces);
+  $("#recognize-summary").textContent =
+    `${result.faces.length} face(s), threshold ${result.threshold.toFixed(3)}, ` +
+    `${Object.values(result.timings_ms).reduce((a, b) => a + b, 0).toFixed(0)} ms`;
+  $("#recognize-table tbody").replaceChildren(...result.faces.map((face, i) => el("tr", {},
+    el("td", {}, i + 1),
+    el("td", { class: "identity" }, face.identity ? face.identity.name : "unknown"),
+    el("td", {}, pct(face.distance)),
+    el("td", {}, pct(face.frc)),
+    el("td", {}, pct(face.confidence)),
+    el("td", {}, candidatesText(face)),
+    el("td", {}, `${face.pose.yaw.toFixed(0)}°`))));
+}));
+
+// ---- sessions -------------------------------------------------------------------------------------------
+let sessionId = null;
+let frameNumber = 0;
+
+async function synthesizedViews(file) {
+  try {
+    const result = await api("POST", "v1/synthesize", { form: imageForm(file, file.name, { format: "jpeg" }) });
+    return result.views.map((view) => view.ok
+      ? el("figure", { class: "view" }, el("img", { class: "thumb", src: `data:${view.media_type};base64,${view.image_base64}`, alt: `synthesized ${view.yaw_delta}°` }), el("figcaption", {}, `${view.yaw_delta > 0 ? "+" : ""}${view.yaw_delta}°`))
+      : el("span", { class: "muted" }, `${view.yaw_delta}°: ${view.reason}`));
+  } catch (error) {
+    return [el("span", { class: "muted" }, error.code || "no view")];
+  }
+}
+
+$("#session-form").addEventListener("submit", (event) => {
+  event.preventDefault();
+  guarded(async () => {
+    const file = $("#session-file").files[0];
+    const fields = { session_id: sessionId };
+    if (sessionId) {
+      fields.moved_deg = $("#session-moved").value;
+      fields.moved = $("#session-blocked").checked ? "false" : "true";
+    }
+    const answer = await api("POST", "v1/next-move", { form: imageForm(file, file.name, fields) });
+    sessionId = answer.done ? null : answer.session_id;
+    frameNumber += 1;
+    $("#session-id").textContent = `${answer.session_id}${answer.done ? " (done)" : ""}`;
+    $("#session-moved").value = answer.done ? "" : answer.yaw_change_deg;
+    const views = await synthesizedViews(file);
+    const thumb = el("img", { class: "thumb", src: URL.createObjectURL(file), alt: "frame" });
+    $("#session-table tbody").append(el("tr", {},
+      el("td", {}, frameNumber), el("td", {}, thumb),
+      el("td", { class: `action ${answer.action}` }, answer.action),
+      el("td", {}, `${answer.yaw_change_deg.toFixed(1)}°`),
+      el("td", {}, answer.identity ? answer.identity.name : "unknown"),
+      el("td", {}, pct(answer.frc)),
+      el("td", {}, answer.reason),
+      el("td", { class: "views" }, ...views)));
+  });
+});
+
+$("#session-reset").addEventListener("click", () => {
+  sessionId = null;
+  frameNumber = 0;
+  $("#session-id").textContent = "–";
+  $("#session-moved").value = "";
+  $("#session-table tbody").replaceChildren();
+});
+
+let watchTimer = null;
+async function pollSession(id) {
+  try {
+    const state = await api("GET", `v1/sessions/${encodeURIComponent(id)}`);
+    $("#watch-state").textContent = JSON.stringify(state, null, 2);
+  } catch (error) {
+    $("#watch-state").textContent = error.message;
+    if (error.status === 404) stopWatching();
+  }
+}
+function stopWatching() {
+  if (watchTimer) clearInterval(watchTimer);
+  watchTimer = null;
+}
+$("#watch-form").addEventListener("submit", (event) => {
+  event.preventDefault();
+  stopWatching();
+  const id = $("#watch-id").value.trim();
+  pollSession(id);
+  watchTimer = setInterval(() => pollSession(id), 1000);
+});
+$("#watch-stop").addEventListener("click", stopWatching);
+
+// ---- evaluation -----------------------------------------------------------------------------------------
+async function loadPlots() {
+  const box = $("#plots");
+  try {
+    const index = await (await fetch(new URL("console/eval/index.json", ROOT))).json();
+    if (!index.plots.length) throw new Error("none");
+    box.replaceChildren(...index.plots.map((name) => el("figure", { class: "plot" },
+      el("img", { src: new URL(`console/eval/${encodeURIComponent(name)}`, ROOT).href, alt: name }),
+      el("figcaption", {}, name))));
+  } catch (_) {
+    box.replaceChildren(el("p", { class: "muted" }, "No evaluation plots are configured on this service."));
+  }
+}
+
+showKeyState();
+route();
