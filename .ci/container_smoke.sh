@@ -109,7 +109,7 @@ done
 
 KEY=$("$PY" -c 'from service.auth import generate_key; print(generate_key())')
 LINE=$("$PY" -c "from service.auth import hash_key_line; print(hash_key_line(key_id='smoke', role='operator', key='$KEY'))")
-podman run -d --name "$NAME" --read-only --tmpfs /data:rw,size=64m,uid=10001,gid=10001 --tmpfs /tmp \
+podman run -d --name "$NAME" --read-only --tmpfs /data:rw,size=64m,mode=1777 --tmpfs /tmp \
   --user 10001:10001 -p "127.0.0.1:$PORT:8080" -e "ACTIVEFACE_API_KEYS=[\"$LINE\"]" "$TAG" >/dev/null
 
 uid=$(podman exec "$NAME" id -u)

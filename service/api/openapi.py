@@ -64,29 +64,38 @@ ROUTE_ERRORS: Mapping[str, Errors] = {
     "health-healthz": (),
     "health-readyz": (),  # its 503 is a HealthPublic body, declared on the route
     "meta-root": (),
-    "gallery-create_person": _OPERATOR + _JSON_BODY + _STARTING + _STORE,
-    "gallery-list_persons": _OPERATOR + (RequestInvalid,) + _STARTING + _STORE,
-    "gallery-get_person": _OPERATOR + (IdentityNotFound,) + _STARTING + _STORE,
-    "gallery-update_person": _OPERATOR + _JSON_BODY + (IdentityNotFound,) + _STARTING + _STORE,
-    "gallery-delete_person": _OPERATOR + (IdentityNotFound,) + _STARTING + _STORE,
-    "gallery-add_face": _OPERATOR
-    + _FRAME
-    + (IdentityNotFound, NoFace, TooManyFaces, DuplicateFace)
-    + _STARTING
-    + _STORE,
-    "gallery-list_faces": _OPERATOR + (IdentityNotFound,) + _STARTING + _STORE,
-    "gallery-get_face_image": _OPERATOR + (IdentityNotFound, FaceNotFound) + _STARTING + _STORE,
-    "gallery-delete_face": _OPERATOR + (IdentityNotFound, FaceNotFound) + _STARTING + _STORE,
-    "recognition-recognize": _ROBOT + _FRAME + _STARTING,
-    "recognition-verify_faces": _ROBOT + _FRAME + (NoFace, IdentityNotFound) + _STARTING + _STORE,
-    "synthesis-synthesize": _ROBOT + _FRAME + (NoFace,) + _STARTING,
-    "active-next_move": _ROBOT
-    + _FRAME
-    + (SessionNotFound, SessionConflict, SessionDone)
-    + _STARTING
-    + _STORE,
-    "active-get_session": _ROBOT + (SessionNotFound,) + _STARTING + _STORE,
-    "active-delete_session": _ROBOT + (SessionNotFound,) + _STARTING + _STORE,
+    "gallery-create_person": (*_OPERATOR, *_JSON_BODY, *_STARTING, *_STORE),
+    "gallery-list_persons": (*_OPERATOR, RequestInvalid, *_STARTING, *_STORE),
+    "gallery-get_person": (*_OPERATOR, IdentityNotFound, *_STARTING, *_STORE),
+    "gallery-update_person": (*_OPERATOR, *_JSON_BODY, IdentityNotFound, *_STARTING, *_STORE),
+    "gallery-delete_person": (*_OPERATOR, IdentityNotFound, *_STARTING, *_STORE),
+    "gallery-add_face": (
+        *_OPERATOR,
+        *_FRAME,
+        IdentityNotFound,
+        NoFace,
+        TooManyFaces,
+        DuplicateFace,
+        *_STARTING,
+        *_STORE,
+    ),
+    "gallery-list_faces": (*_OPERATOR, IdentityNotFound, *_STARTING, *_STORE),
+    "gallery-get_face_image": (*_OPERATOR, IdentityNotFound, FaceNotFound, *_STARTING, *_STORE),
+    "gallery-delete_face": (*_OPERATOR, IdentityNotFound, FaceNotFound, *_STARTING, *_STORE),
+    "recognition-recognize": (*_ROBOT, *_FRAME, *_STARTING),
+    "recognition-verify_faces": (*_ROBOT, *_FRAME, NoFace, IdentityNotFound, *_STARTING, *_STORE),
+    "synthesis-synthesize": (*_ROBOT, *_FRAME, NoFace, *_STARTING),
+    "active-next_move": (
+        *_ROBOT,
+        *_FRAME,
+        SessionNotFound,
+        SessionConflict,
+        SessionDone,
+        *_STARTING,
+        *_STORE,
+    ),
+    "active-get_session": (*_ROBOT, SessionNotFound, *_STARTING, *_STORE),
+    "active-delete_session": (*_ROBOT, SessionNotFound, *_STARTING, *_STORE),
     "observability-metrics": _ADMIN,
 }
 

@@ -51,7 +51,8 @@ def test_enroll_reports_rejections_then_reuses(
     assert code == 1
     assert "Person01: adding to the existing person" in err
     assert [
-        (p["name"], p["reused"], p["enrolled"], p["already_enrolled"], p["rejected"]) for p in summary["persons"]
+        (p["name"], p["reused"], p["enrolled"], p["already_enrolled"], p["rejected"])
+        for p in summary["persons"]
     ] == [("Person01", True, 0, 2, 0), ("Person02", True, 0, 2, 1)]
     assert summary["rejected"] == [
         {"image": "Person02/blank.png", "code": "no_face", "message": summary["rejected"][0]["message"]}

@@ -10,12 +10,15 @@ from service.api.schemas import HealthPublic
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz", response_model=HealthPublic)
+@router.get("/healthz", response_model=HealthPublic, summary="Liveness")
 def healthz() -> HealthPublic:
+    """The process answers; reads nothing else (use `/readyz` for readiness)."""
     return HealthPublic(status="ok")
 
 
-@router.get("/readyz", response_model=HealthPublic, responses={503: {"model": HealthPublic}})
+@router.get(
+    "/readyz", response_model=HealthPublic, responses={503: {"model": HealthPublic}}, summary="Readiness"
+)
 def readyz(request: Request) -> JSONResponse:
     """Ready = models loaded and the gallery index in memory, so recognition can be answered.
 

@@ -17,9 +17,7 @@ from service.auth import Role
 from service.next_move import NextMoveRequest, NextMoveService
 from service.recognition import Score
 
-router = APIRouter(
-    prefix="/v1", tags=["active"], dependencies=[Depends(require_role(Role.robot))]
-)
+router = APIRouter(prefix="/v1", tags=["active"], dependencies=[Depends(require_role(Role.robot))])
 
 _FIELDS = {
     "session_id": {"type": "string", "description": "Omit on the first frame: a session is started."},
@@ -55,8 +53,14 @@ def _request(frame_fields: dict[str, object], data: bytes, media_type: str | Non
     )
 
 
-@router.post("/next-move", openapi_extra=frame_openapi(_FIELDS))
+@router.post(
+    "/next-move", openapi_extra=frame_openapi(_FIELDS), summary="One robot frame in, the next move out"
+)
 async def next_move(request: Request, core: CoreDep, metrics: MetricsDep) -> NextMoveResponse:
+    """The first frame (no `session_id`) starts a session; send each next frame with that `session_id`
+    and `moved_deg` (the observed-yaw change actually made) or `moved=false` if the robot could not move.
+    Turn `yaw_change_deg` into a move on a circle around the person (README, robot integration); stop when
+    `done` is true: `identity` / `frc` are then the best REAL frame's."""
     frame = await read_frame(request, max_bytes=core.settings.max_upload_bytes)
     move = _request(frame.fields, frame.data, frame.media_type)
     service = NextMoveService(core=core, sessions=core.sessions)
@@ -99,8 +103,9 @@ async def next_move(request: Request, core: CoreDep, metrics: MetricsDep) -> Nex
     )
 
 
-@router.get("/sessions/{session_id}")
+@router.get("/sessions/{session_id}", summary="A session's state")
 def get_session(session_id: str, core: CoreDep) -> SessionPublic:
+    """Frames and moves so far, the last decision, and how long until it expires (404 `session_expired`)."""
     record = core.sessions.get(session_id=session_id)
     state = record.state
     return SessionPublic(
@@ -116,7 +121,8 @@ def get_session(session_id: str, core: CoreDep) -> SessionPublic:
     )
 
 
-@router.delete("/sessions/{session_id}", status_code=status.HTTP_204_NO_CONTENT)
+@router.delete("/sessions/{session_id}", status_code=status.HTTP_204_NO_CONTENT, summary="End a session")
 def delete_session(session_id: str, core: CoreDep) -> Response:
+    """Forget the session now instead of at its TTL."""
     core.sessions.delete(session_id=session_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

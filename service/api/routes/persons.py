@@ -54,40 +54,54 @@ def face_public(
     )
 
 
-@router.post("", status_code=status.HTTP_201_CREATED)
+@router.post("", status_code=status.HTTP_201_CREATED, summary="Create a person")
 def create_person(body: PersonCreate, gallery: GalleryDep) -> PersonPublic:
+    """A new identity with no faces yet; enrol photos with `POST /v1/persons/{id}/faces`. Names need not
+    be unique (`activeface enroll` reuses the oldest person of a name)."""
     return person_public(gallery.create_person(name=body.name, metadata=body.metadata))
 
 
-@router.get("")
+@router.get("", summary="List persons (paged, oldest first)")
 def list_persons(
     gallery: GalleryDep,
     # Bounded so a storage backend never sees an integer it cannot represent (SQLite: 64-bit).
     offset: int = Query(0, ge=0, le=1_000_000_000),
     limit: int = Query(50, ge=1, le=500),
 ) -> PersonsPublic:
+    """`items` of one page and the `total`; page with `offset` and `limit` (≤ 500)."""
     items, total = gallery.list_persons(offset=offset, limit=limit)
     return PersonsPublic(items=[person_public(p) for p in items], total=total, offset=offset, limit=limit)
 
 
-@router.get("/{person_id}")
+@router.get("/{person_id}", summary="Read a person")
 def get_person(person_id: str, gallery: GalleryDep) -> PersonPublic:
+    """The person with its `face_count`."""
     return person_public(gallery.get_person(person_id=person_id))
 
 
-@router.patch("/{person_id}")
+@router.patch("/{person_id}", summary="Rename a person or replace its metadata")
 def update_person(person_id: str, body: PersonUpdate, gallery: GalleryDep) -> PersonPublic:
+    """Fields left out are unchanged; `metadata` is replaced whole. Recognition uses the new name at once."""
     return person_public(gallery.update_person(person_id=person_id, name=body.name, metadata=body.metadata))
 
 
-@router.delete("/{person_id}", status_code=status.HTTP_204_NO_CONTENT)
+@router.delete("/{person_id}", status_code=status.HTTP_204_NO_CONTENT, summary="Delete a person")
 def delete_person(person_id: str, gallery: GalleryDep) -> Response:
+    """The person, its samples and their stored images; none of them matches any later search."""
     gallery.delete_person(person_id=person_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
-@router.post("/{person_id}/faces", status_code=status.HTTP_201_CREATED, openapi_extra=FRAME_OPENAPI)
+@router.post(
+    "/{person_id}/faces",
+    status_code=status.HTTP_201_CREATED,
+    openapi_extra=FRAME_OPENAPI,
+    summary="Enrol a photo of a person",
+)
 async def add_face(person_id: str, request: Request, core: CoreDep) -> FacePublic:
+    """The image must show exactly one face (else 422 `no_face` / `too_many_faces`, with the count).
+    The same image bytes twice for one person are refused: 409 `duplicate_face`, with the existing sample
+    in `error.detail.existing_face`."""
     frame = await read_frame(request, max_bytes=core.settings.max_upload_bytes)
     enrolled = await run_in_threadpool(
         enroll_face, core, person_id=person_id, data=frame.data, media_type=frame.media_type
@@ -95,8 +109,9 @@ async def add_face(person_id: str, request: Request, core: CoreDep) -> FacePubli
     return face_public(enrolled.sample, box=list(enrolled.detection.box), score=enrolled.detection.score)
 
 
-@router.get("/{person_id}/faces")
+@router.get("/{person_id}/faces", summary="List a person's samples")
 def list_faces(person_id: str, gallery: GalleryDep) -> FacesPublic:
+    """Each sample's id, pose at enrolment and image digest; the image itself is `…/faces/{id}/image`."""
     faces = gallery.list_faces(person_id=person_id)
     return FacesPublic(items=[face_public(f) for f in faces], total=len(faces))
 
@@ -116,7 +131,10 @@ def get_face_image(person_id: str, face_id: str, gallery: GalleryDep) -> Respons
     return Response(data, media_type=media_type_of(data), headers={"Cache-Control": "private, max-age=3600"})
 
 
-@router.delete("/{person_id}/faces/{face_id}", status_code=status.HTTP_204_NO_CONTENT)
+@router.delete(
+    "/{person_id}/faces/{face_id}", status_code=status.HTTP_204_NO_CONTENT, summary="Delete a sample"
+)
 def delete_face(person_id: str, face_id: str, gallery: GalleryDep) -> Response:
+    """One sample of this person (404 `face_not_found` when it belongs to someone else)."""
     gallery.delete_face(person_id=person_id, face_id=face_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -39,8 +39,10 @@ def recognized_public(face: AnalyzedFace, score: Score) -> RecognizedFacePublic:
     )
 
 
-@router.post("/recognize", openapi_extra=FRAME_OPENAPI)
+@router.post("/recognize", openapi_extra=FRAME_OPENAPI, summary="Recognize every face of a frame (1:N)")
 async def recognize(request: Request, core: CoreDep, metrics: MetricsDep) -> RecognizeResponse:
+    """Every face, largest first: box, 5 landmarks, detection score, head pose, the nearest enrolled
+    person within the threshold (or `null`), its distance and FRC = 1 − distance / threshold."""
     settings = core.settings
     frame = await read_frame(request, max_bytes=settings.max_upload_bytes)
 

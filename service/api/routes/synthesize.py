@@ -71,8 +71,11 @@ def _public(result: SynthesisResult, *, fmt: str, recognize: bool) -> Synthesize
     # The PNG alternative is not a pydantic type, so the JSON model is declared explicitly.
     response_model=SynthesizeResponse,
     responses={200: {"content": {"image/png": {}}, "description": "JSON, or a PNG with Accept: image/png"}},
+    summary="Render the face as seen after moving around the head",
 )
 async def synthesize(request: Request, core: CoreDep, metrics: MetricsDep) -> Response | SynthesizeResponse:
+    """Views of one face at each `yaw_deltas` (default ±θ), rendered from a 3D mesh fitted to its
+    landmarks; `recognize=true` scores each view; `Accept: image/png` returns one view as a PNG."""
     settings = core.settings
     frame = await read_frame(request, max_bytes=settings.max_upload_bytes)
     deltas = float_list_field(frame.fields, "yaw_deltas") or [-settings.theta_deg, settings.theta_deg]

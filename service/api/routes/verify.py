@@ -19,7 +19,11 @@ from service.verification import Verification, verify
 router = APIRouter(prefix="/v1", tags=["recognition"], dependencies=[Depends(require_role(Role.robot))])
 
 _FIELDS = {
-    "image2": {"type": "string", "format": "binary", "description": "The reference image (or give person_id)."},
+    "image2": {
+        "type": "string",
+        "format": "binary",
+        "description": "The reference image (or give person_id).",
+    },
     "person_id": {"type": "string", "description": "Compare with this enrolled person's samples instead."},
 }
 _JSON_FIELDS = {
@@ -62,7 +66,9 @@ def _public(result: Verification) -> VerifyResponse:
     )
 
 
-@router.post("/verify", summary="Verify one face against an image or a person (1:1)", openapi_extra=_openapi())
+@router.post(
+    "/verify", summary="Verify one face against an image or a person (1:1)", openapi_extra=_openapi()
+)
 async def verify_faces(request: Request, core: CoreDep) -> VerifyResponse:
     """Send the probe as `image` and **either** a second image (`image2`, or `image2_base64` in JSON)
     **or** `person_id`. The largest face of each image is used; against a person, the nearest of its
