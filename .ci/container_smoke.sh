@@ -15,6 +15,7 @@ PY=${PY:-.venv/bin/python}
 TAG=localhost/activeface:smoke
 BASE=localhost/activeface-base:bookworm-minbase
 PORT=${ACTIVEFACE_SMOKE_PORT:-18089}
+# /data: a named volume (podman copies the image's app:app ownership into it; a tmpfs here comes up root's).
 NAME=activeface-smoke-$$
 started=$(date +%s)
 
@@ -29,6 +30,7 @@ fi
 WORK=$(mktemp -d /tmp/activeface-container.XXXXXX)
 cleanup() {
   podman rm -f "$NAME" >/dev/null 2>&1 || true
+  podman volume rm -f "$NAME-data" >/dev/null 2>&1 || true
   rm -rf "$WORK"
 }
 trap cleanup EXIT
@@ -109,7 +111,7 @@ done
 
 KEY=$("$PY" -c 'from service.auth import generate_key; print(generate_key())')
 LINE=$("$PY" -c "from service.auth import hash_key_line; print(hash_key_line(key_id='smoke', role='operator', key='$KEY'))")
-podman run -d --name "$NAME" --read-only --tmpfs /data:rw,size=64m,mode=1777 --tmpfs /tmp \
+podman run -d --name "$NAME" --read-only -v "$NAME-data:/data" --tmpfs /tmp \
   --user 10001:10001 -p "127.0.0.1:$PORT:8080" -e "ACTIVEFACE_API_KEYS=[\"$LINE\"]" "$TAG" >/dev/null
 
 uid=$(podman exec "$NAME" id -u)

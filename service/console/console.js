@@ -67,9 +67,10 @@ function say(text, kind = "info") {
   box.hidden = !text;
 }
 
-async function guarded(action) {
+// Runs a user action; its errors are shown. A refresh (clear = false) keeps the last message visible.
+async function guarded(action, clear = true) {
   try {
-    say("");
+    if (clear) say("");
     return await action();
   } catch (error) {
     say(error.message, "error");
@@ -135,7 +136,7 @@ async function loadPersons() {
     const list = $("#person-list");
     list.replaceChildren(...shown.map(personCard));
     await Promise.all(shown.map((p) => fillFaces(p)));
-  });
+  }, false);
 }
 
 function personCard(person) {
