@@ -1,6 +1,7 @@
 """``activeface`` command line: serve, calibrate, eval, and SDK commands against a running service.
 
     activeface serve [--host 127.0.0.1] [--port 8080]
+    activeface new-key --id robot-7 --role robot                         key, then its config line
     activeface calibrate DIR [--target-far 0.001]
     activeface eval [--dataset pointing04] [--protocol a] [--out out/eval]
     activeface enroll DIR [--new] [--progress-every 10] [--json]         DIR/<person>/<images>
@@ -43,6 +44,16 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     argv = [*(["--host", args.host] if args.host else []), *(["--port", str(args.port)] if args.port else [])]
     serve(argv)
+    return 0
+
+
+def _cmd_new_key(args: argparse.Namespace) -> int:
+    from service.auth import generate_key, hash_key_line
+
+    key = generate_key()
+    # The key goes to the client (shown once); only the salted HMAC line goes into the server's settings.
+    print(key)
+    print(hash_key_line(key_id=args.id, role=args.role, key=key))
     return 0
 
 
@@ -385,6 +396,11 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--host")
     serve.add_argument("--port", type=int)
     serve.set_defaults(func=_cmd_serve)
+
+    new_key = sub.add_parser("new-key", help="make an API key: prints the key, then its configuration line")
+    new_key.add_argument("--id", required=True, help="key id shown in logs, e.g. robot-7")
+    new_key.add_argument("--role", required=True, choices=["robot", "operator", "admin"])
+    new_key.set_defaults(func=_cmd_new_key)
 
     calibrate = sub.add_parser("calibrate", help="pick the recognition threshold from a labelled folder")
     calibrate.add_argument("folder", help="DIR/<person>/<images>")

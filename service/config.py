@@ -24,11 +24,13 @@ class Settings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
 
+    # production refuses unsafe combinations (e.g. an in-memory gallery).
     environment: Literal["development", "production"] = "development"
+    # Bind address; anything but loopback requires API keys.
     host: str = "127.0.0.1"
-    port: int = Field(8080, ge=1, le=65535)
+    port: int = Field(8080, ge=1, le=65535)  # `make serve PORT=9000` / `python -m service --port 9000`
 
-    data_dir: Path = Path(".activeface")
+    data_dir: Path = Path(".activeface")  # SQLite gallery and converted models live here by default
     # Where converted models are cached; defaults to <data_dir>/models.
     model_cache_dir: Path | None = None
     # Replacement ONNX files following the documented detector / embedder contracts
@@ -44,10 +46,12 @@ class Settings(BaseSettings):
     # Keep the uploaded enrollment bytes so the gallery can be re-embedded by a new model.
     store_face_images: bool = True
 
-    detector_score_threshold: float = Field(0.8, ge=0.0, le=1.0)
-    detector_max_side: int = Field(640, ge=64, le=4096)
-    min_face_size: int = Field(16, ge=1)
-    max_faces: int = Field(16, ge=1, le=256)
+    detector_score_threshold: float = Field(0.8, ge=0.0, le=1.0)  # YuNet score a detection needs
+    detector_max_side: int = Field(
+        640, ge=64, le=4096
+    )  # frames are downscaled to this longest side to detect
+    min_face_size: int = Field(16, ge=1)  # smaller faces (pixels) are ignored
+    max_faces: int = Field(16, ge=1, le=256)  # at most this many faces per frame (largest first)
 
     # Verification threshold on L2 distance between unit embeddings (FRC = 1 - d / threshold).
     recognition_threshold: float = Field(SFACE_L2_THRESHOLD, gt=0.0, le=2.0)
@@ -62,10 +66,10 @@ class Settings(BaseSettings):
     threshold_t: float = Field(0.5, ge=0.0, le=1.0)
     # Measured best on every protocol (README, `activeface eval`); "synthesis" is the paper's policy.
     policy: str = "pose-steps"
-    session_ttl_s: float = Field(300.0, gt=0.0)
+    session_ttl_s: float = Field(300.0, gt=0.0)  # a session idle this long expires (404 session_expired)
     # None = in-process sessions; redis://host:port/db to share sessions between replicas.
     sessions_url: str | None = None
-    sessions_key_prefix: str = "activeface:session:"
+    sessions_key_prefix: str = "activeface:session:"  # Redis key prefix of sessions
     # How often a replica polls the shared (PostgreSQL) gallery's change sequence besides LISTEN/NOTIFY.
     gallery_sync_poll_s: float = Field(0.5, gt=0.0, le=10.0)
 
@@ -80,12 +84,16 @@ class Settings(BaseSettings):
     # glibc malloc arenas for the server process (service.__main__.limit_malloc_arenas); 0 = glibc default.
     malloc_arenas: int = Field(2, ge=0, le=64)
 
-    # [console] Folder of `activeface eval` output whose PNG plots the console's Evaluation page shows
-    # (e.g. out/eval); None = no plots.
+    # --- [i12: console, robot integration] ---
+    # Folder of `activeface eval` output whose PNG plots the console's Evaluation page shows (e.g.
+    # out/eval); None = no plots.
     console_eval_dir: Path | None = None
+    # The robot camera's focal length as a multiple of the image width, for head pose (yaw_change_deg):
+    # 1 / (2·tan(horizontal FOV / 2)); 1.0 ≈ a 53° webcam, 0.5 ≈ 90°, 1.5 ≈ 37°.
+    camera_focal_scale: float = Field(1.0, gt=0.1, le=10.0)
 
-    log_level: str = "INFO"
-    log_json: bool = True
+    log_level: str = "INFO"  # DEBUG, INFO, WARNING or ERROR
+    log_json: bool = True  # JSON log lines (false: plain text)
 
     @field_validator("data_dir", "model_cache_dir", mode="after")
     @classmethod

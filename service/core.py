@@ -87,7 +87,8 @@ def build_pipeline(settings: Settings) -> VisionPipeline:
         threads=settings.threads,
         source_digest=None if settings.embedder_path else EMBEDDER.sha256,
     )
-    return VisionPipeline(detector=detector, embedder=embedder, pose=HeadPoseEstimator())
+    pose = HeadPoseEstimator(focal_scale=settings.camera_focal_scale)
+    return VisionPipeline(detector=detector, embedder=embedder, pose=pose)
 
 
 def build_core(

@@ -150,3 +150,12 @@ def test_robot_example_drives_a_session_to_done(
     assert final.done and final.identity is not None and final.identity.name == "person02"
     lines = capsys.readouterr().out.splitlines()
     assert lines and lines[0].startswith("person02143") and "reason=" in lines[-1]
+
+
+def test_new_key_prints_a_key_and_the_line_that_accepts_it(capsys: pytest.CaptureFixture[str]) -> None:
+    from service.auth import KeyRing, Role
+
+    assert main(["new-key", "--id", "robot-7", "--role", "robot"]) == 0
+    key, line = capsys.readouterr().out.split()
+    principal = KeyRing.from_lines([line]).authenticate(key)
+    assert (principal.key_id, principal.role) == ("robot-7", Role.robot)
