@@ -39,7 +39,7 @@ from gallery.index import FaceIndex, Hit
 from gallery.models import FaceSample, Match, Person, Pose
 from gallery.store._common import face_not_found
 from gallery.store.base import GalleryStore
-from service.errors import DuplicateFace, EmbedderMismatch, FaceNotFound, ServiceError
+from service.errors import EmbedderMismatch, FaceNotFound, ServiceError
 
 __all__ = ["Gallery", "IndexDelta", "ReembedReport", "reembed_store"]
 
@@ -306,9 +306,6 @@ class Gallery:
     ) -> FaceSample:
         """Add one sample to a person; searchable as soon as this returns.
 
-        ``DuplicateFace`` (409) if the person already has a sample with this ``image_digest``: enrolling
-        the same bytes twice would add no information and skew per-person statistics.
-
         ``embedding`` is a ``(dim,)`` vector of finite numbers, stored unit length. ``image_digest`` is the
         SHA-256 hex of the uploaded image; ``image_bytes``, if given, must be exactly those bytes and is
         kept so the face can be re-embedded when the embedder changes (faces without it are deleted by a
@@ -320,20 +317,6 @@ class Gallery:
         if image_bytes is not None and hashlib.sha256(image_bytes).hexdigest() != image_digest:
             raise ValueError("image_digest is not the SHA-256 of image_bytes")
         with self._writing():
-            # Under the write lock, so two uploads of one image racing in this process store it once.
-            for existing in self._store.list_faces(person_id=person_id):
-                if existing.image_digest == image_digest:
-                    raise DuplicateFace(
-                        f"person {person_id!r} already has this image (face {existing.id!r})",
-                        detail={
-                            "existing_face": {
-                                "id": existing.id,
-                                "person_id": existing.person_id,
-                                "image_digest": existing.image_digest,
-                                "created_at": existing.created_at.isoformat(),
-                            }
-                        },
-                    )
             face = self._store.add_face(
                 person_id=person_id,
                 embedding=vector,
@@ -352,6 +335,12 @@ class Gallery:
         if face.person_id != person_id:
             raise face_not_found(face_id, person_id=person_id)
         return face
+
+    def face_with_digest(self, *, person_id: str, image_digest: str) -> FaceSample | None:
+        """The person's sample enrolled from exactly these bytes (SHA-256 hex), if any."""
+        self._check_open()
+        faces = self._store.list_faces(person_id=person_id)
+        return next((face for face in faces if face.image_digest == image_digest), None)
 
     def get_face_image(self, *, person_id: str, face_id: str) -> bytes:
         """The enrolled image bytes of one sample of one person.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -10,7 +11,7 @@ import numpy as np
 from gallery.models import FaceSample
 from service.config import Settings
 from service.core import Core
-from service.errors import NoFace, TooManyFaces
+from service.errors import DuplicateFace, NoFace, TooManyFaces
 from service.vision.image import decode_image
 from service.vision.pipeline import AnalyzedFace, VisionPipeline
 from service.vision.types import Detection
@@ -58,10 +59,28 @@ def enroll_face(core: Core, *, person_id: str, data: bytes, media_type: str | No
 
     Raises:
         IdentityNotFound: unknown person (checked before any model runs).
+        DuplicateFace: the person already has a sample of exactly these bytes (409, ``existing_face``).
         InvalidImage / UnsupportedMediaType / PayloadTooLarge: unusable bytes.
         NoFace / TooManyFaces: the image does not show exactly one face (422, with the count).
     """
     core.gallery.get_person(person_id=person_id)
+    # The same bytes twice add no information (and would weigh one photo double): refused before any
+    # model runs. Two concurrent uploads of one image can both pass; that costs a redundant sample only.
+    existing = core.gallery.face_with_digest(
+        person_id=person_id, image_digest=hashlib.sha256(data).hexdigest()
+    )
+    if existing is not None:
+        raise DuplicateFace(
+            f"person {person_id!r} already has this image (face {existing.id!r})",
+            detail={
+                "existing_face": {
+                    "id": existing.id,
+                    "person_id": existing.person_id,
+                    "image_digest": existing.image_digest,
+                    "created_at": existing.created_at.isoformat(),
+                }
+            },
+        )
     image = core.decode(data, media_type=media_type)
     face = single_face(core.pipeline, image.pixels)
     sample = core.gallery.add_face(
