@@ -33,8 +33,8 @@ COPY clients ./clients
 # system-wide pip installs, PEP 668).
 # [scale]: psycopg and redis-py, without which ACTIVEFACE_GALLERY_URL=postgresql://... and
 # ACTIVEFACE_SESSIONS_URL=redis://... cannot be used (the replicas of deploy/ need both).
-# The converted models are written once here, owned by root and only read at run time, so the root
-# filesystem can be mounted read-only.
+# The converted models are written once here, owned by root, world-readable (0644) and only read at run
+# time by uid 10001, so the root filesystem can be mounted read-only.
 RUN python3 -m venv /opt/venv \
  && pip install '.[scale]' \
  && python -c "from pathlib import Path; from service.vision.models import MANIFEST, prepare_model; [prepare_model(s, cache_dir=Path('/opt/activeface/models')) for s in MANIFEST.values()]" \
