@@ -14,7 +14,16 @@ from starlette.concurrency import run_in_threadpool
 
 from service.api.errors import install_error_handlers
 from service.api.openapi import build_openapi
-from service.api.routes import health, metrics, next_move, persons, recognize, synthesize, verify
+from service.api.routes import (
+    health,
+    metrics,
+    next_move,
+    persons,
+    recognize,
+    session_list,
+    synthesize,
+    verify,
+)
 from service.api.security import Security
 from service.api.web import install_web
 from service.auth import KeyRing, RateLimiter
@@ -137,7 +146,7 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
         )
         return response
 
-    for module in (health, persons, recognize, verify, synthesize, next_move, metrics):
+    for module in (health, persons, recognize, verify, synthesize, next_move, session_list, metrics):
         app.include_router(module.router)
     install_web(app, eval_dir=settings.console_eval_dir)
     return app

@@ -94,6 +94,7 @@ ROUTE_ERRORS: Mapping[str, Errors] = {
         *_STARTING,
         *_STORE,
     ),
+    "active-list_sessions": (*_OPERATOR, RequestInvalid, *_STARTING, *_STORE),
     "active-get_session": (*_ROBOT, SessionNotFound, *_STARTING, *_STORE),
     "active-delete_session": (*_ROBOT, SessionNotFound, *_STARTING, *_STORE),
     "observability-metrics": _ADMIN,

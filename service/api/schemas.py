@@ -205,3 +205,8 @@ class VerifyResponse(BaseModel):
     faces_in_image: int = Field(description="Faces found in the probe; the largest is compared.")
     reference: VerifyReferencePublic
     timings_ms: dict[str, float]
+
+
+class SessionsPublic(BaseModel):
+    items: list[SessionPublic]
+    total: int = Field(description="Live sessions in all (items holds at most `limit`).")

@@ -94,11 +94,12 @@ $("#key-form").addEventListener("submit", (event) => {
 });
 
 // ---- pages ----------------------------------------------------------------------------------------------
-const pages = { persons: loadPersons, recognize: () => {}, sessions: () => {}, evaluation: loadPlots };
+const pages = { persons: loadPersons, recognize: () => {}, sessions: startLive, evaluation: loadPlots };
 
 function route() {
   const name = (window.location.hash || "#persons").slice(1);
   const page = name in pages ? name : "persons";
+  if (page !== "sessions") stopLive();
   for (const section of document.querySelectorAll(".page")) section.hidden = section.id !== `page-${page}`;
   for (const link of document.querySelectorAll("nav a[data-page]")) {
     link.classList.toggle("active", link.dataset.page === page);
@@ -381,14 +382,55 @@ function stopWatching() {
   if (watchTimer) clearInterval(watchTimer);
   watchTimer = null;
 }
-$("#watch-form").addEventListener("submit", (event) => {
-  event.preventDefault();
+function watch(id) {
   stopWatching();
-  const id = $("#watch-id").value.trim();
+  $("#watch-id").value = id;
   pollSession(id);
   watchTimer = setInterval(() => pollSession(id), 1000);
+}
+$("#watch-form").addEventListener("submit", (event) => {
+  event.preventDefault();
+  watch($("#watch-id").value.trim());
 });
 $("#watch-stop").addEventListener("click", stopWatching);
+
+let liveTimer = null;
+function decisionCell(decision, key) {
+  if (!decision) return "–";
+  const value = decision[key];
+  if (value === undefined || value === null) return "–";
+  if (typeof value === "number") return value.toFixed(2);
+  if (typeof value === "object") return value.name || value.person_id || "–";
+  return String(value);
+}
+async function refreshLive() {
+  try {
+    const page = await api("GET", "v1/sessions?limit=50");
+    $("#live-count").textContent = `${page.items.length} shown of ${page.total} live`;
+    $("#live-table tbody").replaceChildren(...page.items.map((s) => el("tr", {},
+      el("td", {}, el("code", {}, s.session_id)),
+      el("td", {}, s.policy),
+      el("td", {}, s.frames),
+      el("td", {}, s.step),
+      el("td", { class: `action ${decisionCell(s.last_decision, "action")}` }, decisionCell(s.last_decision, "action")),
+      el("td", {}, decisionCell(s.last_decision, "identity")),
+      el("td", {}, decisionCell(s.last_decision, "frc")),
+      el("td", {}, s.done ? "yes" : "no"),
+      el("td", {}, `${s.expires_in_s.toFixed(0)} s`),
+      el("td", {}, el("button", { type: "button", class: "secondary", onclick: () => watch(s.session_id) }, "Watch")))));
+  } catch (error) {
+    $("#live-count").textContent = error.message;
+  }
+}
+function startLive() {
+  stopLive();
+  refreshLive();
+  liveTimer = setInterval(refreshLive, 2000);
+}
+function stopLive() {
+  if (liveTimer) clearInterval(liveTimer);
+  liveTimer = null;
+}
 
 // ---- evaluation -----------------------------------------------------------------------------------------
 async function loadPlots() {

@@ -63,6 +63,12 @@ class MemorySessionStore:
         with self._lock:
             return self._live(session_id, self._clock())
 
+    def ids(self, *, limit: int) -> list[str]:
+        with self._lock:
+            self._purge(self._clock())
+            newest = sorted(self._records.values(), key=lambda r: r.created_at, reverse=True)
+            return [r.id for r in newest[:limit]]
+
     def update(self, *, record: SessionRecord, expected_version: int) -> SessionRecord:
         with self._lock:
             now = self._clock()

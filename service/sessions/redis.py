@@ -215,6 +215,16 @@ class RedisSessionStore:
         with self._translated():
             return sum(1 for _ in self._client.scan_iter(match=pattern, count=1000))
 
+    def ids(self, *, limit: int) -> list[str]:
+        pattern = _glob_escape(self._prefix) + "*"
+        found: list[str] = []
+        with self._translated():
+            for key in self._client.scan_iter(match=pattern, count=1000):
+                found.append((key.decode() if isinstance(key, bytes) else str(key))[len(self._prefix) :])
+                if len(found) >= limit:
+                    break
+        return found
+
     def close(self) -> None:
         """Close the connection pool. Idempotent."""
         if not self._closed:

@@ -125,7 +125,7 @@ def test_sessions_page_shows_decisions_and_synthesized_views(
         headers=operator,
     )
     p.goto(f"{live.url}/console/#sessions")
-    _use_key(page, live.robot_key)
+    _use_key(page, live.operator_key)  # an operator may drive a session too, and may list them all
     p.set_input_files("#session-file", str(fixture_image("person03143+0-45.jpg")))
     p.click("#session-form button[type=submit]")
     p.wait_for_selector("#session-table tbody tr td.action")
@@ -136,9 +136,12 @@ def test_sessions_page_shows_decisions_and_synthesized_views(
         p.set_input_files("#session-file", str(fixture_image("person03144+0-30.jpg")))
         p.click("#session-form button[type=submit]")
         p.wait_for_function("() => document.querySelectorAll('#session-table tbody tr').length === 2")
-    p.fill("#watch-id", session_id)
-    p.click("#watch-form button[type=submit]")
+    # The live list (refreshed every 2 s) shows it; "Watch" follows it.
+    row = p.locator("#live-table tbody tr", has_text=session_id)
+    row.wait_for()
+    row.locator("button:has-text('Watch')").click()
     p.wait_for_selector("#watch-state:has-text('last_decision')")
+    assert p.input_value("#watch-id") == session_id
     screenshot(p, "sessions", tmp_path)
     p.click("#watch-stop")
     assert page.outside == []

@@ -16,6 +16,7 @@ from service.api.security import require_role
 from service.auth import Role
 from service.next_move import NextMoveRequest, NextMoveService
 from service.recognition import Score
+from service.sessions import SessionRecord
 
 router = APIRouter(prefix="/v1", tags=["active"], dependencies=[Depends(require_role(Role.robot))])
 
@@ -106,7 +107,10 @@ async def next_move(request: Request, core: CoreDep, metrics: MetricsDep) -> Nex
 @router.get("/sessions/{session_id}", summary="A session's state")
 def get_session(session_id: str, core: CoreDep) -> SessionPublic:
     """Frames and moves so far, the last decision, and how long until it expires (404 `session_expired`)."""
-    record = core.sessions.get(session_id=session_id)
+    return session_public(core.sessions.get(session_id=session_id))
+
+
+def session_public(record: SessionRecord) -> SessionPublic:
     state = record.state
     return SessionPublic(
         session_id=record.id,

@@ -31,6 +31,7 @@ ENDPOINTS: list[tuple[str, str, dict[str, object], str | None]] = [
     ("POST", "/v1/verify", {"files": IMAGE, "data": {"person_id": "none"}}, "robot"),
     ("POST", "/v1/synthesize", {"files": IMAGE}, "robot"),
     ("POST", "/v1/next-move", {"files": IMAGE}, "robot"),
+    ("GET", "/v1/sessions", {}, "operator"),
     ("GET", "/v1/sessions/none", {}, "robot"),
     ("DELETE", "/v1/sessions/none", {}, "robot"),
     ("GET", "/v1/persons", {}, "operator"),

@@ -91,6 +91,14 @@ def test_delete_and_count(store: SessionStore) -> None:
         store.delete(session_id="s1")
 
 
+def test_ids_lists_live_sessions_up_to_a_limit(store: SessionStore) -> None:
+    made = {store.create(record=record(f"list-{i}")).id for i in range(3)}
+    assert made <= set(store.ids(limit=100))
+    assert len(store.ids(limit=2)) == 2
+    store.delete(session_id="list-0")
+    assert "list-0" not in store.ids(limit=100)
+
+
 def test_sessions_expire_after_ttl(make_store: MakeStore) -> None:
     store = make_store(0.2)
     store.create(record=record())
