@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -64,11 +63,11 @@ def enroll_face(core: Core, *, person_id: str, data: bytes, media_type: str | No
         NoFace / TooManyFaces: the image does not show exactly one face (422, with the count).
     """
     core.gallery.get_person(person_id=person_id)
-    # The same bytes twice add no information (and would weigh one photo double): refused before any
-    # model runs. Two concurrent uploads of one image can both pass; that costs a redundant sample only.
-    existing = core.gallery.face_with_digest(
-        person_id=person_id, image_digest=hashlib.sha256(data).hexdigest()
-    )
+    image = core.decode(data, media_type=media_type)
+    # The same bytes twice add no information (and would weigh one photo double): refused once the upload
+    # is known to be a valid image, before any model runs. Two concurrent uploads of one image can both
+    # pass; that costs a redundant sample only.
+    existing = core.gallery.face_with_digest(person_id=person_id, image_digest=image.sha256)
     if existing is not None:
         raise DuplicateFace(
             f"person {person_id!r} already has this image (face {existing.id!r})",
@@ -81,7 +80,6 @@ def enroll_face(core: Core, *, person_id: str, data: bytes, media_type: str | No
                 }
             },
         )
-    image = core.decode(data, media_type=media_type)
     face = single_face(core.pipeline, image.pixels)
     sample = core.gallery.add_face(
         person_id=person_id,

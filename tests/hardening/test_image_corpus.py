@@ -156,15 +156,22 @@ def test_corpus_rounds_keep_memory_bounded_and_the_gallery_intact(api: TestClien
                 faces += route.name == "enroll" and got is Expect.FACE
         return faces
 
+    def clear_target() -> None:
+        # The same image twice is refused as a duplicate (409) before decoding; each round starts from an
+        # empty target so every round decodes and enrols the whole corpus again.
+        for face in api.get(f"/v1/persons/{target}/faces").json()["items"]:
+            assert api.delete(f"/v1/persons/{target}/faces/{face['id']}").status_code == 204
+
     # Warm-up round: model arenas, decoder and allocator caches reach their working size.
-    enrolled = run_corpus(lambda route, entry: route.post(api, target, **multipart(entry)))
+    run_corpus(lambda route, entry: route.post(api, target, **multipart(entry)))
     start = rss_mb()
     for _ in range(ROUNDS):
-        enrolled += run_corpus(lambda route, entry: route.post(api, target, **multipart(entry)))
+        clear_target()
+        enrolled = run_corpus(lambda route, entry: route.post(api, target, **multipart(entry)))
     growth = rss_mb() - start
     assert growth < MAX_RSS_GROWTH_MB, f"RSS grew {growth:.1f} MB over {ROUNDS} rounds of the corpus"
 
-    # Nothing stored before was lost or changed; the corpus faces all landed on the target.
+    # Nothing stored before was lost or changed; the last round's corpus faces all landed on the target.
     assert api.get("/v1/persons").json()["total"] == persons_before
     assert api.get(f"/v1/persons/{target}").json()["face_count"] == enrolled
     for person_id, image in known.items():
