@@ -31,6 +31,8 @@ WORK=$(mktemp -d /tmp/activeface-container.XXXXXX)
 cleanup() {
   podman rm -f "$NAME" >/dev/null 2>&1 || true
   podman volume rm -f "$NAME-data" >/dev/null 2>&1 || true
+  # The built image (~730 MB) is not kept; the debootstrapped base is, for the next run.
+  podman rmi -f "$TAG" >/dev/null 2>&1 || true
   rm -rf "$WORK"
 }
 trap cleanup EXIT
