@@ -41,6 +41,7 @@ from service.api.schemas import (
     RecognizeResponse,
     SessionPublic,
     SynthesizeResponse,
+    VerifyResponse,
 )
 
 __all__ = ["DEFAULT_BASE_URL", "ActiveFaceClient", "AsyncActiveFaceClient", "AuthScheme"]
@@ -203,6 +204,24 @@ class _Endpoints:
         # A pure computation over the frame: safe to replay.
         return _Call(
             "POST", "/v1/recognize", _model(RecognizeResponse), retry=True, files=_image_files(image)
+        )
+
+    @staticmethod
+    def verify(image: ImageInput, image2: ImageInput | None, person_id: str | None) -> _Call[VerifyResponse]:
+        if (image2 is None) == (person_id is None):
+            raise ValueError("give exactly one of image2 and person_id")
+        files = _image_files(image)
+        if image2 is not None:
+            second = image_upload(image2)
+            files["image2"] = (second.filename, second.data, second.media_type)
+        # A pure comparison: safe to replay.
+        return _Call(
+            "POST",
+            "/v1/verify",
+            _model(VerifyResponse),
+            retry=True,
+            files=files,
+            data=_form({"person_id": person_id}),
         )
 
     @staticmethod
@@ -577,6 +596,12 @@ class ActiveFaceClient(_BaseClient):
         """``POST /v1/recognize``: every face, largest first, with identity, distance and FRC."""
         return self._send(_Endpoints.recognize(image))
 
+    def verify(
+        self, image: ImageInput, *, image2: ImageInput | None = None, person_id: str | None = None
+    ) -> VerifyResponse:
+        """``POST /v1/verify``: is ``image``'s face the same person as ``image2``'s, or as ``person_id``?"""
+        return self._send(_Endpoints.verify(image, image2, person_id))
+
     def synthesize(
         self,
         image: ImageInput,
@@ -743,6 +768,11 @@ class AsyncActiveFaceClient(_BaseClient):
 
     async def recognize(self, image: ImageInput) -> RecognizeResponse:
         return await self._send(_Endpoints.recognize(image))
+
+    async def verify(
+        self, image: ImageInput, *, image2: ImageInput | None = None, person_id: str | None = None
+    ) -> VerifyResponse:
+        return await self._send(_Endpoints.verify(image, image2, person_id))
 
     async def synthesize(
         self,

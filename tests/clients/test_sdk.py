@@ -171,6 +171,23 @@ def test_synthesize_next_move_and_sessions(sdk: ActiveFaceClient) -> None:
         sdk.next_move(FRONT, policy="no-such-policy")
 
 
+def test_verify_against_an_image_or_a_person(sdk: ActiveFaceClient) -> None:
+    same = sdk.verify(FRONT, image2=FRONT_2)
+    assert same.same_person and same.reference.kind == "image" and 0 < same.frc <= 1
+    other = sdk.verify(FRONT, image2=fixture_image("person02146+0+0.jpg"))
+    assert not other.same_person and other.frc == 0.0
+    person = sdk.create_person("person01")
+    sdk.add_face(person.id, FRONT)
+    known = sdk.verify(FRONT_2, person_id=person.id)
+    assert known.same_person and known.reference.person_id == person.id
+    with pytest.raises(ValueError, match="exactly one"):
+        sdk.verify(FRONT)
+    # The same photo twice is refused with the sample it duplicates.
+    with pytest.raises(Conflict) as duplicate:
+        sdk.add_face(person.id, FRONT)
+    assert duplicate.value.code == "duplicate_face"
+
+
 def test_closed_client_refuses(client: TestClient) -> None:
     sdk = ActiveFaceClient("http://testserver", http_client=client)
     sdk.close()
