@@ -89,8 +89,10 @@ def live(
 def browser() -> Iterator[Any]:
     sync_playwright = _browser_or_skip()
     with sync_playwright() as playwright:
-        # --no-sandbox: CI runs as root, where Chromium's sandbox cannot start.
-        launched = playwright.chromium.launch(executable_path=CHROMIUM, headless=True, args=["--no-sandbox"])
+        # --no-sandbox: CI runs as root, where Chromium's sandbox cannot start. The fake media flags give
+        # getUserMedia a synthetic camera (a test pattern) without a permission prompt.
+        args = ["--no-sandbox", "--use-fake-device-for-media-stream", "--use-fake-ui-for-media-stream"]
+        launched = playwright.chromium.launch(executable_path=CHROMIUM, headless=True, args=args)
         yield launched
         launched.close()
 

@@ -153,3 +153,21 @@ def test_evaluation_page_shows_the_plots(page: Page, live: LiveServer, tmp_path:
     p.wait_for_selector(".plot img")
     p.wait_for_function("() => [...document.querySelectorAll('.plot img')].every(i => i.naturalWidth > 0)")
     screenshot(p, "evaluation", tmp_path)
+
+
+def test_camera_enrolment_sends_the_captured_frame(page: Page, live: LiveServer) -> None:
+    # Chromium's fake camera shows a test pattern, not a face: the captured frame reaches the API, which
+    # answers no_face, and the console says so. (A real webcam in front of a person enrols them.)
+    p = page.page
+    operator = {"X-API-Key": live.operator_key}
+    httpx.post(f"{live.url}/v1/persons", json={"name": "Camera Subject"}, headers=operator)
+    p.goto(f"{live.url}/console/#persons")
+    _use_key(page, live.operator_key)
+    card = p.locator("li.person", has_text="Camera Subject")
+    card.locator("button:has-text('Camera')").click()
+    p.wait_for_selector("#camera-panel:not([hidden])")
+    p.wait_for_function("() => document.querySelector('#camera-video').videoWidth > 0")
+    p.click("#camera-capture")
+    p.wait_for_selector("#message.error:has-text('no_face')")
+    p.click("#camera-close")
+    assert p.locator("#camera-panel").is_hidden()
