@@ -370,6 +370,26 @@ class Gallery:
             raise face_not_found(face_id, person_id=person_id)
         return face
 
+    def face_with_digest(self, *, person_id: str, image_digest: str) -> FaceSample | None:
+        """The person's sample enrolled from exactly these bytes (SHA-256 hex), if any."""
+        self._check_open()
+        faces = self._store.list_faces(person_id=person_id)
+        return next((face for face in faces if face.image_digest == image_digest), None)
+
+    def get_face_image(self, *, person_id: str, face_id: str) -> bytes:
+        """The enrolled image bytes of one sample of one person.
+
+        ``FaceNotFound`` also when the face belongs to someone else, or was stored without its image.
+        """
+        face = self.get_face(person_id=person_id, face_id=face_id)
+        image = self._store.get_face_image(face_id=face.id)
+        if image is None:
+            raise FaceNotFound(
+                f"face {face_id!r} was enrolled without keeping its image",
+                detail={"face_id": face_id, "has_image": False},
+            )
+        return image
+
     def delete_face(self, *, person_id: str, face_id: str) -> None:
         """Delete one sample; it matches no search that starts afterwards."""
         with self._writing():

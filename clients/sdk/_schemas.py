@@ -27,9 +27,13 @@ __all__ = [
     "PosePublic",
     "RecognizeResponse",
     "RecognizedFacePublic",
+    "RootPublic",
     "SessionPublic",
+    "SessionsPublic",
     "SynthesizeResponse",
     "SynthesizedViewPublic",
+    "VerifyReferencePublic",
+    "VerifyResponse",
     "ViewFRCPublic",
 ]
 
@@ -150,6 +154,15 @@ class RecognizedFacePublic(_Model):
     frc: float = Field(description="1 - distance / threshold, clamped to [0, 1]; 0 when unknown.")
 
 
+class RootPublic(_Model):
+    service: str
+    version: str
+    console: str
+    docs: str
+    redoc: str
+    openapi: str
+
+
 class SessionPublic(_Model):
     session_id: str
     policy: str
@@ -161,6 +174,11 @@ class SessionPublic(_Model):
     seq: int = Field(description="Frames applied so far (the seq of the last one).")
     expires_in_s: float
     last_decision: dict[str, Any] | None
+
+
+class SessionsPublic(_Model):
+    items: list[SessionPublic]
+    total: int = Field(description="Live sessions in all (items holds at most `limit`).")
 
 
 class SynthesizeResponse(_Model):
@@ -183,6 +201,27 @@ class SynthesizedViewPublic(_Model):
     frc: float | None = Field(default=None, description="Present when recognize=true.")
 
 
+class VerifyReferencePublic(_Model):
+    """What the probe was compared with: a second image's face, or an enrolled person's nearest sample."""
+
+    kind: str = Field(description="image | person")
+    box: list[float] | None = Field(default=None, description="[x, y, w, h] of the reference image's face.")
+    person_id: str | None = None
+    name: str | None = None
+    face_id: str | None = Field(default=None, description="The person's sample nearest the probe.")
+
+
+class VerifyResponse(_Model):
+    same_person: bool = Field(description="distance < threshold (the recognition threshold).")
+    distance: float = Field(description="L2 distance between the unit embeddings.")
+    frc: float = Field(description="1 - distance / threshold, clamped to [0, 1], as in /v1/recognize.")
+    threshold: float
+    face: RecognizedFacePublic = Field(description="The probe's largest face (identity: the reference's).")
+    faces_in_image: int = Field(description="Faces found in the probe; the largest is compared.")
+    reference: VerifyReferencePublic
+    timings_ms: dict[str, float]
+
+
 class ViewFRCPublic(_Model):
     yaw_delta: float
     frc: float
@@ -202,7 +241,11 @@ PersonsPublic.model_rebuild()
 PosePublic.model_rebuild()
 RecognizeResponse.model_rebuild()
 RecognizedFacePublic.model_rebuild()
+RootPublic.model_rebuild()
 SessionPublic.model_rebuild()
+SessionsPublic.model_rebuild()
 SynthesizeResponse.model_rebuild()
 SynthesizedViewPublic.model_rebuild()
+VerifyReferencePublic.model_rebuild()
+VerifyResponse.model_rebuild()
 ViewFRCPublic.model_rebuild()

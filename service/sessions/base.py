@@ -72,6 +72,10 @@ class SessionStore(Protocol):
         """Live sessions (expired ones are not counted)."""
         ...
 
+    def ids(self, *, limit: int) -> list[str]:
+        """Up to ``limit`` live session ids (for the console's list; the order is the backend's)."""
+        ...
+
     def close(self) -> None: ...
 
 

@@ -11,7 +11,6 @@ from starlette.concurrency import run_in_threadpool
 from common.errors import Unprocessable
 from service.active import Identity
 from service.api.deps import CoreDep, MetricsDep
-from service.api.errors import ERROR_RESPONSES
 from service.api.frames import (
     MAX_ANGLE_DEG,
     bool_field,
@@ -28,11 +27,9 @@ from service.auth import Role
 from service.next_move import NextMoveRequest, NextMoveResult, NextMoveService
 from service.observability import Metrics
 from service.recognition import Score
-from service.sessions import owned
+from service.sessions import SessionRecord, owned
 
-router = APIRouter(
-    prefix="/v1", tags=["active"], responses=ERROR_RESPONSES, dependencies=[Depends(require_role(Role.robot))]
-)
+router = APIRouter(prefix="/v1", tags=["active"], dependencies=[Depends(require_role(Role.robot))])
 
 _FIELDS = {
     "session_id": {"type": "string", "description": "Omit on the first frame: a session is started."},
@@ -130,8 +127,13 @@ def _response(result: NextMoveResult, metrics: Metrics) -> NextMoveResponse:
     openapi_extra=frame_openapi(_FIELDS),
     response_model=NextMoveResponse,
     responses={200: {"headers": {"Idempotent-Replay": {"schema": {"type": "string", "enum": ["true"]}}}}},
+    summary="One robot frame in, the next move out",
 )
 async def next_move(request: Request, core: CoreDep, metrics: MetricsDep, principal: Caller) -> JSONResponse:
+    """The first frame (no `session_id`) starts a session; send each next frame with that `session_id`,
+    its `seq` and `moved_deg` (the observed-yaw change actually made) or `moved=false` if the robot could
+    not move. Turn `yaw_change_deg` into a move on a circle around the person (README, robot
+    integration); stop when `done` is true: `identity` / `frc` are then the best REAL frame's."""
     frame = await read_frame(request, max_bytes=core.settings.max_upload_bytes)
     move = _request(frame.fields, frame.data, frame.media_type, owner=principal.key_id)
     service = NextMoveService(core=core, sessions=core.sessions)
@@ -142,9 +144,14 @@ async def next_move(request: Request, core: CoreDep, metrics: MetricsDep, princi
     return JSONResponse(outcome.reply, headers=headers)
 
 
-@router.get("/sessions/{session_id}")
+@router.get("/sessions/{session_id}", summary="A session's state")
 def get_session(session_id: str, core: CoreDep, principal: Caller) -> SessionPublic:
-    record = owned(core.sessions.get(session_id=session_id), key_id=principal.key_id)
+    """Frames and moves so far, the last decision, and how long until it expires (404 `session_expired`;
+    also 404 for a session another key started)."""
+    return session_public(owned(core.sessions.get(session_id=session_id), key_id=principal.key_id))
+
+
+def session_public(record: SessionRecord) -> SessionPublic:
     state = record.state
     return SessionPublic(
         session_id=record.id,
@@ -160,8 +167,9 @@ def get_session(session_id: str, core: CoreDep, principal: Caller) -> SessionPub
     )
 
 
-@router.delete("/sessions/{session_id}", status_code=status.HTTP_204_NO_CONTENT)
+@router.delete("/sessions/{session_id}", status_code=status.HTTP_204_NO_CONTENT, summary="End a session")
 def delete_session(session_id: str, core: CoreDep, principal: Caller) -> Response:
+    """Forget the session now instead of at its TTL (404 for a session another key started)."""
     owned(core.sessions.get(session_id=session_id), key_id=principal.key_id)
     core.sessions.delete(session_id=session_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -8,7 +8,6 @@ from fastapi import APIRouter, Depends, Request
 from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import CoreDep, MetricsDep
-from service.api.errors import ERROR_RESPONSES
 from service.api.frames import FRAME_OPENAPI, read_frame
 from service.api.schemas import IdentityPublic, PosePublic, RecognizedFacePublic, RecognizeResponse
 from service.api.security import require_role
@@ -19,7 +18,6 @@ from service.vision.pipeline import AnalyzedFace
 router = APIRouter(
     prefix="/v1",
     tags=["recognition"],
-    responses=ERROR_RESPONSES,
     dependencies=[Depends(require_role(Role.robot))],
 )
 
@@ -41,8 +39,10 @@ def recognized_public(face: AnalyzedFace, score: Score) -> RecognizedFacePublic:
     )
 
 
-@router.post("/recognize", openapi_extra=FRAME_OPENAPI)
+@router.post("/recognize", openapi_extra=FRAME_OPENAPI, summary="Recognize every face of a frame (1:N)")
 async def recognize(request: Request, core: CoreDep, metrics: MetricsDep) -> RecognizeResponse:
+    """Every face, largest first: box, 5 landmarks, detection score, head pose, the nearest enrolled
+    person within the threshold (or `null`), its distance and FRC = 1 − distance / threshold."""
     settings = core.settings
     frame = await read_frame(request, max_bytes=settings.max_upload_bytes)
 
