@@ -60,12 +60,15 @@ def live(
     tmp_path_factory: pytest.TempPathFactory, pipeline: VisionPipeline, model_cache: Path
 ) -> Iterator[LiveServer]:
     keys = {"operator": generate_key(), "robot": generate_key()}
+    # An `activeface eval` output folder: the evaluation plot the README shows (out/eval is not in git).
+    eval_dir = tmp_path_factory.mktemp("eval")
+    shutil.copy(REPO / "docs" / "accuracy_vs_n_c.png", eval_dir / "accuracy_vs_n_c.png")
     settings = Settings(
         data_dir=tmp_path_factory.mktemp("browser"),
         model_cache_dir=model_cache,
         threads=1,
         api_keys=[hash_key_line(key_id=f"{role}-1", role=role, key=key) for role, key in keys.items()],
-        console_eval_dir=REPO / "docs",
+        console_eval_dir=eval_dir,
     )
     core = build_core(settings, pipeline=pipeline)
     sock = socket.socket()
