@@ -58,11 +58,12 @@ class PersonBase(BaseModel):
 
 
 class PersonCreate(PersonBase):
-    model_config = ConfigDict(extra="forbid")
+    # The request tests/service/api/test_openapi.py records the example answer with.
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"name": "person01"}]})
 
 
 class PersonUpdate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"metadata": {"badge": 7}}]})
     name: str | None = Field(default=None, min_length=1, max_length=200)
     metadata: dict[str, Any] | None = None
 
