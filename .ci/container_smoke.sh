@@ -14,7 +14,8 @@ REPO=$PWD
 PY=${PY:-.venv/bin/python}
 TAG=localhost/activeface:smoke
 BASE=localhost/activeface-base:bookworm-minbase
-PORT=${ACTIVEFACE_SMOKE_PORT:-18089}
+# A free loopback port unless one is given.
+PORT=${ACTIVEFACE_SMOKE_PORT:-$("$PY" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')}
 # /data: a named volume (podman copies the image's app:app ownership into it; a tmpfs here comes up root's).
 NAME=activeface-smoke-$$
 started=$(date +%s)
