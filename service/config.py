@@ -44,7 +44,11 @@ class Settings(BaseSettings):
     # Keep the uploaded enrollment bytes so the gallery can be re-embedded by a new model.
     store_face_images: bool = True
 
-    detector_score_threshold: float = Field(0.8, ge=0.0, le=1.0)
+    # Detector operating point (issue 9), chosen by `bench/detector.py` from recall on Pointing'04 series 1
+    # and its degraded copies and false positives on face-free images: faces scoring >= the score
+    # threshold, or, in a frame where none does, those scoring >= the fallback (a second, lower pass).
+    detector_score_threshold: float = Field(0.7, ge=0.0, le=1.0)
+    detector_fallback_threshold: float = Field(0.55, ge=0.0, le=1.0)
     detector_max_side: int = Field(640, ge=64, le=4096)
     min_face_size: int = Field(16, ge=1)
     max_faces: int = Field(16, ge=1, le=256)
@@ -87,6 +91,12 @@ class Settings(BaseSettings):
     @classmethod
     def _expand(cls, value: Path | None) -> Path | None:
         return value.expanduser() if value is not None else None
+
+    @model_validator(mode="after")
+    def _fallback_below_primary(self) -> Settings:
+        if self.detector_fallback_threshold > self.detector_score_threshold:
+            raise ValueError("detector_fallback_threshold must not exceed detector_score_threshold")
+        return self
 
     @model_validator(mode="after")
     def _refuse_unsafe(self) -> Settings:

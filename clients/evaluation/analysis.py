@@ -160,7 +160,7 @@ class AnalysisCache:
         parts = (
             f"v{CACHE_VERSION}",
             pipeline.embedder.fingerprint,
-            f"{det.score_threshold}|{det.max_side}|{det.min_face_size}",
+            f"{det.score_threshold}|{det.fallback_threshold}|{det.max_side}|{det.min_face_size}",
             f"scale={scale}",
             f"synth={synthesizer}",
             vision_code_digest(),

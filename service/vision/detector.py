@@ -26,13 +26,17 @@ class YuNetDetector:
 
     Usage::
 
-        detector = YuNetDetector(model_path, score_threshold=0.8)
+        detector = YuNetDetector(model_path, score_threshold=0.8, fallback_threshold=0.5)
         detector.prepare(threads=1)
         faces = detector.infer(image_bgr)  # tuple[Detection, ...], largest first
 
     Args:
         path: converted ONNX file (see :mod:`service.vision.models`).
         score_threshold: minimum ``sqrt(cls * obj)`` score.
+        fallback_threshold: in a frame where no face reaches ``score_threshold``, the faces scoring at
+            least this are returned instead (a second, lower-threshold pass; it costs no second
+            inference). None or equal to ``score_threshold`` = one threshold. Choosing both from
+            measured recall and false positives: ``bench/detector.py``.
         nms_threshold: IoU above which the lower-scoring box is suppressed.
         max_side: frames are resized so their long side is at most this many pixels before inference.
         min_face_size: faces whose shorter box side is below this (in original pixels) are dropped.
@@ -46,6 +50,7 @@ class YuNetDetector:
         path: Path,
         *,
         score_threshold: float = 0.8,
+        fallback_threshold: float | None = None,
         nms_threshold: float = 0.3,
         max_side: int = 640,
         min_face_size: int = 16,
@@ -54,10 +59,13 @@ class YuNetDetector:
     ) -> None:
         if not 0.0 <= score_threshold <= 1.0:
             raise ValueError("score_threshold must be in [0, 1]")
+        if fallback_threshold is not None and not 0.0 <= fallback_threshold <= score_threshold:
+            raise ValueError("fallback_threshold must be in [0, score_threshold]")
         if max_side < 32:
             raise ValueError("max_side must be at least 32")
         self._path = path
         self.score_threshold = score_threshold
+        self.fallback_threshold = score_threshold if fallback_threshold is None else fallback_threshold
         self.nms_threshold = nms_threshold
         self.max_side = max_side
         self.min_face_size = min_face_size
@@ -94,13 +102,17 @@ class YuNetDetector:
         self, outputs: dict[str, np.ndarray], blob_width: int, scale: float
     ) -> tuple[Detection, ...]:
         pw = blob_width
+        # Decode and suppress once at the lower threshold: greedy NMS only lets a higher-scoring box
+        # suppress a lower one, so keeping the survivors >= score_threshold afterwards gives exactly
+        # what a pass at score_threshold alone would.
+        floor = self.fallback_threshold
         boxes, landmarks, scores = [], [], []
         for stride in _STRIDES:
             cols = pw // stride
             cls = np.clip(outputs[f"cls_{stride}"].reshape(-1), 0.0, 1.0)
             obj = np.clip(outputs[f"obj_{stride}"].reshape(-1), 0.0, 1.0)
             score = np.sqrt(cls * obj)
-            keep = np.nonzero(score >= self.score_threshold)[0]
+            keep = np.nonzero(score >= floor)[0]
             if keep.size == 0:
                 continue
             bbox = outputs[f"bbox_{stride}"].reshape(-1, 4)[keep]
@@ -116,9 +128,7 @@ class YuNetDetector:
         all_boxes = np.concatenate(boxes) / scale
         all_lms = np.concatenate(landmarks) / scale
         all_scores = np.concatenate(scores)
-        picked = cv2.dnn.NMSBoxes(
-            all_boxes.tolist(), all_scores.tolist(), self.score_threshold, self.nms_threshold
-        )
+        picked = cv2.dnn.NMSBoxes(all_boxes.tolist(), all_scores.tolist(), floor, self.nms_threshold)
         faces = [
             Detection(
                 box=(float(b[0]), float(b[1]), float(b[2]), float(b[3])),
@@ -129,6 +139,9 @@ class YuNetDetector:
             for b in (all_boxes[i],)
             if min(b[2], b[3]) >= self.min_face_size
         ]
+        confident = [f for f in faces if f.score >= self.score_threshold]
+        if confident:
+            faces = confident
         faces.sort(key=lambda f: f.area, reverse=True)
         return tuple(faces[: self.max_faces])
 

@@ -7,15 +7,20 @@ looks straight at the camera (at 640 px and f ≈ w the border is ~27° off-axis
 
 The 5 model points come from the packaged MediaPipe mesh (:mod:`service.vision.mesh`; YuNet's nose
 point is modelled 1.5 cm behind the tip, which makes raw PnP nearly unbiased up to ±45°). A plain
-5-point PnP still saturates near ±55-60° for labelled pans beyond ±60° (the far eye is hidden and YuNet
+5-point PnP still saturates near ±52-60° for labelled pans beyond ±60° (the far eye is hidden and YuNet
 places it on the visible edge), so :class:`PoseCalibration` maps the raw angles through monotone
-piecewise-linear knots fitted on Pointing'04 (see ``bench/pose.py``).
+piecewise-linear knots, and past ~45° blends in :class:`ProfileCalibration`: a score from landmark
+geometry that keeps growing after PnP has saturated (the eye and mouth widths across the face shrink
+towards a profile, the PnP residual grows), mapped to |yaw| by monotone knots. Both are fitted on
+Pointing'04 series 1 by ``bench/pose.py --fit`` and shipped as ``assets/pose_calibration.json``.
 """
 
 from __future__ import annotations
 
+import json
 import logging
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -24,14 +29,19 @@ from service.vision.mesh import FaceMesh, load_face_mesh
 from service.vision.types import Pose
 
 __all__ = [
+    "CALIBRATION_ASSET",
     "POINTING04_CALIBRATION",
     "UNCALIBRATED",
     "HeadFit",
     "HeadPoseEstimator",
     "PoseCalibration",
+    "ProfileCalibration",
+    "ProfileFeatures",
     "compose_rotation",
     "decompose_rotation",
     "line_of_sight_rotation",
+    "load_calibration",
+    "profile_features",
 ]
 
 logger = logging.getLogger(__name__)
@@ -39,6 +49,85 @@ logger = logging.getLogger(__name__)
 _FRONTAL = Pose(yaw=0.0, pitch=0.0, roll=0.0)
 # Landmark sets whose eyes are closer than this (px) carry no usable geometry.
 _MIN_EYE_DISTANCE_PX = 2.0
+_N_PROFILE_WEIGHTS = 6  # len(ProfileFeatures.vector())
+
+
+@dataclass(frozen=True, slots=True)
+class ProfileFeatures:
+    """Landmark geometry that still changes past the yaw where 5-point PnP saturates.
+
+    Widths are measured across the face (perpendicular to the eye-midpoint → mouth-midpoint axis) and
+    divided by that axis' length, so they do not depend on the face's size or in-plane roll.
+    """
+
+    abs_raw_yaw: float  # |raw PnP yaw|, degrees
+    eye_width: float  # eye-to-eye distance across the face / eye-to-mouth distance
+    mouth_width: float  # mouth-corner distance across the face / eye-to-mouth distance
+    nose_offset: float  # |nose tip - eye midpoint| across the face / eye-to-mouth distance
+    residual: float  # PnP reprojection error / eye distance (HeadFit.residual)
+
+    def vector(self) -> np.ndarray:
+        """The regressors of :class:`ProfileCalibration`, in the order of its ``weights`` (1 = bias)."""
+        return np.array(
+            [self.abs_raw_yaw, self.eye_width, self.mouth_width, self.nose_offset, self.residual, 1.0]
+        )
+
+
+def profile_features(landmarks: np.ndarray, fit: HeadFit) -> ProfileFeatures | None:
+    """The :class:`ProfileFeatures` of 5 YuNet landmarks and their PnP fit; None when degenerate."""
+    points = np.asarray(landmarks, np.float64)
+    eye_mid = (points[0] + points[1]) / 2.0
+    mouth_mid = (points[3] + points[4]) / 2.0
+    axis = mouth_mid - eye_mid
+    height = float(np.linalg.norm(axis))
+    if not np.isfinite(height) or height < _MIN_EYE_DISTANCE_PX:
+        return None
+    across = np.array([axis[1], -axis[0]]) / height
+    return ProfileFeatures(
+        abs_raw_yaw=abs(fit.raw_pose.yaw),
+        eye_width=abs(float((points[1] - points[0]) @ across)) / height,
+        mouth_width=abs(float((points[4] - points[3]) @ across)) / height,
+        nose_offset=abs(float((points[2] - eye_mid) @ across)) / height,
+        residual=fit.residual,
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class ProfileCalibration:
+    """|yaw| from :class:`ProfileFeatures` where PnP saturates, blended in above ``blend_deg[0]``.
+
+    ``score = weights · ProfileFeatures.vector()`` (a least-squares fit of |yaw| on series 1 faces with
+    |yaw| ≥ 45), then monotone knots ``score_knots → yaw_knots`` (the
+    median score per labelled |yaw|), clamped at the ends. The calibrated PnP |yaw| ``p`` and this
+    estimate ``g`` are mixed with weight ``clip((max(p, g) - lo) / (hi - lo), 0, 1)`` on ``g``: below
+    ``lo`` the PnP calibration alone decides (it is the more accurate there), above ``hi`` the profile
+    estimate alone.
+    """
+
+    weights: tuple[float, ...]
+    score_knots: tuple[float, ...]
+    yaw_knots: tuple[float, ...]
+    blend_deg: tuple[float, float] = (40.0, 60.0)
+
+    def __post_init__(self) -> None:
+        if len(self.weights) != _N_PROFILE_WEIGHTS or not all(np.isfinite(self.weights)):
+            raise ValueError(f"profile weights need {_N_PROFILE_WEIGHTS} finite values")
+        if len(self.score_knots) != len(self.yaw_knots) or len(self.score_knots) < 2:
+            raise ValueError("profile knots need matching tuples of length >= 2")
+        if np.any(np.diff(self.score_knots) <= 0) or np.any(np.diff(self.yaw_knots) < 0):
+            raise ValueError("profile knots must be increasing (the map is monotone)")
+        if not 0.0 <= self.blend_deg[0] < self.blend_deg[1] <= 90.0:
+            raise ValueError("blend_deg must be 0 <= lo < hi <= 90")
+
+    def abs_yaw(self, features: ProfileFeatures) -> float:
+        score = float(np.dot(self.weights, features.vector()))
+        return float(np.interp(score, self.score_knots, self.yaw_knots))
+
+    def blend(self, calibrated_abs_yaw: float, features: ProfileFeatures) -> float:
+        profile = self.abs_yaw(features)
+        lo, hi = self.blend_deg
+        weight = float(np.clip((max(calibrated_abs_yaw, profile) - lo) / (hi - lo), 0.0, 1.0))
+        return (1.0 - weight) * calibrated_abs_yaw + weight * profile
 
 
 @dataclass(frozen=True, slots=True)
@@ -59,6 +148,7 @@ class PoseCalibration:
     yaw_deg: tuple[float, ...] = (0.0, 90.0)
     pitch_raw: tuple[float, ...] = (-90.0, 90.0)
     pitch_deg: tuple[float, ...] = (-90.0, 90.0)
+    profile: ProfileCalibration | None = field(default=None, compare=True)
 
     def __post_init__(self) -> None:
         for raw, deg in ((self.yaw_raw, self.yaw_deg), (self.pitch_raw, self.pitch_deg)):
@@ -75,28 +165,80 @@ class PoseCalibration:
     def pitch(self, raw_pitch: float) -> float:
         return float(np.interp(raw_pitch, self.pitch_raw, self.pitch_deg))
 
-    def apply(self, raw: Pose) -> Pose:
-        return Pose(yaw=self.yaw(raw.yaw), pitch=self.pitch(raw.pitch), roll=raw.roll)
+    def apply(self, raw: Pose, features: ProfileFeatures | None = None) -> Pose:
+        """Calibrated pose; with ``features`` (and a ``profile``) |yaw| past ~45° uses the profile fit."""
+        yaw = self.yaw(raw.yaw)
+        if self.profile is not None and features is not None:
+            yaw = float(np.sign(raw.yaw)) * self.profile.blend(abs(yaw), features)
+        return Pose(yaw=yaw, pitch=self.pitch(raw.pitch), roll=raw.roll)
+
+    def to_json(self) -> dict[str, object]:
+        out: dict[str, object] = {
+            "yaw_raw": list(self.yaw_raw),
+            "yaw_deg": list(self.yaw_deg),
+            "pitch_raw": list(self.pitch_raw),
+            "pitch_deg": list(self.pitch_deg),
+        }
+        if self.profile is not None:
+            out["profile"] = {
+                "weights": list(self.profile.weights),
+                "score_knots": list(self.profile.score_knots),
+                "yaw_knots": list(self.profile.yaw_knots),
+                "blend_deg": list(self.profile.blend_deg),
+            }
+        return out
+
+    @classmethod
+    def from_json(cls, data: dict[str, object]) -> PoseCalibration:
+        def floats(value: object) -> tuple[float, ...]:
+            if not isinstance(value, list):
+                raise ValueError(f"expected a list of numbers, got {value!r}")
+            return tuple(float(v) for v in value)
+
+        profile = data.get("profile")
+        parsed = None
+        if profile is not None:
+            if not isinstance(profile, dict):
+                raise ValueError("profile must be an object")
+            weights = floats(profile["weights"])
+            blend = floats(profile.get("blend_deg", [40.0, 60.0]))
+            if len(blend) != 2:
+                raise ValueError("profile needs 2 blend_deg values")
+            parsed = ProfileCalibration(
+                weights=weights,
+                score_knots=floats(profile["score_knots"]),
+                yaw_knots=floats(profile["yaw_knots"]),
+                blend_deg=(blend[0], blend[1]),
+            )
+        return cls(
+            yaw_raw=floats(data["yaw_raw"]),
+            yaw_deg=floats(data["yaw_deg"]),
+            pitch_raw=floats(data["pitch_raw"]),
+            pitch_deg=floats(data["pitch_deg"]),
+            profile=parsed,
+        )
 
 
 UNCALIBRATED = PoseCalibration()
 
-# Fitted by `python bench/pose.py --fit` on Pointing'04 *series 1* only (series 2 is held out for the
-# reported error), with YuNet landmarks from the shipped int8bq model and labels made signed by the
-# manifest's `nose_points_to` column. Yaw (tilt -30..+30): one knot per labelled pan, (median |raw yaw|,
-# |label|), +pan and -pan pooled so the map is odd; per-label means come out nearly unbiased. Raw PnP
-# is already close to the labels up to 45° and saturates beyond (53/58/60° for 60/75/90°), which is
-# what the last knots undo; on series 2 the mean abs error is 9.4° (raw 11.7°) over all pans, 8.1°
-# (raw 7.0°) within ±60°: the stretch beyond 45° also stretches the noise there. Pitch (|pan| <= 45,
-# tilt -60..+60): raw pitch is compressed ~3x and noisy, so it only gets a least-squares gain through 0
-# (2.06), clamped at ±60° (20.9° vs 23.9° raw); inverting per-label medians would amplify the noise
-# several-fold around frontal.
-POINTING04_CALIBRATION = PoseCalibration(
-    yaw_raw=(0.0, 12.1, 27.2, 43.0, 53.4, 58.3, 60.3),
-    yaw_deg=(0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0),
-    pitch_raw=(-29.1, 29.1),
-    pitch_deg=(-60.0, 60.0),
-)
+#: The shipped calibration; ``bench/pose.py --fit --write`` rewrites it (fit on Pointing'04 series 1).
+CALIBRATION_ASSET = Path(__file__).resolve().parent / "assets" / "pose_calibration.json"
+
+
+def load_calibration(path: Path = CALIBRATION_ASSET) -> PoseCalibration:
+    """Read a calibration written by ``bench/pose.py --fit --write`` (keys as in :meth:`to_json`)."""
+    data = json.loads(path.read_text(encoding="utf-8"))
+    if not isinstance(data, dict) or "calibration" not in data:
+        raise ValueError(f"{path} is not a pose calibration file")
+    return PoseCalibration.from_json(data["calibration"])
+
+
+# Fitted by `python bench/pose.py --fit --write` on Pointing'04 *series 1* only (series 2 is held out
+# for the reported error), with the service's own detector on the shipped model; the asset records
+# how (see its "fit" entry) and docs/results/vision.md has the tables. Yaw knots: one per labelled
+# pan, (median |raw yaw|, |label|), +pan and -pan pooled so the map is odd. Pitch: raw pitch is
+# compressed ~3x and noisy, so it only gets a least-squares gain through 0, clamped at ±60°.
+POINTING04_CALIBRATION = load_calibration()
 
 
 def _rot_x(angle: float) -> np.ndarray:
@@ -246,7 +388,7 @@ class HeadPoseEstimator:
         fit = self.fit(landmarks, image_size)
         if fit is None:
             return _FRONTAL
-        return self._calibration.apply(fit.raw_pose)
+        return self._calibration.apply(fit.raw_pose, profile_features(landmarks, fit))
 
     def fit(
         self, landmarks: np.ndarray, image_size: tuple[int, int], *, fit_scale: bool = False

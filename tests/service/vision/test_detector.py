@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
 
-from service.vision.models import DETECTOR, shipped_path
+from service.config import Settings
+from service.vision.detector import YuNetDetector
+from service.vision.models import DETECTOR, prepare_model, shipped_path
 from service.vision.pipeline import VisionPipeline
-from tests.conftest import P04_FIXTURE
+from tests.conftest import FIXTURES, P04_FIXTURE
+
+FACE_FREE = FIXTURES / "face_free"
 
 
 def _iou(a: tuple[float, ...], b: np.ndarray) -> float:
@@ -19,19 +25,26 @@ def _iou(a: tuple[float, ...], b: np.ndarray) -> float:
     return inter / (a[2] * a[3] + b[2] * b[3] - inter)
 
 
-def _opencv_faces(image: np.ndarray, max_side: int) -> np.ndarray:
-    """OpenCV's detections at the size our detector runs at, mapped back to original pixels."""
+def _opencv_faces(image: np.ndarray, detector: YuNetDetector) -> np.ndarray:
+    """OpenCV's detections at the size and operating point our detector runs at, in original pixels.
+
+    The operating point: the faces scoring >= the primary threshold, or, if there are none, those
+    scoring >= the fallback.
+    """
     h, w = image.shape[:2]
-    scale = min(1.0, max_side / max(h, w))
+    scale = min(1.0, detector.max_side / max(h, w))
     if scale < 1.0:
         image = cv2.resize(image, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
     h, w = image.shape[:2]
-    det = cv2.FaceDetectorYN.create(str(shipped_path(DETECTOR)), "", (w, h), 0.8, 0.3, 5000)
+    det = cv2.FaceDetectorYN.create(
+        str(shipped_path(DETECTOR)), "", (w, h), detector.fallback_threshold, 0.3, 5000
+    )
     _, faces = det.detect(image)
     if faces is None:
         return np.zeros((0, 15), np.float32)
     faces[:, :14] /= scale
-    return faces
+    confident = faces[faces[:, 14] >= detector.score_threshold]
+    return confident if len(confident) else faces
 
 
 def _images(astronaut: np.ndarray) -> list[np.ndarray]:
@@ -47,7 +60,7 @@ def test_matches_opencv_on_real_images(pipeline: VisionPipeline, astronaut: np.n
     compared = 0
     for image in _images(astronaut):
         ours = pipeline.detector.infer(image)
-        ref = _opencv_faces(image, pipeline.detector.max_side)
+        ref = _opencv_faces(image, pipeline.detector)
         assert len(ours) == len(ref)
         for row in ref:
             best = max(ours, key=lambda f: _iou(f.box, row[:4]))
@@ -88,3 +101,68 @@ def test_faces_sorted_largest_first_and_capped(pipeline: VisionPipeline) -> None
 def test_rejects_wrong_shape(pipeline: VisionPipeline) -> None:
     with pytest.raises(ValueError):
         pipeline.detector.infer(np.zeros((10, 10), np.uint8))
+
+
+@pytest.fixture(scope="module")
+def model_file(model_cache: Path) -> Path:
+    return prepare_model(DETECTOR, cache_dir=model_cache)
+
+
+def _faint(image: np.ndarray) -> np.ndarray:
+    """A low-contrast, blurred copy: the face is still there but scores lower."""
+    faint = cv2.GaussianBlur(image, (0, 0), 4.0).astype(np.float32) * 0.25 + 100.0
+    return faint.astype(np.uint8)
+
+
+def _fixture_images() -> list[np.ndarray]:
+    return [cv2.imread(str(p)) for p in sorted(P04_FIXTURE.glob("*/*.jpg"))[:8]]
+
+
+def _frames() -> list[np.ndarray]:
+    images = _fixture_images()
+    frames = [*images, *(_faint(im) for im in images)]
+    frames.append(np.hstack([images[0], _faint(images[7])]))  # a clear and a faint face together
+    return frames
+
+
+def test_two_pass_equals_primary_else_fallback(model_file: Path) -> None:
+    two_pass = YuNetDetector(model_file, score_threshold=0.85, fallback_threshold=0.25, threads=1)
+    primary = YuNetDetector(model_file, score_threshold=0.85, threads=1)
+    fallback = YuNetDetector(model_file, score_threshold=0.25, threads=1)
+    used_fallback = used_primary = 0
+    for frame in _frames():
+        got = two_pass.infer(frame)
+        first = primary.infer(frame)
+        expected = first if first else fallback.infer(frame)
+        used_primary += bool(first)
+        used_fallback += bool(not first and expected)
+        assert [f.box for f in got] == [f.box for f in expected]
+        assert [f.score for f in got] == [f.score for f in expected]
+    # The fixture frames exercise both branches.
+    assert used_primary >= 3 and used_fallback >= 1
+
+
+def test_fallback_does_not_add_faint_faces_next_to_a_confident_one(model_file: Path) -> None:
+    images = _fixture_images()
+    frame = np.hstack([images[0], _faint(images[7])])
+    low = YuNetDetector(model_file, score_threshold=0.25, threads=1).infer(frame)
+    two_pass = YuNetDetector(model_file, score_threshold=0.85, fallback_threshold=0.25, threads=1).infer(frame)
+    assert len(low) > len(two_pass) >= 1
+    assert all(f.score >= 0.85 for f in two_pass)
+
+
+def test_fallback_above_primary_is_refused(model_file: Path) -> None:
+    with pytest.raises(ValueError, match="fallback_threshold"):
+        YuNetDetector(model_file, score_threshold=0.5, fallback_threshold=0.6)
+    with pytest.raises(ValueError, match="fallback"):
+        Settings(detector_score_threshold=0.5, detector_fallback_threshold=0.6)
+
+
+def test_shipped_operating_point_finds_few_faces_in_face_free_images(pipeline: VisionPipeline) -> None:
+    # tests/fixtures/face_free: 26 images with no face (README there). bench/detector.py measures the
+    # rate over crops and degradations; here the whole images at the shipped Settings: one (handwriting
+    # that looks like a face) is allowed.
+    paths = sorted(FACE_FREE.glob("*.jpg"))
+    assert len(paths) >= 20
+    hits = [p.name for p in paths if pipeline.detector.infer(cv2.imread(str(p)))]
+    assert len(hits) <= 1, hits
