@@ -30,6 +30,7 @@ lint: install
 bench: install
 	$(BIN)/python bench/pipeline.py
 	$(BIN)/python bench/pose.py
+	$(BIN)/python bench/detector.py
 	$(BIN)/python bench/synthesis.py
 	$(BIN)/python bench/synthesis_identity.py
 

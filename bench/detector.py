@@ -22,9 +22,11 @@ That is exact: greedy NMS suppresses a box only by a higher-scoring one, so the 
 scoring ≥ ``primary``, or, when there are none, those scoring ≥ ``fallback`` (the second pass).
 
 Choice (series 1 and its degraded copies only; series 2 is reported, never used):
-``fallback`` = the lowest threshold on the grid whose face-free false-positive rate is ≤ ``FP_BUDGET``;
-``primary`` = the lowest threshold ≥ ``fallback`` at which Pointing'04 frames with an off-face detection
-are ≤ ``EXTRA_BUDGET``. The printed choice is compared with the shipped ``Settings`` defaults.
+``fallback`` = the lowest threshold on the grid whose face-free false-positive rate is ≤ ``FP_BUDGET``
+(in a face-free frame the primary finds nothing, so the fallback alone sets that rate);
+``primary`` = the threshold ≥ ``fallback`` with the fewest Pointing'04 frames that carry a detection
+off the labelled head (ties: the lower one). The printed choice is compared with the ``Settings``
+defaults.
 Scans are cached in ``out/bench/`` keyed by a digest of the vision code, the degradations and this file.
 Dataset: ``$ACTIVEFACE_DATASETS/pointing04`` (default ``../shared/datasets``).
 """
@@ -64,10 +66,8 @@ from service.vision.models import DETECTOR, prepare_model  # noqa: E402
 FLOOR = 0.3
 GRID = tuple(round(v, 2) for v in np.arange(0.30, 0.951, 0.05))
 # A false face in an empty scene still has to pass the recognizer's open-set decision; a missed face
-# is a lost frame. So the fallback may spend up to 1 in 50 face-free frames, while spurious *extra*
-# faces next to a real one (which the primary threshold controls) are held to 1 in 1000 frames.
+# is a lost frame: so the lowest threshold may spend up to 1 in 50 face-free frames.
 FP_BUDGET = 0.02  # face-free frames with any detection
-EXTRA_BUDGET = 0.001  # Pointing'04 frames with a detection off the labelled head
 HELD_OUT_LIKE = "grey+tight_crop"
 CONDITIONS = (*DEGRADATIONS, HELD_OUT_LIKE)
 FACE_FREE = REPO / "tests" / "fixtures" / "face_free"
@@ -271,9 +271,8 @@ def choose(frames: Sequence[Frame]) -> tuple[float, float]:
     face_free = [f for f in frames if f.series == 0]
     train = [f for f in frames if f.series == 1]
     fallback = next((t for t in GRID if rates(face_free, t, t).extra <= FP_BUDGET), GRID[-1])
-    primary = next(
-        (t for t in GRID if t >= fallback and rates(train, t, fallback).extra <= EXTRA_BUDGET), GRID[-1]
-    )
+    candidates = [t for t in GRID if t >= fallback]
+    primary = min(candidates, key=lambda t: (rates(train, t, fallback).extra, t))
     return primary, fallback
 
 
@@ -395,7 +394,7 @@ def main() -> None:
     print(
         "Operating point chosen on series 1 + face-free frames: "
         f"primary {primary:.2f}, fallback {fallback:.2f} "
-        f"(budgets: face-free FP ≤ {_pct(FP_BUDGET)} %, off-head ≤ {_pct(EXTRA_BUDGET)} %); "
+        f"(face-free FP budget {_pct(FP_BUDGET)} %, then fewest off-head detections); "
         f"shipped Settings: {shipped[0]:.2f} → {shipped[1]:.2f}"
         + ("" if (primary, fallback) == shipped else "  ** differs from the shipped default **")
     )

@@ -47,7 +47,7 @@ class Settings(BaseSettings):
     # Detector operating point (issue 9), chosen by `bench/detector.py` from recall on Pointing'04 series 1
     # and its degraded copies and false positives on face-free images: faces scoring >= the score
     # threshold, or, in a frame where none does, those scoring >= the fallback (a second, lower pass).
-    detector_score_threshold: float = Field(0.7, ge=0.0, le=1.0)
+    detector_score_threshold: float = Field(0.75, ge=0.0, le=1.0)
     detector_fallback_threshold: float = Field(0.55, ge=0.0, le=1.0)
     detector_max_side: int = Field(640, ge=64, le=4096)
     min_face_size: int = Field(16, ge=1)

@@ -146,7 +146,8 @@ def test_fallback_does_not_add_faint_faces_next_to_a_confident_one(model_file: P
     images = _fixture_images()
     frame = np.hstack([images[0], _faint(images[7])])
     low = YuNetDetector(model_file, score_threshold=0.25, threads=1).infer(frame)
-    two_pass = YuNetDetector(model_file, score_threshold=0.85, fallback_threshold=0.25, threads=1).infer(frame)
+    detector = YuNetDetector(model_file, score_threshold=0.85, fallback_threshold=0.25, threads=1)
+    two_pass = detector.infer(frame)
     assert len(low) > len(two_pass) >= 1
     assert all(f.score >= 0.85 for f in two_pass)
 

@@ -12,14 +12,20 @@ import numpy as np
 import pytest
 
 from service.vision.models import DETECTOR, shipped_path
+from service.vision.pipeline import VisionPipeline
 from service.vision.pose import (
+    CALIBRATION_ASSET,
     POINTING04_CALIBRATION,
     UNCALIBRATED,
     HeadPoseEstimator,
     PoseCalibration,
+    ProfileCalibration,
+    ProfileFeatures,
     compose_rotation,
     decompose_rotation,
     line_of_sight_rotation,
+    load_calibration,
+    profile_features,
 )
 from service.vision.types import Pose
 
@@ -231,3 +237,136 @@ def test_pointing04_yaw_signs_follow_nose_points_to(
         total += 1
     assert total >= 20
     assert agree / total >= 0.95
+
+
+# -- the profile fit past the PnP saturation ----------------------------------------------------
+
+
+def test_shipped_asset_is_the_default_and_round_trips() -> None:
+    assert load_calibration(CALIBRATION_ASSET) == POINTING04_CALIBRATION
+    assert POINTING04_CALIBRATION.profile is not None
+    assert PoseCalibration.from_json(POINTING04_CALIBRATION.to_json()) == POINTING04_CALIBRATION
+    assert HeadPoseEstimator().calibration == POINTING04_CALIBRATION
+
+
+def test_load_calibration_refuses_other_json(tmp_path: Path) -> None:
+    path = tmp_path / "x.json"
+    path.write_text('{"yaw_raw": [0, 1]}')
+    with pytest.raises(ValueError, match="not a pose calibration"):
+        load_calibration(path)
+
+
+def _features(abs_raw_yaw: float) -> ProfileFeatures:
+    return ProfileFeatures(
+        abs_raw_yaw=abs_raw_yaw, eye_width=0.5, mouth_width=0.4, nose_offset=0.2, residual=0.1
+    )
+
+
+# score = |raw yaw|; knots stretch 50 -> 70 and 60 -> 90.
+_PROFILE = ProfileCalibration(
+    weights=(1.0, 0.0, 0.0, 0.0, 0.0, 0.0), score_knots=(0.0, 50.0, 60.0), yaw_knots=(0.0, 70.0, 90.0)
+)
+
+
+def test_profile_blend_keeps_small_yaws_and_takes_over_past_the_blend_range() -> None:
+    # max(calibrated, profile) below 40 -> the calibrated PnP yaw alone.
+    assert _PROFILE.blend(20.0, _features(20.0)) == pytest.approx(20.0)
+    # Both past 60 -> the profile estimate alone.
+    assert _PROFILE.blend(62.0, _features(55.0)) == pytest.approx(80.0)
+    # In between, a mix: weight (max(45, 63) - 40) / 20 = 1 -> 63; (max(30, 42) - 40) / 20 = 0.1.
+    assert _PROFILE.blend(30.0, _features(30.0)) == pytest.approx(0.9 * 30.0 + 0.1 * 42.0)
+
+
+def test_profile_applies_odd_symmetrically_and_only_with_features() -> None:
+    cal = PoseCalibration(profile=_PROFILE)
+    raw = Pose(yaw=55.0, pitch=4.0, roll=-2.0)
+    mirrored = Pose(yaw=-55.0, pitch=4.0, roll=2.0)
+    assert cal.apply(raw, _features(55.0)).yaw == pytest.approx(80.0)
+    assert cal.apply(mirrored, _features(55.0)).yaw == pytest.approx(-80.0)
+    assert cal.apply(raw).yaw == pytest.approx(55.0)  # no features: the knots alone (identity here)
+
+
+def test_shipped_profile_is_monotone_in_its_score() -> None:
+    profile = POINTING04_CALIBRATION.profile
+    assert profile is not None
+    scores = np.linspace(profile.score_knots[0] - 10, profile.score_knots[-1] + 10, 200)
+    yaws = np.interp(scores, profile.score_knots, profile.yaw_knots)
+    assert np.all(np.diff(yaws) >= 0) and yaws[0] == 0.0 and yaws[-1] == 90.0
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"weights": (1.0, 0.0), "score_knots": (0.0, 1.0), "yaw_knots": (0.0, 90.0)},
+        {"weights": (1.0,) * 6, "score_knots": (0.0, 2.0, 1.0), "yaw_knots": (0.0, 45.0, 90.0)},
+        {
+            "weights": (1.0,) * 6,
+            "score_knots": (0.0, 1.0),
+            "yaw_knots": (0.0, 90.0),
+            "blend_deg": (60.0, 40.0),
+        },
+        {"weights": (float("nan"),) * 6, "score_knots": (0.0, 1.0), "yaw_knots": (0.0, 90.0)},
+    ],
+)
+def test_profile_rejects_bad_parameters(kwargs: dict[str, object]) -> None:
+    with pytest.raises(ValueError):
+        ProfileCalibration(**kwargs)  # type: ignore[arg-type]
+
+
+def test_profile_features_ignore_size_and_roll(estimator: HeadPoseEstimator) -> None:
+    points = _project(estimator, Pose(50.0, 0.0, 0.0))
+    fit = estimator.fit(points, SIZE)
+    assert fit is not None
+    base = profile_features(points, fit)
+    centre = points.mean(axis=0)
+    angle = np.radians(15.0)
+    rotation = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    moved = (points - centre) @ rotation.T * 1.7 + centre
+    other = profile_features(moved, fit)
+    assert base is not None and other is not None
+    assert other.eye_width == pytest.approx(base.eye_width, rel=1e-9)
+    assert other.mouth_width == pytest.approx(base.mouth_width, rel=1e-9)
+    assert other.nose_offset == pytest.approx(base.nose_offset, rel=1e-9)
+
+
+def test_profile_features_refuse_collapsed_landmarks(estimator: HeadPoseEstimator) -> None:
+    points = _project(estimator, Pose(10.0, 0.0, 0.0))
+    fit = estimator.fit(points, SIZE)
+    assert fit is not None
+    flat = points.copy()
+    flat[:, 1] = flat[0, 1]  # eyes, nose and mouth on one line: no eye-to-mouth axis
+    flat[3:] = flat[:2]
+    assert profile_features(flat, fit) is None
+
+
+def test_mirrored_profile_landmarks_negate_yaw_exactly(estimator: HeadPoseEstimator) -> None:
+    points = _project(estimator, Pose(70.0, 0.0, 0.0)) + np.random.default_rng(1).normal(0, 0.5, (5, 2))
+    pose = estimator.infer(points, SIZE)
+    assert pose.yaw > 45.0
+    assert estimator.infer(_mirror(points, SIZE[0]), SIZE).yaw == pytest.approx(-pose.yaw, abs=1e-6)
+
+
+@pytest.mark.dataset
+def test_pointing04_profiles_read_larger_than_60_degrees(
+    estimator: HeadPoseEstimator, pipeline: VisionPipeline
+) -> None:
+    # Issue 9's "pose past ±52°" on held-out series 2 (tilt 0 here, to keep it short; bench/pose.py has
+    # the full table): mean |yaw| at true |yaw| 90 is well above that at 60.
+    root = _pointing04()
+    with (root / "manifest.csv").open(newline="") as fh:
+        rows = [
+            r
+            for r in csv.DictReader(fh)
+            if r["series"] == "2"
+            and r["tilt_deg"] in ("-15", "0", "15")
+            and abs(int(r["pan_deg"])) in (60, 90)
+        ]
+    estimates: dict[int, list[float]] = {60: [], 90: []}
+    for row in rows:
+        image = cv2.imread(str(root / row["path"]))
+        faces = pipeline.detector.infer(image)
+        if faces:
+            yaw = estimator.infer(faces[0].landmarks, (image.shape[1], image.shape[0])).yaw
+            estimates[abs(int(row["pan_deg"]))].append(abs(yaw))
+    assert min(len(v) for v in estimates.values()) >= 80
+    assert np.mean(estimates[90]) >= np.mean(estimates[60]) + 12.0
