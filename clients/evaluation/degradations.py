@@ -43,8 +43,15 @@ import cv2
 import numpy as np
 
 __all__ = [
+    "BLUR_SIGMA",
     "DEGRADATIONS",
+    "LOW_RES_FACTOR",
     "NAMES",
+    "NOISE_SIGMA",
+    "ROLL_DEG",
+    "TIGHT_CROP_PAD",
+    "TIGHT_CROP_SIDE",
+    "TIGHT_CROP_UPSCALE",
     "Box",
     "Degradation",
     "blur",

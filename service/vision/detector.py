@@ -26,13 +26,14 @@ class YuNetDetector:
 
     Usage::
 
-        detector = YuNetDetector(model_path, score_threshold=0.8, fallback_threshold=0.5)
+        detector = YuNetDetector(model_path, score_threshold=0.75, fallback_threshold=0.55)
         detector.prepare(threads=1)
         faces = detector.infer(image_bgr)  # tuple[Detection, ...], largest first
 
     Args:
         path: converted ONNX file (see :mod:`service.vision.models`).
-        score_threshold: minimum ``sqrt(cls * obj)`` score.
+        score_threshold: minimum ``sqrt(cls * obj)`` score (no default: the service's one place for it is
+            ``Settings.detector_score_threshold``).
         fallback_threshold: in a frame where no face reaches ``score_threshold``, the faces scoring at
             least this are returned instead (a second, lower-threshold pass; it costs no second
             inference). None or equal to ``score_threshold`` = one threshold. Choosing both from
@@ -49,7 +50,7 @@ class YuNetDetector:
         self,
         path: Path,
         *,
-        score_threshold: float = 0.8,
+        score_threshold: float,
         fallback_threshold: float | None = None,
         nms_threshold: float = 0.3,
         max_side: int = 640,

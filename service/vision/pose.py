@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -97,8 +97,8 @@ class ProfileCalibration:
     """|yaw| from :class:`ProfileFeatures` where PnP saturates, blended in above ``blend_deg[0]``.
 
     ``score = weights · ProfileFeatures.vector()`` (a least-squares fit of |yaw| on series 1 faces with
-    |yaw| ≥ 45), then monotone knots ``score_knots → yaw_knots`` (the
-    median score per labelled |yaw|), clamped at the ends. The calibrated PnP |yaw| ``p`` and this
+    |yaw| ≥ 45), then monotone knots ``score_knots → yaw_knots`` (the median score per labelled
+    |yaw|), clamped at the ends. The calibrated PnP |yaw| ``p`` and this
     estimate ``g`` are mixed with weight ``clip((max(p, g) - lo) / (hi - lo), 0, 1)`` on ``g``: below
     ``lo`` the PnP calibration alone decides (it is the more accurate there), above ``hi`` the profile
     estimate alone.
@@ -136,7 +136,8 @@ class PoseCalibration:
 
     ``yaw_raw``/``yaw_deg`` are knots on ``|yaw|`` (the map is applied odd-symmetrically, so a mirrored
     face gets exactly the opposite yaw); ``pitch_raw``/``pitch_deg`` are signed knots. Beyond the end
-    knots the value is clamped to the last calibrated angle.
+    knots the value is clamped to the last calibrated angle. ``profile`` (optional) takes over |yaw|
+    where the knots saturate, given the landmarks' :class:`ProfileFeatures`.
 
     Example::
 
@@ -148,7 +149,7 @@ class PoseCalibration:
     yaw_deg: tuple[float, ...] = (0.0, 90.0)
     pitch_raw: tuple[float, ...] = (-90.0, 90.0)
     pitch_deg: tuple[float, ...] = (-90.0, 90.0)
-    profile: ProfileCalibration | None = field(default=None, compare=True)
+    profile: ProfileCalibration | None = None
 
     def __post_init__(self) -> None:
         for raw, deg in ((self.yaw_raw, self.yaw_deg), (self.pitch_raw, self.pitch_deg)):
