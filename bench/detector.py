@@ -367,7 +367,7 @@ def main() -> None:
     frames = load_or_scan(root, args.cache_dir)
     primary, fallback = choose(frames)
     settings = Settings()
-    shipped = (settings.detector_score_threshold, settings.detector_fallback_threshold)
+    shipped = (settings.detector_score_threshold, settings.detector_fallback)
     policies = {
         "0.8 (before)": (0.8, 0.8),
         "0.5": (0.5, 0.5),

@@ -86,7 +86,7 @@ def service_detector() -> YuNetDetector:
     return YuNetDetector(
         prepare_model(DETECTOR, cache_dir=settings.models_dir),
         score_threshold=settings.detector_score_threshold,
-        fallback_threshold=settings.detector_fallback_threshold,
+        fallback_threshold=settings.detector_fallback,
         max_side=settings.detector_max_side,
         min_face_size=settings.min_face_size,
         threads=1,

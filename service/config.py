@@ -47,6 +47,7 @@ class Settings(BaseSettings):
     # Detector operating point (issue 9), chosen by `bench/detector.py` from recall on Pointing'04 series 1
     # and its degraded copies and false positives on face-free images: faces scoring >= the score
     # threshold, or, in a frame where none does, those scoring >= the fallback (a second, lower pass).
+    # A fallback above the score threshold means one pass (so lowering only the first knob still works).
     detector_score_threshold: float = Field(0.75, ge=0.0, le=1.0)
     detector_fallback_threshold: float = Field(0.55, ge=0.0, le=1.0)
     detector_max_side: int = Field(640, ge=64, le=4096)
@@ -93,12 +94,6 @@ class Settings(BaseSettings):
         return value.expanduser() if value is not None else None
 
     @model_validator(mode="after")
-    def _fallback_below_primary(self) -> Settings:
-        if self.detector_fallback_threshold > self.detector_score_threshold:
-            raise ValueError("detector_fallback_threshold must not exceed detector_score_threshold")
-        return self
-
-    @model_validator(mode="after")
     def _refuse_unsafe(self) -> Settings:
         if self.environment == "production" and self.gallery_url and self.gallery_url.startswith("memory:"):
             raise ValueError("an in-memory gallery loses every enrollment on restart; refused in production")
@@ -116,6 +111,11 @@ class Settings(BaseSettings):
         if self.api_keys_file is not None:
             lines += self.api_keys_file.read_text(encoding="utf-8").splitlines()
         return [line.strip() for line in lines if line.strip() and not line.lstrip().startswith("#")]
+
+    @property
+    def detector_fallback(self) -> float:
+        """The fallback threshold in effect: never above ``detector_score_threshold``."""
+        return min(self.detector_fallback_threshold, self.detector_score_threshold)
 
     @property
     def models_dir(self) -> Path:

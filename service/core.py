@@ -77,7 +77,7 @@ def build_pipeline(settings: Settings) -> VisionPipeline:
     detector = YuNetDetector(
         _model_path(settings.detector_path, settings=settings, spec=DETECTOR),
         score_threshold=settings.detector_score_threshold,
-        fallback_threshold=settings.detector_fallback_threshold,
+        fallback_threshold=settings.detector_fallback,
         max_side=settings.detector_max_side,
         min_face_size=settings.min_face_size,
         max_faces=settings.max_faces,

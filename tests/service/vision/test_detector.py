@@ -155,8 +155,9 @@ def test_fallback_does_not_add_faint_faces_next_to_a_confident_one(model_file: P
 def test_fallback_above_primary_is_refused(model_file: Path) -> None:
     with pytest.raises(ValueError, match="fallback_threshold"):
         YuNetDetector(model_file, score_threshold=0.5, fallback_threshold=0.6)
-    with pytest.raises(ValueError, match="fallback"):
-        Settings(detector_score_threshold=0.5, detector_fallback_threshold=0.6)
+    # In Settings a fallback above the score threshold means one pass at the score threshold.
+    assert Settings(detector_score_threshold=0.5, detector_fallback_threshold=0.6).detector_fallback == 0.5
+    assert Settings(detector_score_threshold=0.9, detector_fallback_threshold=0.6).detector_fallback == 0.6
 
 
 def test_shipped_operating_point_finds_few_faces_in_face_free_images(pipeline: VisionPipeline) -> None:
