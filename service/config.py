@@ -56,6 +56,17 @@ class Settings(BaseSettings):
     max_upload_bytes: int = Field(16 * 1024 * 1024, ge=1024)
     max_image_pixels: int = Field(40_000_000, ge=64 * 64)
 
+    # Open-set decisions (issue 9): calibrated confidence, operating point, session fusion and stop rule.
+    # The confidence model asset; None = the shipped service/calibration/assets/confidence.json.
+    confidence_model_path: Path | None = None
+    # The share of strangers the service accepts to name; the ONE knob behind the operating point.
+    target_far: float = Field(0.01, gt=0.0, lt=1.0)
+    # How a session pools its views (service.active.fusion) and when it stops (PolicyConfig.stop).
+    fusion: Literal["max", "mean_distance", "sum_similarity", "evidence"] = "evidence"
+    stop: Literal["paper", "settled"] = "settled"
+    # stop="settled": give up as "unknown" once the best confidence is below this (the move-cost knob).
+    unknown_below: float = Field(0.02, ge=0.0, le=1.0)
+
     # Active policy defaults (overridable per session).
     theta_deg: float = Field(15.0, gt=0.0, le=90.0)
     max_steps: int = Field(2, ge=0, le=8)

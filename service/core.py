@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 from gallery.index import set_search_threads
 from gallery.service import Gallery
 from gallery.store import open_store
+from service.calibration import load_model
 from service.config import Settings
 from service.recognition import Recognizer
 from service.sessions import SessionStore, open_session_store
@@ -124,7 +125,13 @@ def build_core(
             poll_interval_s=settings.gallery_sync_poll_s,
         )
         gallery_sync.start()
-    recognizer = Recognizer(pipeline=pipeline, gallery=gallery, threshold=settings.recognition_threshold)
+    recognizer = Recognizer(
+        pipeline=pipeline,
+        gallery=gallery,
+        threshold=settings.recognition_threshold,
+        model=load_model(settings.confidence_model_path),
+        target_far=settings.target_far,
+    )
     logger.info("gallery open: %d faces", gallery.count_faces())  # the URL may hold credentials
     sessions = open_session_store(
         settings.sessions_url, ttl_s=settings.session_ttl_s, key_prefix=settings.sessions_key_prefix

@@ -26,15 +26,40 @@ from service.active import (
     policy_from_config,
     select_target,
 )
+from service.config import Settings
 from service.core import Core
 from service.errors import SessionDone, Unprocessable
+from service.recognition import SCORED_PERSONS, Recognizer
 from service.sessions import SessionRecord, SessionStore
 from service.vision.pipeline import AnalyzedFace
 
-__all__ = ["NextMoveRequest", "NextMoveResult", "NextMoveService"]
+__all__ = ["NextMoveRequest", "NextMoveResult", "NextMoveService", "calibrated_options", "session_defaults"]
 
 # Candidate persons kept per view: enough for fusion across frames without bloating session state.
-CANDIDATES_PER_VIEW = 5
+CANDIDATES_PER_VIEW = SCORED_PERSONS
+
+
+def session_defaults(settings: Settings) -> dict[str, Any]:
+    """The policy options a session gets unless its first frame says otherwise."""
+    return {
+        "theta": settings.theta_deg,
+        "max_steps": settings.max_steps,
+        "threshold_t": settings.threshold_t,
+        "fusion": settings.fusion,
+        "stop": settings.stop,
+        "unknown_below": settings.unknown_below,
+    }
+
+
+def calibrated_options(recognizer: Recognizer) -> dict[str, Any]:
+    """The options only the calibration sets (never a client): the operating point and the evidence
+    fusion's constants. The evaluation harness uses the same two functions, so it runs what the
+    service runs."""
+    return {
+        "min_confidence": recognizer.operating_point.min_confidence,
+        "evidence_weight": recognizer.model.evidence_weight,
+        "prior": recognizer.model.prior,
+    }
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -81,12 +106,9 @@ class NextMoveService:
 
     def _new_config(self, request: NextMoveRequest) -> tuple[str, PolicyConfig]:
         settings = self.core.settings
-        base = {
-            "theta": settings.theta_deg,
-            "max_steps": settings.max_steps,
-            "threshold_t": settings.threshold_t,
-        }
+        base = session_defaults(settings)
         base.update({k: v for k, v in request.options.items() if v is not None})
+        base.update(calibrated_options(self.core.recognizer))
         name = request.policy or settings.policy
         try:
             config = PolicyConfig.from_dict(base)
@@ -111,14 +133,6 @@ class NextMoveService:
                 detail={"last_decision": record.last_decision},
             )
         return record, policy, state
-
-    # -- scoring -----------------------------------------------------------------------------------
-
-    def _view_score(self, embedding: np.ndarray) -> ViewScore:
-        matches = self.core.recognizer.candidates(embedding[None, :], k=CANDIDATES_PER_VIEW)[0]
-        return ViewScore.from_distances(
-            ((m.person_id, m.name, m.distance) for m in matches), threshold=self.core.recognizer.threshold
-        )
 
     # -- the step ----------------------------------------------------------------------------------
 
@@ -147,7 +161,7 @@ class NextMoveService:
             )
         else:
             observation = Observation(
-                real=self._view_score(face.embedding),
+                real=self.core.recognizer.score_faces([face])[0],
                 yaw=face.pose.yaw,
                 moved_deg=request.moved_deg,
                 could_not_move=request.could_not_move,
@@ -167,9 +181,11 @@ class NextMoveService:
                 d: v.reason or "cannot synthesize" for d, v in zip(deltas, views, strict=True) if not v.ok
             }
             if rendered:
-                embeddings = self.core.pipeline.embed_views([(v.image, v.landmarks) for _, v in rendered])
-                for (delta, _), embedding in zip(rendered, embeddings, strict=True):
-                    scores[delta] = self._view_score(embedding)
+                views_scored = self.core.recognizer.score_rendered(
+                    face, [(v.image, v.landmarks) for _, v in rendered]
+                )
+                for (delta, _), score in zip(rendered, views_scored, strict=True):
+                    scores[delta] = score
             observation = observation.with_synth(scores)
             timings["synth_score"] = (time.perf_counter() - t3) * 1e3
         new_state, decision = policy.step(state, observation)

@@ -1,44 +1,99 @@
-"""Recognition: nearest enrolled sample by Euclidean distance on unit vectors, and its FRC.
+"""The one frame scorer: faces + gallery → candidates with distance, FRC and calibrated confidence.
 
-``FRC = 1 - distance / threshold`` clamped to [0, 1]; a distance at or beyond the threshold is an
-unknown face (identity ``None``, FRC 0). The distance is still reported so callers can calibrate.
+``/v1/recognize``, ``/v1/next-move`` and the evaluation harness all score faces here, so the three
+give identical numbers for the same face. For each face the gallery lists the :data:`SCORED_PERSONS`
+nearest distinct persons; each gets
+
+* ``distance``: L2 between unit embeddings (nearest sample of that person);
+* ``frc``: the paper's ``1 - distance / threshold`` clamped to [0, 1] (``threshold`` = SFace's 1.128);
+* ``confidence``: the calibrated probability that this person is the face's identity
+  (:class:`service.calibration.ConfidenceModel`: distance, margin to the nearest other person, pose,
+  detector score, face size).
+
+A face is **named** only when its nearest person's confidence reaches the operating point derived from
+the target false-accept rate (``ACTIVEFACE_TARGET_FAR``) and its distance is within the threshold;
+otherwise its identity is None while its candidates are still listed.
 """
 
 from __future__ import annotations
 
+import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
 from gallery.models import Match
-from service.active import Identity, frc_from_distance
+from service.active import Identity, ViewScore
+from service.calibration import ConfidenceModel, FaceContext
 from service.vision.pipeline import AnalyzedFace, VisionPipeline
+from service.vision.types import Pose
 
-__all__ = ["RecognitionResult", "RecognizedFace", "Recognizer", "Score"]
+__all__ = [
+    "DEFAULT_CANDIDATES",
+    "MAX_CANDIDATES",
+    "SCORED_PERSONS",
+    "OperatingPoint",
+    "RecognitionResult",
+    "RecognizedFace",
+    "Recognizer",
+    "face_context",
+    "face_side",
+    "view_context",
+]
+
+#: Persons scored per face at least: the margin feature needs the runner-up, and session fusion
+#: compares the listed persons across views (sessions keep this many per view).
+SCORED_PERSONS = 5
+#: The most candidates a response may list (``k``).
+MAX_CANDIDATES = 20
+#: Candidates listed when the client does not say.
+DEFAULT_CANDIDATES = 3
 
 
 class Searchable(Protocol):
-    def search(self, *, embeddings: np.ndarray, k: int = 1) -> list[list[Match]]: ...
-
     def search_persons(self, *, embeddings: np.ndarray, k: int = 1) -> list[list[Match]]: ...
 
 
-@dataclass(frozen=True, slots=True)
-class Score:
-    """How well one embedding matches the gallery: best identity (or None), distance and FRC."""
+def face_side(box: tuple[float, float, float, float]) -> float:
+    """A face box's side in pixels, √(w·h) (the calibration's face-size feature)."""
+    return math.sqrt(max(0.0, box[2]) * max(0.0, box[3]))
 
-    identity: Identity | None
-    distance: float | None
-    frc: float
-    nearest: Identity | None = None  # the closest person even when beyond the threshold
+
+def face_context(face: AnalyzedFace) -> FaceContext:
+    """What the confidence model reads about ``face`` besides its embedding."""
+    return FaceContext(
+        yaw=face.pose.yaw,
+        pitch=face.pose.pitch,
+        det_score=float(face.detection.score),
+        face_size=face_side(face.detection.box),
+    )
+
+
+def view_context(source: FaceContext, pose: Pose) -> FaceContext:
+    """The context of a view synthesized from a face: the rendered face's estimated pose, and the
+    source face's detector score and size (a rendered view is never detected on its own)."""
+    return FaceContext(yaw=pose.yaw, pitch=pose.pitch, det_score=source.det_score, face_size=source.face_size)
+
+
+@dataclass(frozen=True, slots=True)
+class OperatingPoint:
+    """The open-set operating point: name a face when its confidence ≥ ``min_confidence``, which the
+    calibration maps from ``target_far`` (the share of strangers that may be named)."""
+
+    target_far: float
+    min_confidence: float
 
 
 @dataclass(frozen=True, slots=True)
 class RecognizedFace:
+    """A face, its scored candidates (nearest first) and its identity (None: not named)."""
+
     face: AnalyzedFace
-    score: Score
+    score: ViewScore
+    identity: Identity | None
 
 
 @dataclass(frozen=True, slots=True)
@@ -48,60 +103,96 @@ class RecognitionResult:
 
 
 class Recognizer:
-    """Score embeddings against a gallery and recognize whole frames.
+    """Score faces against a gallery and recognize whole frames.
 
     Usage::
 
-        recognizer = Recognizer(pipeline=pipeline, gallery=gallery, threshold=1.128)
+        recognizer = Recognizer(pipeline=pipeline, gallery=gallery, threshold=1.128,
+                                model=load_model(), target_far=0.01)
         result = recognizer.recognize(image_bgr)
+        result.faces[0].identity, result.faces[0].score.confidence
     """
 
-    def __init__(self, *, pipeline: VisionPipeline, gallery: Searchable, threshold: float) -> None:
+    def __init__(
+        self,
+        *,
+        pipeline: VisionPipeline,
+        gallery: Searchable,
+        threshold: float,
+        model: ConfidenceModel,
+        target_far: float,
+    ) -> None:
         if threshold <= 0:
             raise ValueError("threshold must be positive")
         self.pipeline = pipeline
         self.gallery = gallery
         self.threshold = threshold
+        self.model = model
+        self.operating_point = OperatingPoint(target_far, model.min_confidence(target_far))
 
-    def score(self, embeddings: np.ndarray) -> list[Score]:
-        """Score each row of ``embeddings`` (unit vectors) against the gallery."""
+    def score(
+        self, embeddings: np.ndarray, contexts: Sequence[FaceContext], *, k: int = SCORED_PERSONS
+    ) -> list[ViewScore]:
+        """Score each row of ``embeddings`` (unit vectors) with its face's context, listing
+        max(``k``, :data:`SCORED_PERSONS`) persons (so a confidence never depends on ``k``)."""
+        if len(embeddings) != len(contexts):
+            raise ValueError("one context per embedding")
         if len(embeddings) == 0:
             return []
-        matches = self.gallery.search(embeddings=np.asarray(embeddings, dtype=np.float32), k=1)
-        scores = []
-        for row in matches:
-            if not row:
-                scores.append(Score(identity=None, distance=None, frc=0.0))
-                continue
-            best = row[0]
-            who = Identity(person_id=best.person_id, name=best.name)
-            confidence = frc_from_distance(best.distance, self.threshold)
-            known = best.distance < self.threshold
-            scores.append(
-                Score(identity=who if known else None, distance=best.distance, frc=confidence, nearest=who)
+        rows = self.gallery.search_persons(
+            embeddings=np.asarray(embeddings, dtype=np.float32), k=max(k, SCORED_PERSONS)
+        )
+        out = []
+        for matches, ctx in zip(rows, contexts, strict=True):
+            distances = [m.distance for m in matches]
+            confidences = self.model.confidences(distances, ctx) if matches else []
+            out.append(
+                ViewScore.from_distances(
+                    ((m.person_id, m.name, m.distance) for m in matches),
+                    threshold=self.threshold,
+                    confidences=confidences,
+                )
             )
-        return scores
+        return out
 
-    def candidates(self, embeddings: np.ndarray, *, k: int = 5) -> list[list[Match]]:
-        """Per row, the best sample of each of the ``k`` nearest distinct persons (nearest first).
+    def named(self, score: ViewScore) -> Identity | None:
+        """The identity ``score`` names at the operating point, None when it names nobody."""
+        best = score.best
+        if best is None or best.frc <= 0.0 or best.confidence < self.operating_point.min_confidence:
+            return None
+        return best.identity
 
-        The active policy fuses evidence per identity across frames, so it needs runner-up persons too.
-        """
-        if len(embeddings) == 0:
+    def score_faces(self, faces: Sequence[AnalyzedFace], *, k: int = SCORED_PERSONS) -> list[ViewScore]:
+        embeddings = (
+            np.stack([f.embedding for f in faces])
+            if faces
+            else np.zeros((0, self.pipeline.embedder.dim), dtype=np.float32)
+        )
+        return self.score(embeddings, [face_context(f) for f in faces], k=k)
+
+    def score_rendered(
+        self, source: AnalyzedFace, views: Sequence[tuple[np.ndarray, np.ndarray]]
+    ) -> list[ViewScore]:
+        """Score views synthesized from ``source``: ``(image, rendered landmarks)`` pairs."""
+        if not views:
             return []
-        return self.gallery.search_persons(embeddings=np.asarray(embeddings, dtype=np.float32), k=k)
+        embeddings = self.pipeline.embed_views(views)
+        ctx = face_context(source)
+        contexts = [
+            view_context(ctx, self.pipeline.pose.infer(lms, (img.shape[1], img.shape[0])))
+            for img, lms in views
+        ]
+        return self.score(embeddings, contexts)
 
-    def recognize(self, image: np.ndarray) -> RecognitionResult:
+    def recognize(self, image: np.ndarray, *, k: int = SCORED_PERSONS) -> RecognitionResult:
         """Detect, embed and identify every face of ``image`` (largest first)."""
         analysis = self.pipeline.analyze(image)
         t0 = time.perf_counter()
-        embeddings = (
-            np.stack([f.embedding for f in analysis.faces])
-            if analysis.faces
-            else np.zeros((0, self.pipeline.embedder.dim), dtype=np.float32)
-        )
-        scores = self.score(embeddings)
+        scores = self.score_faces(analysis.faces, k=k)
         timings = dict(analysis.timings_ms)
         timings["search"] = (time.perf_counter() - t0) * 1e3
-        faces = tuple(RecognizedFace(face=f, score=s) for f, s in zip(analysis.faces, scores, strict=True))
+        faces = tuple(
+            RecognizedFace(face=f, score=s, identity=self.named(s))
+            for f, s in zip(analysis.faces, scores, strict=True)
+        )
         return RecognitionResult(faces=faces, timings_ms=timings)

@@ -6,9 +6,9 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from service.active import Identity, ViewScore
 from service.core import Core
 from service.errors import NoFace, Unprocessable
-from service.recognition import Score
 from service.vision.pipeline import AnalyzedFace
 from service.vision.synthesis import SynthesizedView
 
@@ -23,7 +23,8 @@ class SynthesisResult:
     face: AnalyzedFace
     face_index: int
     views: tuple[SynthesizedView, ...]
-    scores: tuple[Score | None, ...]  # per view; None when not recognized (or not rendered)
+    scores: tuple[ViewScore | None, ...]  # per view; None when not recognized (or not rendered)
+    identities: tuple[Identity | None, ...]  # per view: who it names at the operating point
     timings_ms: dict[str, float]
 
 
@@ -60,15 +61,20 @@ def synthesize_frame(
     t1 = time.perf_counter()
     views = tuple(core.synthesizer.render_many(image.pixels, face.detection.landmarks, list(deltas)))
     t2 = time.perf_counter()
-    scores: list[Score | None] = [None] * len(views)
+    scores: list[ViewScore | None] = [None] * len(views)
     if recognize:
         rendered = [i for i, v in enumerate(views) if v.ok]
-        batch = core.pipeline.embed_views([(views[i].image, views[i].landmarks) for i in rendered])
-        for i, score in zip(rendered, core.recognizer.score(batch), strict=True):
+        batch = [(views[i].image, views[i].landmarks) for i in rendered]
+        for i, score in zip(rendered, core.recognizer.score_rendered(face, batch), strict=True):
             scores[i] = score
     timings = {"decode_analyze": (t1 - t0) * 1e3, "synthesize": (t2 - t1) * 1e3}
     if recognize:
         timings["score"] = (time.perf_counter() - t2) * 1e3
     return SynthesisResult(
-        face=face, face_index=face_index, views=views, scores=tuple(scores), timings_ms=timings
+        face=face,
+        face_index=face_index,
+        views=views,
+        scores=tuple(scores),
+        identities=tuple(core.recognizer.named(s) if s else None for s in scores),
+        timings_ms=timings,
     )

@@ -18,7 +18,7 @@ import hashlib
 import logging
 import os
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,16 +29,18 @@ import numpy as np
 import numpy.typing as npt
 
 from clients.datasets import DatasetImage
-from service.active import delta_key
+from service.active import DetectedFace, delta_key, select_target
+from service.calibration import FaceContext
+from service.recognition import face_side
 from service.vision.pipeline import VisionPipeline
 from service.vision.types import Pose
 
-__all__ = ["CACHE_VERSION", "AnalysisCache", "RenderedView", "Synthesizer", "ViewRecord"]
+__all__ = ["CACHE_VERSION", "AnalysisCache", "RenderedView", "Synthesizer", "ViewRecord", "record_context"]
 
 logger = logging.getLogger(__name__)
 
 #: Bump when the file layout or what a record means changes.
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 
 _VISION_DIR = Path(__file__).resolve().parents[2] / "service" / "vision"
 
@@ -68,17 +70,28 @@ class ViewRecord:
 
     ``found`` is False when the real frame shows no face, or the synthesizer refused the view; the other
     fields are then zeros. ``pose`` is the estimated head pose (for a synthesized view: estimated from
-    the rendered landmarks).
+    the rendered landmarks). ``det_score`` and ``face_size`` (box side √(w·h), px) are the detection's;
+    a synthesized view keeps its source face's, as the service scores it.
     """
 
     found: bool
     embedding: npt.NDArray[np.float32]
     pose: Pose
     landmarks: npt.NDArray[np.float32]
+    det_score: float = 0.0
+    face_size: float = 0.0
 
     @property
     def yaw(self) -> float:
         return self.pose.yaw
+
+
+def record_context(record: ViewRecord) -> FaceContext:
+    """What the service's confidence model reads about the face of ``record`` (for a synthesized view
+    this equals :func:`service.recognition.view_context` of its source, which the record copies)."""
+    return FaceContext(
+        yaw=record.pose.yaw, pitch=record.pose.pitch, det_score=record.det_score, face_size=record.face_size
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,6 +137,8 @@ class AnalysisCache:
         scale: images are downscaled by this factor before analysis (protocol (c): a distant robot);
             synthesized views are rendered from the downscaled frame.
         root: dataset folder; keys are paths relative to it (absolute paths otherwise).
+        transform: applied to every frame after the downscale (an image degradation, e.g. from
+            ``clients.evaluation.degradations``); name the cache file after it.
 
     Thread-safety: :meth:`precompute` runs the models in a thread pool but writes the records from the
     calling thread; the reading methods are meant for one thread.
@@ -137,6 +152,7 @@ class AnalysisCache:
         cache_file: Path | None = None,
         scale: float = 1.0,
         root: Path | None = None,
+        transform: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> None:
         if not 0.0 < scale <= 1.0:
             raise ValueError(f"scale must be in (0, 1], got {scale!r}")
@@ -145,6 +161,7 @@ class AnalysisCache:
         self.cache_file = cache_file
         self.scale = float(scale)
         self.root = root
+        self.transform = transform
         self._real: dict[str, ViewRecord] = {}
         self._synth: dict[str, dict[float, ViewRecord]] = {}  # image key -> Δ -> record
         self._keys: dict[Path, str] = {}
@@ -201,6 +218,8 @@ class AnalysisCache:
             size = (max(1, round(w * self.scale)), max(1, round(h * self.scale)))
             # INTER_AREA: what a camera further away records, without aliasing.
             pixels = cv2.resize(pixels, size, interpolation=cv2.INTER_AREA)
+        if self.transform is not None:
+            pixels = self.transform(pixels)
         return pixels
 
     def _empty(self) -> ViewRecord:
@@ -217,15 +236,18 @@ class AnalysisCache:
         known = self._real.get(self.key(job.image))
         if known is None or job.need_real:
             faces = self.pipeline.analyze(pixels).faces
-            if not faces:
+            # The service's own first-frame rule picks the subject (the largest face).
+            index = select_target([DetectedFace(box=f.detection.box, embedding=f.embedding) for f in faces])
+            if index is None:
                 return self._empty(), {}
-            # Largest face first: a dataset image's subject is its nearest (largest) face.
-            face = faces[0]
+            face = faces[index]
             real = ViewRecord(
                 found=True,
                 embedding=np.asarray(face.embedding, np.float32),
                 pose=face.pose,
                 landmarks=np.asarray(face.detection.landmarks, np.float32),
+                det_score=float(face.detection.score),
+                face_size=face_side(face.detection.box),
             )
         else:
             real = known
@@ -253,6 +275,8 @@ class AnalysisCache:
                         embedding=np.asarray(emb, np.float32),
                         pose=self.pipeline.pose.infer(lms, (w, h)),
                         landmarks=lms,
+                        det_score=real.det_score,
+                        face_size=real.face_size,
                     )
         for d in deltas:
             synth.setdefault(d, self._empty())
@@ -370,6 +394,9 @@ class AnalysisCache:
             arrays[f"{prefix}_pose"] = np.array(
                 [(r.pose.yaw, r.pose.pitch, r.pose.roll) for r in records], np.float64
             ).reshape(-1, 3)
+            arrays[f"{prefix}_det"] = np.array(
+                [(r.det_score, r.face_size) for r in records], np.float64
+            ).reshape(-1, 2)
             arrays[f"{prefix}_lms"] = (
                 np.stack([r.landmarks for r in records]) if records else np.zeros((0, 5, 2), np.float32)
             )
@@ -393,7 +420,7 @@ class AnalysisCache:
                 return
             for prefix in ("real", "synth"):
                 keys, found, emb = data[f"{prefix}_keys"], data[f"{prefix}_found"], data[f"{prefix}_emb"]
-                poses, lms = data[f"{prefix}_pose"], data[f"{prefix}_lms"]
+                poses, lms, det = data[f"{prefix}_pose"], data[f"{prefix}_lms"], data[f"{prefix}_det"]
                 deltas = data["synth_deltas"] if prefix == "synth" else None
                 for i, key in enumerate(keys):
                     record = ViewRecord(
@@ -401,6 +428,8 @@ class AnalysisCache:
                         embedding=emb[i].astype(np.float32),
                         pose=Pose(yaw=float(poses[i, 0]), pitch=float(poses[i, 1]), roll=float(poses[i, 2])),
                         landmarks=lms[i].astype(np.float32),
+                        det_score=float(det[i, 0]),
+                        face_size=float(det[i, 1]),
                     )
                     if deltas is None:
                         self._real[str(key)] = record

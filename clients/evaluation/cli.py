@@ -2,7 +2,7 @@
 
     activeface eval [--dataset pointing04 | --manifest PATH] [--protocol a --protocol b ...]
                     [--out out/eval] [--cache-dir out/cache] [--theta 15] [--steps 1,2,4]
-                    [--threshold 1.128] [--top-k K] [--threads 2] [--limit Q] [--policies a,b]
+                    [--threshold 1.128] [--threads 2] [--limit Q] [--policies a,b]
                     [--no-variants] [--url URL --api-key KEY] [--quiet]
 
 The markdown report is printed to stdout; ``report.json``, ``report.md`` and the PNG plots go to
@@ -83,12 +83,6 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="recognition threshold (default: ACTIVEFACE_RECOGNITION_THRESHOLD or 1.128)",
     )
-    parser.add_argument(
-        "--top-k",
-        type=int,
-        default=None,
-        help="persons listed per view, 0 = every enrolled person (default: as many as /v1/next-move keeps)",
-    )
     parser.add_argument("--threads", type=int, default=2, help="precompute worker threads (default 2)")
     parser.add_argument(
         "--limit", type=int, default=None, help="at most this many queries per protocol (dev runs)"
@@ -106,14 +100,6 @@ def _load(args: argparse.Namespace) -> Dataset:
     if args.manifest is not None:
         return load_manifest(args.manifest)
     return load_dataset(args.dataset)
-
-
-def _top_k(value: int | None) -> int | None:
-    from service.next_move import CANDIDATES_PER_VIEW
-
-    if value is None:
-        return CANDIDATES_PER_VIEW
-    return None if value == 0 else value
 
 
 def run_eval(args: argparse.Namespace) -> int:
@@ -157,7 +143,7 @@ def run_eval(args: argparse.Namespace) -> int:
             theta=theta,
             threshold=threshold,
             steps=args.steps,
-            top_k=_top_k(args.top_k),
+            settings=settings,
             threads=args.threads,
             policies=specs,
             variants=() if args.no_variants else synthesis_variants(),

@@ -27,11 +27,13 @@ from dataclasses import dataclass
 
 __all__ = [
     "MoveSummary",
+    "OpenSet",
     "Outcome",
     "accuracy",
     "best_by",
     "gap_closure",
     "move_summary",
+    "open_set",
     "oracle_correct",
     "percent",
 ]
@@ -49,6 +51,8 @@ class Outcome:
         moves: moves the robot made.
         path_yaws: labelled yaws of the positions visited, start first.
         reason: the final decision's reason.
+        enrolled: the query's identity is in the gallery (False: a stranger).
+        named: the final decision names someone (right or wrong).
     """
 
     start_yaw: float
@@ -58,6 +62,8 @@ class Outcome:
     moves: int
     path_yaws: tuple[float, ...]
     reason: str
+    enrolled: bool = True
+    named: bool = False
 
     @property
     def towards(self) -> int:
@@ -68,6 +74,37 @@ class Outcome:
     def away(self) -> int:
         """Moves after which the labelled |yaw| was larger."""
         return sum(abs(b) > abs(a) for a, b in zip(self.path_yaws, self.path_yaws[1:], strict=False))
+
+
+@dataclass(frozen=True, slots=True)
+class OpenSet:
+    """Open-set rates of a set of episodes, in percent: enrolled queries named right, strangers named
+    (anyone), enrolled queries named as someone else; with the counts behind them."""
+
+    enrolled: int
+    strangers: int
+    enrolled_named_right: float
+    strangers_named: float
+    enrolled_named_wrong: float
+
+
+def open_set(outcomes: Sequence[Outcome]) -> OpenSet:
+    """:class:`OpenSet` of ``outcomes``.
+
+    >>> r = open_set([Outcome(45, True, True, True, 0, (45,), "static", True, True),
+    ...               Outcome(45, True, False, False, 0, (45,), "static", False, True)])
+    >>> r.enrolled_named_right, r.strangers_named
+    (100.0, 100.0)
+    """
+    enrolled = [o for o in outcomes if o.enrolled]
+    strangers = [o for o in outcomes if not o.enrolled]
+    return OpenSet(
+        enrolled=len(enrolled),
+        strangers=len(strangers),
+        enrolled_named_right=percent(sum(o.correct for o in enrolled), len(enrolled)),
+        strangers_named=percent(sum(o.named for o in strangers), len(strangers)),
+        enrolled_named_wrong=percent(sum(o.named and not o.correct for o in enrolled), len(enrolled)),
+    )
 
 
 def percent(part: float, whole: float) -> float:

@@ -13,6 +13,11 @@ sign — so the same protocol runs unchanged on a held-out dataset. Ranges are c
 * **(c) distant robot**: (b) with every query frame (and every later frame of the virtual robot)
   downscaled ×4; the gallery stays full-size.
 * **(d) both sides**: (b) with queries |yaw| ∈ [30, 90] on both sides of the semicircle.
+* **(e) open set**: every other identity (sorted) is enrolled with its first series' images at
+  |yaw| ≤ 15, |tilt| ≤ 15; queries come from EVERY identity's other series, yaw ∈ [+30, +90], tilt ∈
+  [-30, +30], so about half of the queries are strangers, who must be answered "unknown".
+* **(f) open set, one image**: (e) with one enrolment image per person (the most frontal image of its
+  first series) — on Pointing'04, series 1 pan 0 tilt 0: the setting of issue 9's table.
 
 An identity recorded in a single series has no "other series": for (b)-(d) its queries come from that
 series (a same-session query, easier), and the split says so in :attr:`Split.notes`.
@@ -80,6 +85,9 @@ class EvalProtocol:
         query_series: ``"all"`` or ``"other"`` (every series but the identity's enrollment series).
         query_yaw, query_tilt: the query ranges.
         query_scale: queries (and the robot's later frames) are resized by this factor.
+        enrol: ``"all"`` identities, or ``"alternate"``: every other identity in sorted order (the
+            rest are strangers whose queries are kept).
+        gallery_series: ``"range"`` galleries from ``"all"`` series or only the ``"first"``.
     """
 
     key: str
@@ -91,15 +99,18 @@ class EvalProtocol:
     query_yaw: DegreeRange
     query_tilt: DegreeRange = DegreeRange(-30, 30)
     query_scale: float = 1.0
+    enrol: Literal["all", "alternate"] = "all"
+    gallery_series: Literal["all", "first"] = "all"
 
     def describe(self) -> str:
         """The protocol in one sentence, for the report."""
         if self.gallery == "range":
-            enrolled = (
-                f"every series, {self.gallery_yaw.describe('yaw')}, {self.gallery_tilt.describe('tilt')}"
-            )
+            where = "every series" if self.gallery_series == "all" else "the first series"
+            enrolled = f"{where}, {self.gallery_yaw.describe('yaw')}, {self.gallery_tilt.describe('tilt')}"
         else:
             enrolled = "one image per identity: the most frontal image of its first series"
+        if self.enrol == "alternate":
+            enrolled = f"every other identity (the rest are strangers), {enrolled}"
         series = "every series" if self.query_series == "all" else "the other series"
         scale = f", downscaled ×{1 / self.query_scale:g}" if self.query_scale != 1.0 else ""
         return (
@@ -140,6 +151,25 @@ PROTOCOLS: Mapping[str, EvalProtocol] = MappingProxyType(
                 gallery="first_series_frontal",
                 query_series="other",
                 query_yaw=DegreeRange(30, 90, both_sides=True),
+            ),
+            EvalProtocol(
+                key="e",
+                title="open set: half the people enrolled, queries from everyone",
+                gallery="range",
+                gallery_yaw=DegreeRange(-15, 15),
+                gallery_tilt=DegreeRange(-15, 15),
+                gallery_series="first",
+                query_series="other",
+                query_yaw=DegreeRange(30, 90),
+                enrol="alternate",
+            ),
+            EvalProtocol(
+                key="f",
+                title="open set with one enrolment image per person",
+                gallery="first_series_frontal",
+                query_series="other",
+                query_yaw=DegreeRange(30, 90),
+                enrol="alternate",
             ),
         )
     }
@@ -183,13 +213,21 @@ def select(protocol: EvalProtocol, dataset: Dataset) -> Split:
         by_identity.setdefault(img.identity, []).append(img)
 
     single_series: list[str] = []
-    for identity in sorted(by_identity):
+    identities = sorted(by_identity)
+    members = set(identities[::2]) if protocol.enrol == "alternate" else set(identities)
+    for identity in identities:
         images = by_identity[identity]
         series = sorted({img.series for img in images})
         enrollment_series = series[0]
-        if protocol.gallery == "range":
+        if identity not in members:
+            enrolled = []
+        elif protocol.gallery == "range":
             enrolled = [
-                i for i in images if i.yaw_deg in protocol.gallery_yaw and i.tilt_deg in protocol.gallery_tilt
+                i
+                for i in images
+                if i.yaw_deg in protocol.gallery_yaw
+                and i.tilt_deg in protocol.gallery_tilt
+                and (protocol.gallery_series == "all" or i.series == enrollment_series)
             ]
         else:
             frontal = _most_frontal([i for i in images if i.series == enrollment_series])
@@ -221,7 +259,9 @@ def select(protocol: EvalProtocol, dataset: Dataset) -> Split:
         raise ValueError(f"protocol {protocol.key}: no query image in dataset {dataset.name!r}")
     gallery_ids = {i.identity for i in gallery}
     orphans = sorted({q.identity for q in queries} - gallery_ids)
-    if orphans:
+    if protocol.enrol == "alternate":
+        notes.append(f"{len(orphans)} of {len(identities)} identities are strangers (not enrolled)")
+    elif orphans:
         # A query whose identity is not enrolled can only be answered wrongly; that is not what a
         # closed-set protocol measures, so it is dropped (and said).
         queries = [q for q in queries if q.identity in gallery_ids]

@@ -8,9 +8,11 @@ ones, so the two paths are directly comparable.
 
 Differences from the in-process run, stated in the report's notes:
 
-* ``/v1/next-move`` takes ``policy``, ``theta_deg``, ``max_steps``, ``threshold_t``, ``fusion`` and
-  ``side``; configurations needing other options (``early_stop``) are skipped.
-* The server answers ``identity: null`` beyond the threshold, so closed-set accuracy equals accuracy.
+* ``/v1/next-move`` takes ``policy``, ``theta_deg``, ``max_steps``, ``threshold_t``, ``fusion``,
+  ``side``, ``stop`` and ``unknown_below``; configurations needing other options (``early_stop``) are
+  skipped. The server's own settings (target FAR, calibration) apply, not this process's.
+* The server answers ``identity: null`` below its operating point, so closed-set accuracy equals
+  accuracy.
 * The server seeds ``random`` sessions itself, so that baseline does not replay.
 * Persons already in the server's gallery stay there and act as distractors.
 
@@ -41,7 +43,7 @@ __all__ = ["REMOTE_OPTIONS", "RemoteBackend", "RemoteUnavailableError", "check_u
 logger = logging.getLogger(__name__)
 
 #: Policy options ``/v1/next-move`` accepts on a session's first frame.
-REMOTE_OPTIONS = frozenset({"threshold_t", "fusion", "side"})
+REMOTE_OPTIONS = frozenset({"threshold_t", "fusion", "side", "stop", "unknown_below"})
 _MAX_FRAMES = 64
 
 
@@ -100,6 +102,7 @@ class RemoteBackend:
                 logger.warning("gallery image %s not enrolled: %s", img.path.name, exc)
                 self.gallery_without_face += 1
         self.gallery_persons = len(person_of)
+        self._enrolled_identities = frozenset(self._identity_of.values())
 
     def close(self) -> None:
         """Delete the persons this backend enrolled (best effort)."""
@@ -156,6 +159,8 @@ class RemoteBackend:
             threshold_t=options.get("threshold_t"),
             fusion=options.get("fusion"),
             side=options.get("side"),
+            stop=options.get("stop"),
+            unknown_below=options.get("unknown_below"),
         )
         detected = reply.real_frc is not None
         for _ in range(_MAX_FRAMES):
@@ -182,6 +187,8 @@ class RemoteBackend:
             moves=reply.step,
             path_yaws=tuple(img.yaw_deg for img in robot.history),
             reason=reply.reason,
+            enrolled=query.identity in self._enrolled_identities,
+            named=reply.identity is not None,
         )
 
 

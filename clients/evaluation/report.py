@@ -84,7 +84,10 @@ def to_json(evaluation: Evaluation) -> dict[str, Any]:
             "theta_deg": cfg.theta,
             "recognition_threshold": cfg.threshold,
             "steps": list(cfg.steps),
-            "top_k": cfg.top_k,
+            "target_far": cfg.service_settings.target_far,
+            "fusion": cfg.service_settings.fusion,
+            "stop": cfg.service_settings.stop,
+            "unknown_below": cfg.service_settings.unknown_below,
             "threads": cfg.threads,
             "synth_views": cfg.synth_views,
             "policies": [
@@ -298,13 +301,31 @@ def _summary_table(evaluation: Evaluation) -> list[str]:
     return _table(header, body)
 
 
+def _open_set_table(rows: Sequence[PolicyRow]) -> list[str]:
+    body = [
+        [
+            r.spec.label + ("" if r.steps is not None else " †"),
+            "—" if r.steps is None else str(r.steps),
+            _f(r.open_set.enrolled_named_right),
+            _f(r.open_set.strangers_named),
+            _f(r.open_set.enrolled_named_wrong),
+            _f(r.moves.mean, 2),
+        ]
+        for r in rows
+    ]
+    header = ["policy", "N", "enrolled named right", "strangers named", "enrolled named wrong", "mean moves"]
+    return _table(header, body)
+
+
 def _run_line(evaluation: Evaluation) -> str:
     cfg = evaluation.config
     steps = ", ".join(map(str, cfg.steps))
     timings = ", ".join(f"{k} {v:.0f} s" for k, v in evaluation.timings.items())
     return (
         f"θ = {cfg.theta:g}°, recognition threshold {cfg.threshold:g} (L2 distance), N ∈ {{{steps}}}, "
-        f"top-k = {cfg.top_k or 'all enrolled persons'}, {evaluation.mode}; "
+        f"target FAR {cfg.service_settings.target_far:g}, fusion {cfg.service_settings.fusion}, "
+        f"stop {cfg.service_settings.stop} (unknown below {cfg.service_settings.unknown_below:g}), "
+        f"{evaluation.mode}; "
         f"run time {evaluation.seconds:.0f} s" + (f" ({timings})" if timings else "") + "."
     )
 
@@ -336,6 +357,9 @@ def to_markdown(evaluation: Evaluation) -> str:
             + ".",
         ]
         lines += [f"*Note:* {note}." for note in res.notes]
+        if any(r.open_set.strangers for r in res.rows):
+            lines += ["", "Open set (enrolled named right %, strangers named %, mean moves):", ""]
+            lines += [*_open_set_table(res.rows), ""]
         lines += ["", "Accuracy %:", "", *_accuracy_table(res, res.rows), ""]
         lines += [
             "Closed-set accuracy % (nearest identity):",

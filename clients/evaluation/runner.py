@@ -27,13 +27,15 @@ from typing import Any, Protocol
 import numpy as np
 
 from clients.datasets import Dataset, DatasetImage
-from clients.evaluation.analysis import AnalysisCache, ViewRecord
+from clients.evaluation.analysis import AnalysisCache, ViewRecord, record_context
 from clients.evaluation.metrics import (
     MoveSummary,
+    OpenSet,
     Outcome,
     accuracy,
     gap_closure,
     move_summary,
+    open_set,
     oracle_correct,
     percent,
 )
@@ -46,12 +48,17 @@ from service.active import (
     Decision,
     Identity,
     Observation,
+    PolicyConfig,
     ViewScore,
     delta_key,
-    get_policy,
+    policy_from_config,
 )
-from service.next_move import CANDIDATES_PER_VIEW
+from service.calibration import load_model
+from service.config import Settings
+from service.next_move import calibrated_options, session_defaults
+from service.recognition import Recognizer
 from service.vision.embedder import SFACE_L2_THRESHOLD
+from service.vision.pipeline import VisionPipeline
 
 __all__ = [
     "DEFAULT_POLICIES",
@@ -141,8 +148,9 @@ class EvalConfig:
         theta: the policies' step θ (degrees of observed yaw).
         threshold: recognition threshold on the L2 distance (FRC = 1 - d / threshold).
         steps: the N (max moves) values to evaluate.
-        top_k: persons listed per view (None = every enrolled person), which the fusion options
-            compare across views; default: what ``/v1/next-move`` keeps, so both paths fuse alike.
+        settings: the service settings whose session defaults (fusion, stop rule, ``unknown_below``,
+            target FAR, confidence model) the episodes use, exactly as ``/v1/next-move`` would;
+            None = read from the environment like the service.
         threads: worker threads of the precomputation.
         policies: the main table's policies.
         variants: extra configurations (options of ``synthesis``), reported in their own table.
@@ -153,7 +161,7 @@ class EvalConfig:
     theta: float
     threshold: float = SFACE_L2_THRESHOLD
     steps: tuple[int, ...] = DEFAULT_STEPS
-    top_k: int | None = CANDIDATES_PER_VIEW
+    settings: Settings | None = None
     threads: int = 2
     policies: tuple[PolicySpec, ...] = DEFAULT_POLICIES
     variants: tuple[PolicySpec, ...] = ()
@@ -163,13 +171,34 @@ class EvalConfig:
     def __post_init__(self) -> None:
         if not self.steps or any(n < 1 for n in self.steps):
             raise ValueError(f"steps must be positive move counts, got {self.steps!r}")
-        if self.top_k is not None and self.top_k < 1:
-            raise ValueError(f"top_k must be >= 1 or None, got {self.top_k!r}")
         object.__setattr__(self, "steps", tuple(sorted(set(self.steps))))
 
     @property
     def max_steps(self) -> int:
         return max(self.steps)
+
+    @property
+    def service_settings(self) -> Settings:
+        return self.settings if self.settings is not None else Settings()
+
+    def recognizer(self, *, pipeline: VisionPipeline, gallery: Gallery) -> Recognizer:
+        """The service's scorer over ``gallery``, configured as the service would configure it."""
+        settings = self.service_settings
+        return Recognizer(
+            pipeline=pipeline,
+            gallery=gallery,
+            threshold=self.threshold,
+            model=load_model(settings.confidence_model_path),
+            target_far=settings.target_far,
+        )
+
+    def policy_options(self, recognizer: Recognizer, spec: PolicySpec) -> dict[str, Any]:
+        """A session's options as ``/v1/next-move`` builds them, with ``spec``'s overrides."""
+        options = session_defaults(self.service_settings)
+        options.update(spec.option_dict())
+        options.update(calibrated_options(recognizer))
+        options.update(theta=self.theta)
+        return options
 
     def all_specs(self) -> tuple[PolicySpec, ...]:
         return self.policies + self.variants
@@ -190,6 +219,10 @@ class EnrolledGallery:
     @property
     def persons(self) -> int:
         return len(self.identity_of)
+
+    @property
+    def enrolled_identities(self) -> frozenset[str]:
+        return frozenset(self.identity_of.values())
 
     def close(self) -> None:
         self.gallery.close()
@@ -233,30 +266,26 @@ def enroll(images: Sequence[DatasetImage], cache: AnalysisCache) -> EnrolledGall
 class CachedScorer:
     """A :class:`clients.simulator.FrameScorer` over an :class:`AnalysisCache` and an enrolled gallery.
 
-    Each view is searched once (memoised): the top-k persons become a :class:`ViewScore` with FRCs from
-    ``threshold``. A synthesized view the synthesizer refused scores as "no candidate" (FRC 0), so it
-    never looks better than a real frame.
+    Scoring is the service's own (:class:`service.recognition.Recognizer` over the enrolled gallery:
+    same search, FRC, calibrated confidence and operating point); this class only memoises each view's
+    result. A synthesized view the synthesizer refused scores as "no candidate" (FRC 0), so it never
+    looks better than a real frame.
 
     Usage::
 
-        scorer = CachedScorer(cache=cache, enrolled=enrolled, threshold=1.128)
+        scorer = CachedScorer(cache=cache, enrolled=enrolled, recognizer=recognizer)
         episode = run_episode(policy, VirtualRobot(dataset, start=query), scorer)
     """
 
-    def __init__(
-        self, *, cache: AnalysisCache, enrolled: EnrolledGallery, threshold: float, top_k: int | None = None
-    ) -> None:
-        if threshold <= 0:
-            raise ValueError(f"threshold must be positive, got {threshold!r}")
+    def __init__(self, *, cache: AnalysisCache, enrolled: EnrolledGallery, recognizer: Recognizer) -> None:
         self._cache = cache
         self._enrolled = enrolled
-        self._threshold = threshold
-        self._k = max(1, min(top_k or enrolled.persons, enrolled.persons))
+        self.recognizer = recognizer
         self._scores: dict[tuple[str, float | None], ViewScore] = {}
 
     @property
     def threshold(self) -> float:
-        return self._threshold
+        return self.recognizer.threshold
 
     def cache_key(self, image: DatasetImage) -> str:
         return self._cache.key(image)
@@ -265,13 +294,21 @@ class CachedScorer:
         """The dataset identity of a decision's gallery identity."""
         return None if identity is None else self._enrolled.identity_of.get(identity.person_id)
 
-    def _score(self, record: ViewRecord) -> ViewScore:
-        if not record.found or self._enrolled.faces == 0:
-            return ViewScore()
-        matches = self._enrolled.gallery.search_persons(embeddings=record.embedding[np.newaxis], k=self._k)[0]
-        return ViewScore.from_distances(
-            ((m.person_id, m.name, m.distance) for m in matches), threshold=self._threshold
+    def is_enrolled(self, identity: str) -> bool:
+        """Whether the dataset identity has a person in the gallery (False: a stranger)."""
+        return identity in self._enrolled.enrolled_identities
+
+    def _score_batch(self, records: Sequence[ViewRecord]) -> list[ViewScore]:
+        if not records or self._enrolled.faces == 0:
+            return [ViewScore() for _ in records]
+        return self.recognizer.score(
+            np.stack([r.embedding for r in records]), [record_context(r) for r in records]
         )
+
+    def _score(self, record: ViewRecord) -> ViewScore:
+        if not record.found:
+            return ViewScore()
+        return self._score_batch([record])[0]
 
     def prime(self, images: Sequence[DatasetImage]) -> int:
         """Search every view the cache holds for ``images`` in one batch; returns the views searched.
@@ -288,17 +325,13 @@ class CachedScorer:
                     continue
                 if delta is None and not record.found:
                     continue  # real frame without a face: real_score answers None
-                if not record.found or self._enrolled.faces == 0:
+                if not record.found:
                     self._scores[key] = ViewScore()
                 else:
                     pending.append((key, record))
         if pending:
-            batch = np.stack([r.embedding for _, r in pending])
-            results = self._enrolled.gallery.search_persons(embeddings=batch, k=self._k)
-            for (key, _), matches in zip(pending, results, strict=True):
-                self._scores[key] = ViewScore.from_distances(
-                    ((m.person_id, m.name, m.distance) for m in matches), threshold=self._threshold
-                )
+            for (key, _), score in zip(pending, self._score_batch([r for _, r in pending]), strict=True):
+                self._scores[key] = score
         return len(pending)
 
     def real_score(self, image: DatasetImage) -> ViewScore | None:
@@ -329,11 +362,11 @@ class CachedScorer:
         return out
 
     def judge(self, score: ViewScore | None, identity: str) -> tuple[bool, bool]:
-        """(correct within the threshold, correct as nearest identity) for one view's scores."""
+        """(named right at the operating point, correct as nearest identity) for one view's scores."""
         if score is None or score.best is None:
             return False, False
         closed = self._enrolled.identity_of.get(score.best.person_id) == identity
-        return closed and score.frc > 0.0, closed
+        return closed and self.recognizer.named(score) is not None, closed
 
     def judge_decision(self, decision: Decision, identity: str) -> tuple[bool, bool]:
         closed = decision.identity is not None and self.identity_of(decision.identity) == identity
@@ -429,6 +462,7 @@ class PolicyRow:
     reasons: Mapping[str, int]
     by_start_yaw: Mapping[float, float]
     gap_closure: Mapping[int, float | None]
+    open_set: OpenSet
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -446,6 +480,13 @@ class PolicyRow:
             "away_from_frontal_pct": self.moves.away_pct,
             "reasons": dict(self.reasons),
             "accuracy_by_start_yaw": {f"{y:g}": a for y, a in self.by_start_yaw.items()},
+            "open_set": {
+                "enrolled_queries": self.open_set.enrolled,
+                "stranger_queries": self.open_set.strangers,
+                "enrolled_named_right": self.open_set.enrolled_named_right,
+                "strangers_named": self.open_set.strangers_named,
+                "enrolled_named_wrong": self.open_set.enrolled_named_wrong,
+            },
         }
 
 
@@ -594,11 +635,11 @@ class InProcessBackend:
     """
 
     def __init__(
-        self, *, dataset: Dataset, scorer: CachedScorer, enrolled: EnrolledGallery, theta: float
+        self, *, dataset: Dataset, scorer: CachedScorer, enrolled: EnrolledGallery, config: EvalConfig
     ) -> None:
         self._dataset = dataset
         self._scorer = scorer
-        self._theta = theta
+        self._config = config
         self._key = scorer.cache_key
         self.gallery_persons = enrolled.persons
         self.gallery_faces = enrolled.faces
@@ -611,7 +652,9 @@ class InProcessBackend:
         return None
 
     def run(self, spec: PolicySpec, max_steps: int, query: DatasetImage) -> Outcome:
-        policy = get_policy(spec.name, theta=self._theta, max_steps=max_steps, **spec.option_dict())
+        options = self._config.policy_options(self._scorer.recognizer, spec)
+        options["max_steps"] = max_steps
+        policy = policy_from_config(spec.name, PolicyConfig.from_dict(options))
         robot = VirtualRobot(self._dataset, start=query)
         episode = run_episode(policy, robot, self._scorer, seed=seed_for(self._key(query)))
         correct, closed = self._scorer.judge_decision(episode.final, query.identity)
@@ -623,6 +666,8 @@ class InProcessBackend:
             moves=episode.state.moves,
             path_yaws=tuple(img.yaw_deg for img in robot.history),
             reason=episode.final.reason.value,
+            enrolled=self._scorer.is_enrolled(query.identity),
+            named=episode.final.recognized,
         )
 
 
@@ -658,11 +703,12 @@ def evaluate_split(
     enrolled = enroll(split.gallery, caches[1.0])
     try:
         cache = caches[split.protocol.query_scale]
-        scorer = CachedScorer(cache=cache, enrolled=enrolled, threshold=config.threshold, top_k=config.top_k)
+        recognizer = config.recognizer(pipeline=cache.pipeline, gallery=enrolled.gallery)
+        scorer = CachedScorer(cache=cache, enrolled=enrolled, recognizer=recognizer)
         scorer.prime(
             [*split.queries, *_reachable_row_images(dataset, split.queries, _reach(dataset, config))]
         )
-        backend = InProcessBackend(dataset=dataset, scorer=scorer, enrolled=enrolled, theta=config.theta)
+        backend = InProcessBackend(dataset=dataset, scorer=scorer, enrolled=enrolled, config=config)
         result = evaluate_backend(dataset, split, backend, config)
         if not _needs(config)[0]:
             return result  # no synthesis policy: its views were not computed, and are not wanted
@@ -760,6 +806,7 @@ def _row(
         reasons=dict(sorted(Counter(o.reason for o in outcomes).items())),
         by_start_yaw=_by_yaw(outcomes),
         gap_closure={m: gap_closure(active=acc, static=oracle[0], oracle=oracle[m]) for m in closure_at},
+        open_set=open_set(outcomes),
     )
 
 

@@ -199,10 +199,15 @@ class _Endpoints:
         return _Call("DELETE", path, _no_content, retry=True, ok=frozenset({204}))
 
     @staticmethod
-    def recognize(image: ImageInput) -> _Call[RecognizeResponse]:
+    def recognize(image: ImageInput, k: int | None = None) -> _Call[RecognizeResponse]:
         # A pure computation over the frame: safe to replay.
         return _Call(
-            "POST", "/v1/recognize", _model(RecognizeResponse), retry=True, files=_image_files(image)
+            "POST",
+            "/v1/recognize",
+            _model(RecognizeResponse),
+            retry=True,
+            files=_image_files(image),
+            data=_form({"k": k}),
         )
 
     @staticmethod
@@ -245,6 +250,9 @@ class _Endpoints:
         threshold_t: float | None,
         fusion: str | None,
         side: str | None,
+        stop: str | None = None,
+        unknown_below: float | None = None,
+        k: int | None = None,
     ) -> _Call[NextMoveResponse]:
         fields = _form(
             {
@@ -258,6 +266,9 @@ class _Endpoints:
                 "threshold_t": threshold_t,
                 "fusion": fusion,
                 "side": side,
+                "stop": stop,
+                "unknown_below": unknown_below,
+                "k": k,
             }
         )
         # Not idempotent: each frame advances the session's state machine.
@@ -573,9 +584,10 @@ class ActiveFaceClient(_BaseClient):
 
     # -- recognition, synthesis, active sessions ---------------------------------------------------
 
-    def recognize(self, image: ImageInput) -> RecognizeResponse:
-        """``POST /v1/recognize``: every face, largest first, with identity, distance and FRC."""
-        return self._send(_Endpoints.recognize(image))
+    def recognize(self, image: ImageInput, *, k: int | None = None) -> RecognizeResponse:
+        """``POST /v1/recognize``: every face, largest first, with identity (null when unknown),
+        distance, FRC, calibrated confidence and the ``k`` nearest candidates."""
+        return self._send(_Endpoints.recognize(image, k))
 
     def synthesize(
         self,
@@ -602,12 +614,16 @@ class ActiveFaceClient(_BaseClient):
         threshold_t: float | None = None,
         fusion: str | None = None,
         side: str | None = None,
+        stop: str | None = None,
+        unknown_below: float | None = None,
+        k: int | None = None,
     ) -> NextMoveResponse:
         """``POST /v1/next-move``: one robot frame; omit ``session_id`` on the first (never retried).
 
         ``moved_deg`` reports the observed-yaw change actually made since the last frame, ``moved=False``
         that the asked move was impossible. ``policy``/``theta_deg``/``max_steps``/``threshold_t``/
-        ``fusion``/``side`` are first-frame options (``None``: the server's default).
+        ``fusion``/``side``/``stop``/``unknown_below`` are first-frame options (``None``: the server's
+        default); ``k`` is how many candidates the answer lists.
         """
         return self._send(
             _Endpoints.next_move(
@@ -621,6 +637,9 @@ class ActiveFaceClient(_BaseClient):
                 threshold_t=threshold_t,
                 fusion=fusion,
                 side=side,
+                stop=stop,
+                unknown_below=unknown_below,
+                k=k,
             )
         )
 
@@ -741,8 +760,8 @@ class AsyncActiveFaceClient(_BaseClient):
     async def delete_face(self, person_id: str, face_id: str) -> None:
         await self._send(_Endpoints.delete_face(person_id, face_id))
 
-    async def recognize(self, image: ImageInput) -> RecognizeResponse:
-        return await self._send(_Endpoints.recognize(image))
+    async def recognize(self, image: ImageInput, *, k: int | None = None) -> RecognizeResponse:
+        return await self._send(_Endpoints.recognize(image, k))
 
     async def synthesize(
         self,
@@ -768,6 +787,9 @@ class AsyncActiveFaceClient(_BaseClient):
         threshold_t: float | None = None,
         fusion: str | None = None,
         side: str | None = None,
+        stop: str | None = None,
+        unknown_below: float | None = None,
+        k: int | None = None,
     ) -> NextMoveResponse:
         return await self._send(
             _Endpoints.next_move(
@@ -781,6 +803,9 @@ class AsyncActiveFaceClient(_BaseClient):
                 threshold_t=threshold_t,
                 fusion=fusion,
                 side=side,
+                stop=stop,
+                unknown_below=unknown_below,
+                k=k,
             )
         )
 

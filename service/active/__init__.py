@@ -12,9 +12,11 @@ from service.active.config import (
     DEFAULT_THRESHOLD_T,
     FUSIONS,
     SIDES,
+    STOPS,
     Fusion,
     PolicyConfig,
     Side,
+    Stop,
 )
 from service.active.direction import Action, action_for, yaw_change_sign
 from service.active.fusion import Fused, fuse
@@ -52,6 +54,7 @@ __all__ = [
     "FUSIONS",
     "POLICIES",
     "SIDES",
+    "STOPS",
     "Action",
     "Box",
     "Candidate",
@@ -72,6 +75,7 @@ __all__ = [
     "Side",
     "StaticPolicy",
     "StaticSyntheticPolicy",
+    "Stop",
     "SynthesisPolicy",
     "SyntheticFrontalPolicy",
     "ViewScore",

@@ -14,15 +14,19 @@ __all__ = [
     "FUSIONS",
     "MAX_MAX_STEPS",
     "SIDES",
+    "STOPS",
     "Fusion",
     "PolicyConfig",
     "Side",
+    "Stop",
 ]
 
-Fusion = Literal["max", "mean_distance", "sum_similarity"]
+Fusion = Literal["max", "mean_distance", "sum_similarity", "evidence"]
 Side = Literal["synthesis", "pose", "combined"]
+Stop = Literal["paper", "settled"]
 FUSIONS: tuple[str, ...] = get_args(Fusion)
 SIDES: tuple[str, ...] = get_args(Side)
+STOPS: tuple[str, ...] = get_args(Stop)
 
 DEFAULT_THETA = 15.0
 DEFAULT_MAX_STEPS = 2
@@ -41,7 +45,8 @@ class PolicyConfig:
         threshold_t: t, stop once the real frame's FRC exceeds it, in [0, 1].
         fusion: how evidence from the visited real views is combined per identity:
             ``"max"`` (paper: the single real view with the highest FRC), ``"mean_distance"``
-            (lowest mean distance over views) or ``"sum_similarity"`` (highest sum of FRCs).
+            (lowest mean distance over views), ``"sum_similarity"`` (highest sum of FRCs) or
+            ``"evidence"`` (calibrated confidences pooled per person, see :mod:`service.active.fusion`).
         side: how ``synthesis`` picks the first side: ``"synthesis"`` (paper: best of the views
             synthesized at ±θ), ``"pose"`` (towards the estimated frontal view; only that side is
             synthesized, to check it beats the real frame) or ``"combined"`` (both synthesized;
@@ -52,6 +57,15 @@ class PolicyConfig:
             "stay" (send another frame) before giving up with the best evidence so far.
         synth_views: ``static+synthetic``: synthesize ±θ, ±2θ … ±kθ with k = synth_views (1..8).
         seed: ``random``: default RNG seed of a session (see :meth:`Policy.start`).
+        min_confidence: the open-set operating point: the session names its identity only when the
+            fused calibrated confidence reaches it (the service derives it from the target FAR).
+        stop: ``"paper"`` (each policy's own rule, FRC > t) or ``"settled"``: every moving policy
+            also stops as soon as the answer is settled — named (confidence ≥ ``min_confidence``)
+            or confidently unknown (confidence < ``unknown_below``) — and otherwise follows its rule.
+        unknown_below: ``stop="settled"``: the trade-off knob. A higher value gives up sooner on
+            faces that look like nobody enrolled (fewer moves, and fewer enrolled people found from
+            bad first views); 0 never stops for "unknown".
+        evidence_weight, prior: the ``evidence`` fusion's α and π (from the calibration model).
 
     Usage::
 
@@ -68,6 +82,11 @@ class PolicyConfig:
     no_face_retries: int = 1
     synth_views: int = 4
     seed: int = 0
+    min_confidence: float = 0.0
+    stop: Stop = "paper"
+    unknown_below: float = 0.0
+    evidence_weight: float = 0.5
+    prior: float = 0.1
 
     def __post_init__(self) -> None:
         # bool is an int subclass; refuse it where a count is meant, it is always a caller mistake.
@@ -89,6 +108,22 @@ class PolicyConfig:
         _check_int("no_face_retries", self.no_face_retries, 0, 10)
         _check_int("synth_views", self.synth_views, 1, 8)
         _check_int("seed", self.seed, -(2**63), 2**64 - 1)
+        if self.stop not in STOPS:
+            raise ValueError(f"stop must be one of {', '.join(STOPS)}; got {self.stop!r}")
+        for name, low, high, low_open in (
+            ("min_confidence", 0.0, 1.0, False),
+            ("unknown_below", 0.0, 1.0, False),
+            ("evidence_weight", 0.0, 1.0, True),
+            ("prior", 0.0, 1.0, True),
+        ):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+                raise ValueError(f"{name} must be a number, got {value!r}")
+            if not (low < value if low_open else low <= value) or not value <= high:
+                raise ValueError(f"{name} must be in {'(' if low_open else '['}{low}, {high}], got {value!r}")
+            object.__setattr__(self, name, float(value))
+        if self.prior >= 1.0:
+            raise ValueError(f"prior must be below 1, got {self.prior!r}")
         object.__setattr__(self, "theta", float(self.theta))
         object.__setattr__(self, "threshold_t", float(self.threshold_t))
 

@@ -9,25 +9,40 @@ pool all views per identity, so one lucky (or unlucky) frame weighs less:
 * ``"sum_similarity"``: the highest sum of FRCs wins; a view where the identity is missing adds 0.
   Unlike a mean distance, a very bad view cannot outweigh good ones, since FRC is clamped at 0.
 
+* ``"evidence"`` (the service's default): calibrated evidence pooled per person with the stranger kept
+  explicit. Each candidate's ``confidence`` c is P(this person | view); its log-odds against the base
+  rate π (``prior``) is the view's log-likelihood ratio for "this person" versus "anyone else or a
+  stranger". A person's session log-odds is its best view's log-odds plus ``weight`` (α ≤ 1) times the
+  other views' log-likelihood ratios. A view that does not list the person charges it that view's
+  lowest listed confidence (an upper bound of the truth: the person is not even among the nearest).
+  So one view gives exactly the static confidence; a view that looks unlike the person lowers its
+  odds, one that looks like it raises them, and a stranger who happens to resemble someone in one view
+  does not get a fresh chance with every move (the answer is NOT a maximum over views). α < 1 because
+  views of one face are correlated (fitted, see :mod:`service.calibration.fit`).
+
 Ties are broken by the other statistic and then by ``person_id`` so the result is deterministic.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 from service.active.config import Fusion
-from service.active.observation import Identity, ViewScore
+from service.active.observation import Candidate, Identity, ViewScore
 
 __all__ = ["Fused", "fuse"]
 
 
 @dataclass(frozen=True, slots=True)
 class Fused:
-    """The fused decision: ``frc`` is the fused confidence in [0, 1] (max; mean FRC; sum / views),
-    ``distance`` the identity's smallest distance over the views, and ``view`` the index (in the
-    sequence given to :func:`fuse`) of the view where the identity scored best.
+    """The fused decision: ``frc`` is the fused FRC in [0, 1] (max; mean FRC; sum / views; for
+    ``evidence`` the FRC of the identity's best view), ``distance`` the identity's smallest distance
+    over the views, ``view`` the index (in the sequence given to :func:`fuse`) of the view where the
+    identity scored best, ``confidence`` the calibrated probability that the identity is right
+    (``evidence``: pooled; ``max``: that view's; pooling FRC rules: the mean over views), and
+    ``ranking`` every person's fused score, best first (``frc``/``confidence`` as above).
 
     Usage: ``fused = fuse([v.score for v in state.views], "sum_similarity")``.
     """
@@ -36,10 +51,54 @@ class Fused:
     frc: float
     distance: float
     view: int
+    confidence: float = 0.0
+    ranking: tuple[Candidate, ...] = ()
 
 
-def fuse(views: Sequence[ViewScore], fusion: Fusion) -> Fused | None:
-    """Fuse ``views`` per ``fusion``; None when no view has any candidate.
+def _logit(p: float) -> float:
+    p = min(1.0 - 1e-9, max(1e-9, p))
+    return math.log(p / (1.0 - p))
+
+
+def _sigmoid(z: float) -> float:
+    return 1.0 / (1.0 + math.exp(-max(-60.0, min(60.0, z))))
+
+
+def _evidence(scored: list[tuple[int, ViewScore]], weight: float, prior: float) -> Fused:
+    base = _logit(prior)
+    names: dict[str, str] = {}
+    for _, view in scored:
+        for c in view.candidates:
+            names.setdefault(c.person_id, c.name)
+    rows: list[tuple[float, float, float, int, str]] = []  # (log-odds, frc, distance, view, pid)
+    for pid in names:
+        per_view: list[tuple[float, float, float, int]] = []  # (logit c, frc, distance, view)
+        for index, view in scored:
+            cand = next((c for c in view.candidates if c.person_id == pid), None)
+            if cand is not None:
+                per_view.append((_logit(cand.confidence), cand.frc, cand.distance, index))
+            else:
+                floor = min(c.confidence for c in view.candidates)
+                per_view.append((_logit(floor), 0.0, math.inf, index))
+        best = max(per_view, key=lambda r: (r[0], -r[2], -r[3]))
+        others = sum(r[0] - base for r in per_view if r is not best)
+        nearest = min(per_view, key=lambda r: (r[2], r[3]))
+        rows.append((best[0] + weight * others, best[1], nearest[2], best[3], pid))
+    rows.sort(key=lambda r: (-r[0], r[2], r[4]))
+    ranking = tuple(
+        Candidate(pid, names[pid], dist, frc, _sigmoid(z))
+        for z, frc, dist, _, pid in rows
+        if math.isfinite(dist)
+    )
+    z, frc, dist, at, pid = rows[0]
+    return Fused(Identity(pid, names[pid]), frc, dist, at, _sigmoid(z), ranking)
+
+
+def fuse(
+    views: Sequence[ViewScore], fusion: Fusion, *, evidence_weight: float = 0.5, prior: float = 0.1
+) -> Fused | None:
+    """Fuse ``views`` per ``fusion``; None when no view has any candidate. ``evidence_weight`` (α) and
+    ``prior`` (π) are the ``evidence`` rule's (see the module docstring).
 
     >>> a = ViewScore.from_distances([("1", "Ada", 0.2), ("2", "Bob", 0.5)], threshold=0.8)
     >>> b = ViewScore.from_distances([("2", "Bob", 0.3), ("1", "Ada", 0.7)], threshold=0.8)
@@ -49,11 +108,13 @@ def fuse(views: Sequence[ViewScore], fusion: Fusion) -> Fused | None:
     scored = [(i, v) for i, v in enumerate(views) if v.candidates]
     if not scored:
         return None
+    if fusion == "evidence":
+        return _evidence(scored, evidence_weight, prior)
     if fusion == "max":
         # Highest FRC; equal FRCs (e.g. all clamped to 0) fall back to the smaller distance.
         index, view = min(scored, key=lambda iv: (-iv[1].frc, iv[1].candidates[0].distance, iv[0]))
         best = view.candidates[0]
-        return Fused(best.identity, best.frc, best.distance, index)
+        return Fused(best.identity, best.frc, best.distance, index, best.confidence, view.candidates)
 
     names: dict[str, str] = {}
     best_view: dict[str, tuple[float, int]] = {}  # person_id -> (distance, view index)
@@ -64,20 +125,24 @@ def fuse(views: Sequence[ViewScore], fusion: Fusion) -> Fused | None:
                 best_view[listed.person_id] = (listed.distance, index)
 
     n = len(scored)
-    stats: dict[str, tuple[float, float]] = {}  # person_id -> (mean distance, fused frc)
+    stats: dict[str, tuple[float, float, float]] = {}  # person_id -> (mean distance, fused frc, conf)
     for pid in names:
-        dist_sum = frc_sum = frc_found = 0.0
+        dist_sum = frc_sum = frc_found = conf_sum = 0.0
         for _, view in scored:
             cand = next((c for c in view.candidates if c.person_id == pid), None)
             worst = view.candidates[-1]
             dist_sum += cand.distance if cand else worst.distance
             frc_sum += cand.frc if cand else worst.frc
             frc_found += cand.frc if cand else 0.0
-        stats[pid] = (dist_sum / n, frc_sum / n if fusion == "mean_distance" else frc_found / n)
+            conf_sum += cand.confidence if cand else 0.0
+        frc = frc_sum / n if fusion == "mean_distance" else frc_found / n
+        stats[pid] = (dist_sum / n, frc, conf_sum / n)
 
     if fusion == "mean_distance":
-        pid = min(stats, key=lambda p: (stats[p][0], -stats[p][1], p))
+        order = sorted(stats, key=lambda p: (stats[p][0], -stats[p][1], p))
     else:
-        pid = min(stats, key=lambda p: (-stats[p][1], stats[p][0], p))
+        order = sorted(stats, key=lambda p: (-stats[p][1], stats[p][0], p))
+    ranking = tuple(Candidate(p, names[p], best_view[p][0], stats[p][1], stats[p][2]) for p in order)
+    pid = order[0]
     distance, index = best_view[pid]
-    return Fused(Identity(pid, names[pid]), stats[pid][1], distance, index)
+    return Fused(Identity(pid, names[pid]), stats[pid][1], distance, index, stats[pid][2], ranking)

@@ -69,25 +69,41 @@ class Identity:
 
 @dataclass(frozen=True, slots=True)
 class Candidate:
-    """One gallery identity's score for one view: its ``distance`` and the ``frc`` derived from it.
+    """One gallery identity's score for one view: its ``distance``, the ``frc`` derived from it (the
+    paper's number) and the calibrated ``confidence`` that it is the face's identity
+    (:mod:`service.calibration`; 0 when the caller did not calibrate).
 
-    Usage: ``Candidate("7", "Ada", 0.31, frc_from_distance(0.31, threshold))``.
+    Usage: ``Candidate("7", "Ada", 0.31, frc_from_distance(0.31, threshold), confidence=0.97)``.
     """
 
     person_id: str
     name: str
     distance: float
     frc: float
+    confidence: float = 0.0
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.distance):
             raise ValueError(f"candidate {self.person_id!r}: distance must be finite, got {self.distance!r}")
         if not 0.0 <= self.frc <= 1.0:
             raise ValueError(f"candidate {self.person_id!r}: frc must be in [0, 1], got {self.frc!r}")
+        if not 0.0 <= self.confidence <= 1.0:
+            raise ValueError(
+                f"candidate {self.person_id!r}: confidence must be in [0, 1], got {self.confidence!r}"
+            )
 
     @property
     def identity(self) -> Identity:
         return Identity(self.person_id, self.name)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "person_id": self.person_id,
+            "name": self.name,
+            "distance": self.distance,
+            "frc": self.frc,
+            "confidence": self.confidence,
+        }
 
 
 @dataclass(frozen=True, slots=True)
@@ -117,9 +133,25 @@ class ViewScore:
         object.__setattr__(self, "candidates", tuple(best.values()))
 
     @classmethod
-    def from_distances(cls, scores: Iterable[tuple[str, str, float]], *, threshold: float) -> ViewScore:
-        """Build from ``(person_id, name, distance)`` triples, computing FRCs with ``threshold``."""
-        return cls(tuple(Candidate(p, n, d, frc_from_distance(d, threshold)) for p, n, d in scores))
+    def from_distances(
+        cls,
+        scores: Iterable[tuple[str, str, float]],
+        *,
+        threshold: float,
+        confidences: Iterable[float] | None = None,
+    ) -> ViewScore:
+        """Build from ``(person_id, name, distance)`` triples, computing FRCs with ``threshold``;
+        ``confidences`` (same order) are the calibrated probabilities, 0 when not given."""
+        rows = list(scores)
+        conf = list(confidences) if confidences is not None else [0.0] * len(rows)
+        if len(conf) != len(rows):
+            raise ValueError("one confidence per candidate")
+        return cls(
+            tuple(
+                Candidate(p, n, d, frc_from_distance(d, threshold), c)
+                for (p, n, d), c in zip(rows, conf, strict=True)
+            )
+        )
 
     @property
     def best(self) -> Candidate | None:
@@ -131,6 +163,11 @@ class ViewScore:
         return self.candidates[0].frc if self.candidates else 0.0
 
     @property
+    def confidence(self) -> float:
+        """Calibrated confidence of the best candidate (0 when there is none)."""
+        return self.candidates[0].confidence if self.candidates else 0.0
+
+    @property
     def distance(self) -> float | None:
         return self.candidates[0].distance if self.candidates else None
 
@@ -139,19 +176,20 @@ class ViewScore:
         return self.candidates[0].identity if self.candidates else None
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "candidates": [
-                {"person_id": c.person_id, "name": c.name, "distance": c.distance, "frc": c.frc}
-                for c in self.candidates
-            ]
-        }
+        return {"candidates": [c.to_dict() for c in self.candidates]}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> ViewScore:
         try:
             return cls(
                 tuple(
-                    Candidate(str(c["person_id"]), str(c["name"]), float(c["distance"]), float(c["frc"]))
+                    Candidate(
+                        str(c["person_id"]),
+                        str(c["name"]),
+                        float(c["distance"]),
+                        float(c["frc"]),
+                        float(c.get("confidence", 0.0)),
+                    )
                     for c in data["candidates"]
                 )
             )
@@ -222,7 +260,8 @@ class Reason(StrEnum):
     NO_FACE_RETRY = "no_face_retry"  # no target face: stay and send another frame
     # Done.
     REAL_BEST = "real_best"  # the real frame scored at least as well as every synthesized view
-    CONFIDENT = "confident"  # real FRC > t
+    CONFIDENT = "confident"  # real FRC > t, or (stop="settled") the session's confidence names someone
+    SETTLED_UNKNOWN = "settled_unknown"  # stop="settled": confidently nobody we know
     MAX_STEPS = "max_steps"
     SYNTH_NOT_BETTER = "synth_not_better"
     CANNOT_MOVE = "cannot_move"
@@ -238,12 +277,12 @@ class Reason(StrEnum):
 class Decision:
     """The policy's answer to one observation.
 
-    ``identity``/``frc``/``distance`` always describe the best REAL evidence of the session so far
-    (fused per :attr:`PolicyConfig.fusion`), except for the ``synthetic-frontal`` and
+    ``identity``/``frc``/``distance``/``confidence`` always describe the best REAL evidence of the
+    session so far (fused per :attr:`PolicyConfig.fusion`), except for the ``synthetic-frontal`` and
     ``static+synthetic`` baselines whose definition lets a synthesized view win
-    (``from_synthetic`` is then True). ``identity`` is the nearest gallery identity even when
-    ``frc`` is 0 (beyond the embedder threshold); whether that counts as "unknown" is the caller's
-    call (:attr:`recognized`).
+    (``from_synthetic`` is then True). ``identity`` is the most likely gallery identity even when it
+    is not named; :attr:`recognized` says whether it is named: its calibrated ``confidence`` reaches
+    the session's operating point ``min_confidence`` (:attr:`PolicyConfig.min_confidence`).
 
     Attributes:
         action: what the robot should do now ("stay" when done or when it should re-send a frame).
@@ -278,11 +317,15 @@ class Decision:
     best_view: int | None = None
     from_synthetic: bool = False
     total_yaw_change_deg: float = 0.0
+    confidence: float = 0.0
+    min_confidence: float = 0.0
+    candidates: tuple[Candidate, ...] = ()
 
     @property
     def recognized(self) -> bool:
-        """True when an identity was found within the embedder threshold (FRC > 0)."""
-        return self.identity is not None and self.frc > 0.0
+        """True when the identity is named: calibrated confidence at the operating point, and within
+        the embedder threshold (FRC > 0: the paper's rule still bounds it)."""
+        return self.identity is not None and self.frc > 0.0 and self.confidence >= self.min_confidence
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe form (for HTTP replies and evaluation logs)."""
@@ -300,4 +343,8 @@ class Decision:
             "best_view": self.best_view,
             "from_synthetic": self.from_synthetic,
             "total_yaw_change_deg": self.total_yaw_change_deg,
+            "confidence": self.confidence,
+            "min_confidence": self.min_confidence,
+            "recognized": self.recognized,
+            "candidates": [c.to_dict() for c in self.candidates],
         }

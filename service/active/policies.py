@@ -52,6 +52,7 @@ from service.active.config import (
     Fusion,
     PolicyConfig,
     Side,
+    Stop,
 )
 from service.active.direction import action_for
 from service.active.fusion import Fused, fuse
@@ -154,7 +155,11 @@ class Policy(ABC):
         if missing:
             raise ValueError(f"observation lacks synthesized views for Δ = {missing} (see views_needed)")
         state = self._record(state, obs)
-        state, decision = self._decide(state, obs)
+        settled = self._settled(state)
+        if settled is not None:
+            state, decision = self._finish(state, obs, settled)
+        else:
+            state, decision = self._decide(state, obs)
         synth_frc = tuple((d, obs.synth[d].frc) for d in sorted(needed))
         return state, replace(decision, synth_frc=synth_frc)
 
@@ -169,6 +174,26 @@ class Policy(ABC):
         """Answer a frame showing the face; ``state`` already holds it as its last view."""
 
     # --- shared machinery --------------------------------------------------------------------------
+
+    def _fused(self, views: Sequence[ViewScore]) -> Fused | None:
+        cfg = self._config
+        return fuse(views, cfg.fusion, evidence_weight=cfg.evidence_weight, prior=cfg.prior)
+
+    def _settled(self, state: SessionState) -> Reason | None:
+        """``stop="settled"``: CONFIDENT when the session names someone, SETTLED_UNKNOWN when it
+        confidently names nobody; None while a move may still change the answer (or with max_steps 0,
+        where there is nothing to decide)."""
+        cfg = self._config
+        if cfg.stop != "settled" or cfg.max_steps == 0 or self.synthetic_identity:
+            return None
+        fused = self._fused([v.score for v in state.views])
+        if fused is None:
+            return None
+        if fused.frc > 0.0 and fused.confidence >= cfg.min_confidence:
+            return Reason.CONFIDENT
+        if fused.confidence < cfg.unknown_below:
+            return Reason.SETTLED_UNKNOWN
+        return None
 
     def _account(self, state: SessionState, obs: Observation) -> tuple[SessionState, bool]:
         """Apply the robot's report to ``state``; also returns whether the asked move was refused."""
@@ -256,7 +281,7 @@ class Policy(ABC):
         evidence: tuple[Fused | None, int | None, bool] | None = None,
     ) -> Decision:
         if evidence is None:
-            fused = fuse([v.score for v in state.views], self._config.fusion)
+            fused = self._fused([v.score for v in state.views])
             evidence = (fused, fused.view if fused else None, False)
         fused, best_view, from_synthetic = evidence
         return Decision(
@@ -272,7 +297,14 @@ class Policy(ABC):
             best_view=best_view,
             from_synthetic=from_synthetic,
             total_yaw_change_deg=state.offset_deg,
+            confidence=fused.confidence if fused else 0.0,
+            min_confidence=self._config.min_confidence,
+            candidates=fused.ranking if fused else (),
         )
+
+    def _frc_confident(self, obs: Observation) -> bool:
+        """The paper's stop rule (real FRC > t); with ``stop="settled"`` the calibrated rule replaces it."""
+        return self._config.stop == "paper" and obs.real.frc > self._config.threshold_t
 
     def _synth_frc(self, obs: Observation, delta: float) -> float:
         return obs.synth[delta_key(delta)].frc
@@ -315,20 +347,20 @@ class SynthesisPolicy(Policy):
     def _views(self, state: SessionState, obs: Observation) -> Sequence[float]:
         cfg, theta = self._config, self._config.theta
         if state.moves == 0:
-            if cfg.max_steps == 0 or (cfg.early_stop and obs.real.frc > cfg.threshold_t):
+            if cfg.max_steps == 0 or (cfg.early_stop and self._frc_confident(obs)):
                 return ()
             if cfg.side == "pose":
                 side = _towards_frontal(obs.yaw, theta)
                 return () if side is None else (side * theta,)
             return (-theta, theta)
-        if obs.real.frc > cfg.threshold_t or state.moves >= cfg.max_steps:
+        if self._frc_confident(obs) or state.moves >= cfg.max_steps:
             return ()
         return (state.direction * theta,)
 
     def _decide(self, state: SessionState, obs: Observation) -> tuple[SessionState, Decision]:
         cfg, theta, real = self._config, self._config.theta, obs.real.frc
         if state.moves > 0:
-            if real > cfg.threshold_t:
+            if self._frc_confident(obs):
                 return self._finish(state, obs, Reason.CONFIDENT)
             if state.moves >= cfg.max_steps:
                 return self._finish(state, obs, Reason.MAX_STEPS)
@@ -339,7 +371,7 @@ class SynthesisPolicy(Policy):
 
         if cfg.max_steps == 0:
             return self._finish(state, obs, Reason.MAX_STEPS)
-        if cfg.early_stop and real > cfg.threshold_t:
+        if cfg.early_stop and self._frc_confident(obs):
             return self._finish(state, obs, Reason.CONFIDENT)
         frontal = _towards_frontal(obs.yaw, theta)
         if cfg.side == "pose":
@@ -428,7 +460,7 @@ class PoseStepsPolicy(Policy):
 
     def _decide(self, state: SessionState, obs: Observation) -> tuple[SessionState, Decision]:
         cfg = self._config
-        if obs.real.frc > cfg.threshold_t:
+        if self._frc_confident(obs):
             return self._finish(state, obs, Reason.CONFIDENT)
         side = _towards_frontal(obs.yaw, cfg.theta)
         if side is None:
@@ -454,7 +486,7 @@ class _SyntheticAnswer(Policy):
         if not deltas:
             return self._finish(state, obs, Reason.NO_POSE)
         scores: list[ViewScore] = [v.score for v in state.views] + [obs.synth[d] for d in deltas]
-        fused = fuse(scores, self._config.fusion)
+        fused = self._fused(scores)
         n_real = len(state.views)
         synthetic_won = fused is not None and fused.view >= n_real
         evidence = (
@@ -535,6 +567,11 @@ def get_policy(
     no_face_retries: int = 1,
     synth_views: int = 4,
     seed: int = 0,
+    min_confidence: float = 0.0,
+    stop: Stop = "paper",
+    unknown_below: float = 0.0,
+    evidence_weight: float = 0.5,
+    prior: float = 0.1,
 ) -> Policy:
     """Look a policy up by name and configure it (options as in :class:`PolicyConfig`).
 
@@ -553,5 +590,10 @@ def get_policy(
         no_face_retries=no_face_retries,
         synth_views=synth_views,
         seed=seed,
+        min_confidence=min_confidence,
+        stop=stop,
+        unknown_below=unknown_below,
+        evidence_weight=evidence_weight,
+        prior=prior,
     )
     return policy_from_config(name, config)

@@ -8,6 +8,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 
 __all__ = [
+    "CandidatePublic",
     "ErrorBody",
     "ErrorResponse",
     "FacePublic",
@@ -15,6 +16,7 @@ __all__ = [
     "HealthPublic",
     "IdentityPublic",
     "ImageJSON",
+    "OperatingPointPublic",
     "PersonCreate",
     "PersonPublic",
     "PersonUpdate",
@@ -100,20 +102,49 @@ class IdentityPublic(BaseModel):
     name: str
 
 
+class CandidatePublic(BaseModel):
+    person_id: str
+    name: str
+    distance: float = Field(description="L2 distance to this person's nearest enrolled sample.")
+    frc: float = Field(description="The paper's 1 - distance / threshold, clamped to [0, 1].")
+    confidence: float = Field(description="Calibrated probability that this person is the face's identity.")
+
+
+class OperatingPointPublic(BaseModel):
+    target_far: float = Field(
+        description="Share of strangers the service accepts to name (ACTIVEFACE_TARGET_FAR)."
+    )
+    min_confidence: float = Field(description="A face is named only when its confidence is at least this.")
+
+
 class RecognizedFacePublic(BaseModel):
     box: list[float] = Field(description="[x, y, w, h] in pixels.")
     landmarks: list[list[float]] = Field(description="5 × [x, y]: eyes, nose tip, mouth corners.")
     score: float = Field(description="Detection score.")
     pose: PosePublic
-    identity: IdentityPublic | None
+    identity: IdentityPublic | None = Field(
+        description="The named person; null when the confidence is below the operating point (unknown)."
+    )
     distance: float | None = Field(description="L2 distance to the nearest enrolled sample (unit vectors).")
-    frc: float = Field(description="1 - distance / threshold, clamped to [0, 1]; 0 when unknown.")
+    frc: float = Field(description="1 - distance / threshold, clamped to [0, 1] (the paper's number).")
+    confidence: float | None = Field(
+        default=None,
+        description="Calibrated probability that the nearest person is right (0 with an empty gallery; "
+        "null only from a server older than the calibration).",
+    )
+    candidates: list[CandidatePublic] = Field(
+        default_factory=list,
+        description="The k nearest persons, nearest first, listed even when identity is null.",
+    )
 
 
 class RecognizeResponse(BaseModel):
     faces: list[RecognizedFacePublic]
     image_size: list[int] = Field(description="[width, height]")
     threshold: float
+    operating_point: OperatingPointPublic | None = Field(
+        default=None, description="When a face is named (null only from a server older than the calibration)."
+    )
     timings_ms: dict[str, float]
 
 
@@ -132,6 +163,9 @@ class SynthesizedViewPublic(BaseModel):
     identity: IdentityPublic | None = None
     distance: float | None = None
     frc: float | None = Field(default=None, description="Present when recognize=true.")
+    confidence: float | None = Field(
+        default=None, description="Calibrated probability that the nearest person is right (recognize=true)."
+    )
 
 
 class SynthesizeResponse(BaseModel):
@@ -155,9 +189,19 @@ class NextMoveResponse(BaseModel):
     )
     done: bool
     identity: IdentityPublic | None = Field(
-        description="Best REAL frame's identity so far (never a synthetic)."
+        description="The person the session names (from REAL frames only); null while, or when, unknown."
     )
-    frc: float
+    frc: float = Field(description="The paper's FRC of the answer's best real view.")
+    confidence: float | None = Field(
+        default=None,
+        description="Calibrated probability, pooled over the session's real views, that the best person "
+        "is right (null only from a server older than the calibration).",
+    )
+    candidates: list[CandidatePublic] = Field(
+        default_factory=list,
+        description="The session's k most likely persons (pooled confidence), even when identity is null.",
+    )
+    operating_point: OperatingPointPublic | None = None
     distance: float | None
     step: int = Field(description="Moves made so far.")
     reason: str

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -31,6 +32,7 @@ from clients.evaluation.runner import (
     synthesis_variants,
 )
 from clients.sdk import ActiveFaceClient
+from service.config import Settings
 from service.vision.pipeline import VisionPipeline
 from service.vision.synthesis import ViewSynthesizer
 from tests.conftest import P04_FIXTURE
@@ -118,7 +120,14 @@ def test_synthesized_view_diagnostics(results: dict[str, ProtocolResult]) -> Non
         assert r.cos_real is None or 0.3 < r.cos_real <= 1.0
 
 
-def test_moves_head_the_right_way(results: dict[str, ProtocolResult]) -> None:
+def test_moves_head_the_right_way(
+    fixture_dataset: Dataset, caches: dict[float, AnalysisCache], config: EvalConfig
+) -> None:
+    # The paper's stop rule (FRC > t), which moves even when the first view already names the face.
+    paper = replace(config, settings=Settings(stop="paper"), variants=())
+    results = {
+        k: evaluate_split(fixture_dataset, select(PROTOCOLS[k], fixture_dataset), caches, paper) for k in "ab"
+    }
     # Queries at yaw > 0: frontal-jump and pose-steps only ever move towards frontal. (Series 2 of
     # the fixture has no yaw +15 image, so in (b) every move is refused: "cannot_move".)
     assert set(results["b"].row("frontal-jump", 1).reasons) == {"cannot_move"}  # type: ignore[union-attr]
@@ -133,7 +142,10 @@ def test_scorer_matches_the_gallery(
     split = select(PROTOCOLS["a"], fixture_dataset)
     enrolled = enroll(split.gallery, caches[1.0])
     try:
-        scorer = CachedScorer(cache=caches[1.0], enrolled=enrolled, threshold=1.128)
+        recognizer = EvalConfig(theta=15.0).recognizer(
+            pipeline=caches[1.0].pipeline, gallery=enrolled.gallery
+        )
+        scorer = CachedScorer(cache=caches[1.0], enrolled=enrolled, recognizer=recognizer)
         image = split.gallery[0]
         obs = scorer.observe(image)
         # An enrolled image finds itself at distance ~0, with every enrolled person listed.

@@ -7,16 +7,21 @@ import time
 from fastapi import APIRouter, Depends, Request, Response, status
 from starlette.concurrency import run_in_threadpool
 
-from service.active import Identity
 from service.api.deps import CoreDep, MetricsDep
 from service.api.errors import ERROR_RESPONSES
 from service.api.frames import bool_field, float_field, frame_openapi, int_field, read_frame, str_field
-from service.api.routes.recognize import recognized_public
-from service.api.schemas import IdentityPublic, NextMoveResponse, SessionPublic, ViewFRCPublic
+from service.api.routes.recognize import (
+    K_FIELD,
+    candidates_field,
+    candidates_public,
+    identity_public,
+    operating_point_public,
+    recognized_public,
+)
+from service.api.schemas import NextMoveResponse, SessionPublic, ViewFRCPublic
 from service.api.security import require_role
 from service.auth import Role
 from service.next_move import NextMoveRequest, NextMoveService
-from service.recognition import Score
 
 router = APIRouter(
     prefix="/v1", tags=["active"], responses=ERROR_RESPONSES, dependencies=[Depends(require_role(Role.robot))]
@@ -32,6 +37,15 @@ _FIELDS = {
     "policy": {"type": "string", "description": "First frame only: policy name (default from settings)."},
     "fusion": {"type": "string", "description": "First frame only: max | mean_distance | sum_similarity."},
     "side": {"type": "string", "description": "First frame only: synthesis | pose | combined."},
+    "stop": {
+        "type": "string",
+        "description": "First frame only: settled (stop once named or confidently unknown) | paper.",
+    },
+    "unknown_below": {
+        "type": "number",
+        "description": "First frame only: stop as unknown once the best confidence is below this (0..1).",
+    },
+    **K_FIELD,
 }
 
 
@@ -44,6 +58,8 @@ def _request(frame_fields: dict[str, object], data: bytes, media_type: str | Non
         "threshold_t": float_field(fields, "threshold_t"),
         "fusion": str_field(fields, "fusion"),
         "side": str_field(fields, "side"),
+        "stop": str_field(fields, "stop"),
+        "unknown_below": float_field(fields, "unknown_below"),
     }
     return NextMoveRequest(
         data=data,
@@ -60,32 +76,27 @@ def _request(frame_fields: dict[str, object], data: bytes, media_type: str | Non
 async def next_move(request: Request, core: CoreDep, metrics: MetricsDep) -> NextMoveResponse:
     frame = await read_frame(request, max_bytes=core.settings.max_upload_bytes)
     move = _request(frame.fields, frame.data, frame.media_type)
+    k = candidates_field(frame.fields)
     service = NextMoveService(core=core, sessions=core.sessions)
     result = await run_in_threadpool(service.handle, move)
     d = result.decision
     metrics.observe_stages(result.timings_ms)
     metrics.observe_decision(action=d.action, reason=d.reason.value)
     face = None
+    recognizer = core.recognizer
     if result.face is not None and result.face_score is not None:
         real = result.face_score
-        known = real.identity is not None and real.frc > 0
-        score = Score(
-            identity=Identity(real.identity.person_id, real.identity.name)
-            if known and real.identity
-            else None,
-            distance=real.distance,
-            frc=real.frc,
-        )
-        face = recognized_public(result.face, score)
+        face = recognized_public(result.face, real, recognizer.named(real), k=k)
     return NextMoveResponse(
         session_id=result.session_id,
         action=d.action,
         yaw_change_deg=d.yaw_change_deg,
         done=d.done,
-        identity=IdentityPublic(person_id=d.identity.person_id, name=d.identity.name)
-        if d.identity and d.frc > 0
-        else None,
+        identity=identity_public(d.identity if d.recognized else None),
         frc=d.frc,
+        confidence=d.confidence,
+        candidates=candidates_public(d.candidates, k),
+        operating_point=operating_point_public(recognizer.operating_point),
         distance=d.distance,
         step=d.step,
         reason=d.reason.value,

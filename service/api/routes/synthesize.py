@@ -38,9 +38,8 @@ _FIELDS = {
 def _public(result: SynthesisResult, *, fmt: str, recognize: bool) -> SynthesizeResponse:
     ext, media = (".png", "image/png") if fmt == "png" else (".jpg", "image/jpeg")
     views = []
-    for view, score in zip(result.views, result.scores, strict=True):
+    for view, score, identity in zip(result.views, result.scores, result.identities, strict=True):
         encoded = base64.b64encode(cv2.imencode(ext, view.image)[1].tobytes()).decode() if view.ok else None
-        identity = score.identity if score else None
         views.append(
             SynthesizedViewPublic(
                 yaw_delta=view.yaw_delta,
@@ -55,6 +54,7 @@ def _public(result: SynthesisResult, *, fmt: str, recognize: bool) -> Synthesize
                 distance=score.distance if score else None,
                 # A view that could not be rendered carries no evidence: FRC 0 when recognition was asked.
                 frc=score.frc if score else (0.0 if recognize else None),
+                confidence=score.confidence if score else (0.0 if recognize else None),
             )
         )
     pose = result.face.pose

@@ -151,7 +151,7 @@ def test_next_move_bad_input(client: TestClient) -> None:
 def test_next_move_no_face_frame_keeps_session(client: TestClient, enrolled: dict[str, str]) -> None:
     # The random baseline always moves on the first frame, so there is a second frame to send.
     first = client.post(
-        "/v1/next-move", files=_upload("person03144+0-30.jpg"), data={"policy": "random"}
+        "/v1/next-move", files=_upload("person03144+0-30.jpg"), data={"policy": "random", "stop": "paper"}
     ).json()
     assert not first["done"] and first["action"] in ("left", "right")
     blank = cv2.imencode(".png", np.full((288, 384, 3), 80, np.uint8))[1].tobytes()

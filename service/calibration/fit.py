@@ -1,0 +1,208 @@
+"""Fit a :class:`~service.calibration.model.ConfidenceModel` on labelled events (pure numpy).
+
+An **event** is one face scored against one gallery: its listed persons (nearest first) with their
+distances, its :class:`FaceContext`, and which listed person is the face's identity (None for a
+stranger, or when the identity is enrolled but not listed). Every listed person is one training row
+(label 1 for the true one), so the model also learns how unlikely a runner-up is.
+
+Procedure (documented in ``docs/calibration.md``):
+
+1. Rows are binned by estimated |yaw| (``yaw_edges``); in each bin an L2-regularised logistic regression
+   is fitted by Newton's method (IRLS) on the six features of :mod:`service.calibration.model`.
+2. The operating table: for each FAR on a log grid, the confidence that the named (nearest) person of
+   that share of the "should not be named" events still reaches: strangers, and enrolled faces whose
+   nearest listed person is someone else.
+3. ``prior``: the share of rows labelled 1.
+
+Usage::
+
+    model = fit_model(events, version="p04-s1-2026-12-14")
+    ece(*answer_confidences(model, held_out))
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.calibration.model import FEATURE_NAMES, ConfidenceModel, FaceContext, features
+
+__all__ = [
+    "DEFAULT_FAR_GRID",
+    "DEFAULT_YAW_EDGES",
+    "Event",
+    "answer_confidences",
+    "ece",
+    "fit_logistic",
+    "fit_model",
+    "reliability",
+]
+
+DEFAULT_YAW_EDGES: tuple[float, ...] = (20.0, 40.0)
+#: FARs the operating table holds (log-spaced 1e-4 .. 0.3).
+DEFAULT_FAR_GRID: tuple[float, ...] = tuple(float(f) for f in np.geomspace(1e-4, 0.3, 25))
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    """One face against one gallery (see the module docstring). ``truth``: index in ``distances`` of
+    the face's identity, or None (stranger or not listed)."""
+
+    distances: tuple[float, ...]
+    ctx: FaceContext
+    truth: int | None
+
+    def __post_init__(self) -> None:
+        if list(self.distances) != sorted(self.distances):
+            raise ValueError("event distances must be sorted, nearest first")
+        if self.truth is not None and not 0 <= self.truth < len(self.distances):
+            raise ValueError("truth must index distances")
+
+
+def fit_logistic(x: np.ndarray, y: np.ndarray, *, ridge: float = 1e-3, iterations: int = 50) -> np.ndarray:
+    """Weights (then bias) of a logistic regression by Newton's method with an L2 penalty (bias free).
+
+    Features are standardised inside the fit so one ``ridge`` suits every scale; the returned weights
+    apply to the raw features.
+    """
+    if len(x) == 0:
+        raise ValueError("no rows to fit")
+    mean = x.mean(axis=0)
+    std = x.std(axis=0)
+    std[std < 1e-9] = 1.0
+    xs = np.hstack([(x - mean) / std, np.ones((len(x), 1))])
+    w = np.zeros(xs.shape[1])
+    penalty = np.full(xs.shape[1], ridge)
+    penalty[-1] = 0.0
+    for _ in range(iterations):
+        z = np.clip(xs @ w, -30, 30)
+        p = 1.0 / (1.0 + np.exp(-z))
+        grad = xs.T @ (p - y) / len(x) + penalty * w
+        hess = (xs * (p * (1 - p))[:, None]).T @ xs / len(x) + np.diag(penalty + 1e-9)
+        step = np.linalg.solve(hess, grad)
+        w -= step
+        if float(np.max(np.abs(step))) < 1e-8:
+            break
+    raw = w[:-1] / std
+    bias = w[-1] - float(np.sum(w[:-1] * mean / std))
+    return np.concatenate([raw, [bias]])
+
+
+def _rows(events: Sequence[Event]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    xs, ys, yaws = [], [], []
+    for ev in events:
+        if not ev.distances:
+            continue
+        x = features(ev.distances, ev.ctx)
+        y = np.zeros(len(ev.distances))
+        if ev.truth is not None:
+            y[ev.truth] = 1.0
+        xs.append(x)
+        ys.append(y)
+        yaws.append(np.full(len(ev.distances), abs(ev.ctx.yaw)))
+    if not xs:
+        raise ValueError("no event lists any person")
+    return np.vstack(xs), np.concatenate(ys), np.concatenate(yaws)
+
+
+def answer_confidences(model: ConfidenceModel, events: Sequence[Event]) -> tuple[np.ndarray, np.ndarray]:
+    """(confidence of the nearest listed person, whether that person is right) per event with a list."""
+    conf, right = [], []
+    for ev in events:
+        if not ev.distances:
+            continue
+        conf.append(model.confidences(ev.distances, ev.ctx)[0])
+        right.append(ev.truth == 0)
+    return np.asarray(conf, dtype=np.float64), np.asarray(right, dtype=bool)
+
+
+def fit_model(
+    events: Sequence[Event],
+    *,
+    version: str,
+    fitted_on: str = "",
+    yaw_edges: Sequence[float] = DEFAULT_YAW_EDGES,
+    far_grid: Sequence[float] = DEFAULT_FAR_GRID,
+    evidence_weight: float = 0.5,
+    ridge: float = 1e-3,
+) -> ConfidenceModel:
+    """Fit the per-bin logistic regressions and the operating table (see the module docstring)."""
+    x, y, yaw = _rows(events)
+    bins = np.searchsorted(np.asarray(yaw_edges, dtype=np.float64), yaw, side="right")
+    weights: list[tuple[float, ...]] = []
+    for b in range(len(yaw_edges) + 1):
+        mask = bins == b
+        if mask.sum() < 2 * len(FEATURE_NAMES) or len(np.unique(y[mask])) < 2:
+            raise ValueError(
+                f"yaw bin {b} has too few rows ({int(mask.sum())}) or a single label: "
+                "the fit data needs genuine and impostor faces at every pose"
+            )
+        weights.append(tuple(float(v) for v in fit_logistic(x[mask], y[mask], ridge=ridge)))
+    prior = float(np.clip(y.mean(), 1e-4, 1 - 1e-4))
+    provisional = ConfidenceModel(
+        yaw_edges=tuple(float(e) for e in yaw_edges),
+        weights=tuple(weights),
+        far_table=((0.5, 0.5),),
+        evidence_weight=evidence_weight,
+        prior=prior,
+        version=version,
+        fitted_on=fitted_on,
+    )
+    conf, right = answer_confidences(provisional, events)
+    negatives = np.sort(conf[~right])
+    if len(negatives) == 0:
+        raise ValueError("no event should go unnamed: the fit data needs strangers")
+    table = []
+    for far in sorted(far_grid):
+        # The smallest confidence that names at most `far` of the negatives.
+        allowed = math.floor(far * len(negatives))
+        cut = negatives[len(negatives) - allowed - 1] if allowed < len(negatives) else 0.0
+        table.append((float(far), float(min(1.0, np.nextafter(cut, 2.0)))))
+    # Confidences must not increase with FAR (ties at the top of a small negative set).
+    for i in range(1, len(table)):
+        table[i] = (table[i][0], min(table[i][1], table[i - 1][1]))
+    return ConfidenceModel(
+        yaw_edges=provisional.yaw_edges,
+        weights=provisional.weights,
+        far_table=tuple(table),
+        evidence_weight=evidence_weight,
+        prior=prior,
+        version=version,
+        fitted_on=fitted_on,
+    )
+
+
+def reliability(
+    confidence: np.ndarray, correct: np.ndarray, *, bins: int = 10
+) -> list[tuple[float, float, float, int]]:
+    """Per equal-width confidence bin: (low edge, mean confidence, accuracy, count); empty bins skipped."""
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    index = np.clip(np.searchsorted(edges, confidence, side="right") - 1, 0, bins - 1)
+    out = []
+    for b in range(bins):
+        mask = index == b
+        if mask.any():
+            out.append(
+                (
+                    float(edges[b]),
+                    float(confidence[mask].mean()),
+                    float(correct[mask].mean()),
+                    int(mask.sum()),
+                )
+            )
+    return out
+
+
+def ece(confidence: np.ndarray, correct: np.ndarray, *, bins: int = 10) -> float:
+    """Expected calibration error: the count-weighted mean |accuracy - confidence| over the bins.
+
+    >>> round(ece(np.array([0.9, 0.9, 0.1, 0.1]), np.array([True, True, False, False])), 3)
+    0.1
+    """
+    n = len(confidence)
+    if n == 0:
+        return 0.0
+    return sum(c * abs(acc - mean) for _, mean, acc, c in reliability(confidence, correct, bins=bins)) / n
