@@ -18,7 +18,7 @@ import datetime as dt
 import logging
 import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -29,32 +29,12 @@ sys.path.insert(0, str(ROOT))
 from clients.datasets import DatasetImage, load_dataset  # noqa: E402
 from clients.evaluation.analysis import AnalysisCache  # noqa: E402
 from clients.evaluation.calibration import LabelledFace, build_events  # noqa: E402
+from clients.evaluation.degradations import DEGRADATIONS  # noqa: E402
 from clients.evaluation.plots import line_chart  # noqa: E402
 from service.calibration import DEFAULT_ASSET, FaceContext  # noqa: E402
 from service.calibration.fit import Event, answer_confidences, ece, fit_model, reliability  # noqa: E402
 from service.config import Settings  # noqa: E402
 from service.core import build_pipeline  # noqa: E402
-
-Transform = Callable[[np.ndarray], np.ndarray]
-
-
-def _degradations() -> dict[str, Transform | None]:
-    try:
-        from clients.evaluation.degradations import DEGRADATIONS
-    except ImportError:
-        return {"clean": None}
-    out: dict[str, Transform | None] = {}
-    for name, fn in DEGRADATIONS.items():
-        if name == "clean":
-            out[name] = None
-            continue
-
-        def apply(pixels: np.ndarray, fn: object = fn, name: str = name) -> np.ndarray:
-            rng = np.random.default_rng(abs(hash(name)) % 2**32)
-            return fn(pixels, rng)  # type: ignore[operator, no-any-return]
-
-        out[name] = apply
-    return out
 
 
 def _faces(cache: AnalysisCache, images: Sequence[DatasetImage]) -> list[LabelledFace]:
@@ -85,19 +65,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     s1 = [i for i in rows if i.series == "1"]
     s2 = [i for i in rows if i.series == "2"]
     enrol_imgs = [i for i in s1 if abs(i.yaw_deg) <= 15 and abs(i.tilt_deg) <= 15]
-    transforms = _degradations() if args.degradations else {"clean": None}
+    transforms = list(DEGRADATIONS) if args.degradations else ["clean"]
 
     caches: dict[str, AnalysisCache] = {}
-    for name, transform in transforms.items():
-        cache_name = AnalysisCache.cache_name(dataset=f"pointing04-{name}", pipeline=pipeline, scale=1.0)
+    for name in transforms:
+        cache_name = AnalysisCache.cache_name(
+            dataset="pointing04", pipeline=pipeline, scale=1.0, synthesizer=False, degradation=name
+        )
         cache = AnalysisCache(
             pipeline=pipeline,
             synthesizer=None,
             cache_file=args.cache_dir / cache_name,
             root=dataset.root,
-            transform=transform,
+            degradation=name,
         )
-        cache.precompute(rows if name == "clean" else [*s1, *s2], threads=1)
+        cache.precompute(rows, threads=2)
         cache.save()
         caches[name] = cache
 

@@ -18,7 +18,8 @@ import hashlib
 import logging
 import os
 import time
-from collections.abc import Callable, Iterable, Sequence
+import zlib
+from collections.abc import Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,13 +30,22 @@ import numpy as np
 import numpy.typing as npt
 
 from clients.datasets import DatasetImage
+from clients.evaluation.degradations import DEGRADATIONS
 from service.active import DetectedFace, delta_key, select_target
 from service.calibration import FaceContext
 from service.recognition import face_side
 from service.vision.pipeline import VisionPipeline
 from service.vision.types import Pose
 
-__all__ = ["CACHE_VERSION", "AnalysisCache", "RenderedView", "Synthesizer", "ViewRecord", "record_context"]
+__all__ = [
+    "CACHE_VERSION",
+    "AnalysisCache",
+    "RenderedView",
+    "Synthesizer",
+    "ViewRecord",
+    "labelled_box",
+    "record_context",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -43,6 +53,7 @@ logger = logging.getLogger(__name__)
 CACHE_VERSION = 3
 
 _VISION_DIR = Path(__file__).resolve().parents[2] / "service" / "vision"
+_DEGRADATIONS_FILE = Path(__file__).resolve().parent / "degradations.py"
 
 
 class RenderedView(Protocol):
@@ -84,6 +95,16 @@ class ViewRecord:
     @property
     def yaw(self) -> float:
         return self.pose.yaw
+
+
+def labelled_box(image: DatasetImage, scale: float = 1.0) -> tuple[int, int, int, int] | None:
+    """The dataset's own face box ``(x, y, w, h)`` of ``image`` at ``scale``, None when not labelled."""
+    try:
+        cx, cy = float(image.extra["face_center_x"]), float(image.extra["face_center_y"])
+        w, h = float(image.extra["face_width"]), float(image.extra["face_height"])
+    except (KeyError, ValueError):
+        return None
+    return (round((cx - w / 2) * scale), round((cy - h / 2) * scale), round(w * scale), round(h * scale))
 
 
 def record_context(record: ViewRecord) -> FaceContext:
@@ -137,8 +158,9 @@ class AnalysisCache:
         scale: images are downscaled by this factor before analysis (protocol (c): a distant robot);
             synthesized views are rendered from the downscaled frame.
         root: dataset folder; keys are paths relative to it (absolute paths otherwise).
-        transform: applied to every frame after the downscale (an image degradation, e.g. from
-            ``clients.evaluation.degradations``); name the cache file after it.
+        degradation: a name of :data:`clients.evaluation.degradations.DEGRADATIONS`, applied to every
+            frame after the downscale, with a generator seeded by the image's key (reproducible) and the
+            dataset's labelled face box when it has one (``face_center_x`` … columns).
 
     Thread-safety: :meth:`precompute` runs the models in a thread pool but writes the records from the
     calling thread; the reading methods are meant for one thread.
@@ -152,7 +174,7 @@ class AnalysisCache:
         cache_file: Path | None = None,
         scale: float = 1.0,
         root: Path | None = None,
-        transform: Callable[[np.ndarray], np.ndarray] | None = None,
+        degradation: str = "clean",
     ) -> None:
         if not 0.0 < scale <= 1.0:
             raise ValueError(f"scale must be in (0, 1], got {scale!r}")
@@ -161,7 +183,9 @@ class AnalysisCache:
         self.cache_file = cache_file
         self.scale = float(scale)
         self.root = root
-        self.transform = transform
+        if degradation not in DEGRADATIONS:
+            raise ValueError(f"unknown degradation {degradation!r}; known: {', '.join(DEGRADATIONS)}")
+        self.degradation = degradation
         self._real: dict[str, ViewRecord] = {}
         self._synth: dict[str, dict[float, ViewRecord]] = {}  # image key -> Δ -> record
         self._keys: dict[Path, str] = {}
@@ -171,7 +195,14 @@ class AnalysisCache:
             self._load(cache_file)
 
     @staticmethod
-    def cache_name(*, dataset: str, pipeline: VisionPipeline, scale: float, synthesizer: bool = True) -> str:
+    def cache_name(
+        *,
+        dataset: str,
+        pipeline: VisionPipeline,
+        scale: float,
+        synthesizer: bool = True,
+        degradation: str = "clean",
+    ) -> str:
         """File name identifying everything the records depend on."""
         det = pipeline.detector
         parts = (
@@ -181,9 +212,11 @@ class AnalysisCache:
             f"scale={scale}",
             f"synth={synthesizer}",
             vision_code_digest(),
+            f"degradation={degradation}|{_file_digest([_DEGRADATIONS_FILE])}",
         )
         digest = hashlib.sha256("|".join(parts).encode()).hexdigest()[:12]
-        return f"{dataset}-x{scale:g}-{digest}.npz"
+        tag = "" if degradation == "clean" else f"-{degradation}"
+        return f"{dataset}{tag}-x{scale:g}-{digest}.npz"
 
     def key(self, image: DatasetImage) -> str:
         """The record key of ``image``: its path relative to :attr:`root` when under it."""
@@ -218,8 +251,10 @@ class AnalysisCache:
             size = (max(1, round(w * self.scale)), max(1, round(h * self.scale)))
             # INTER_AREA: what a camera further away records, without aliasing.
             pixels = cv2.resize(pixels, size, interpolation=cv2.INTER_AREA)
-        if self.transform is not None:
-            pixels = self.transform(pixels)
+        if self.degradation != "clean":
+            seed = zlib.crc32(f"{self.degradation}|{self.key(image)}".encode())
+            box = labelled_box(image, self.scale)
+            pixels = DEGRADATIONS[self.degradation](pixels, np.random.default_rng(seed), box=box)
         return pixels
 
     def _empty(self) -> ViewRecord:

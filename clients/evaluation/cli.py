@@ -91,6 +91,19 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
         "--policies", type=_names, default=None, help="comma-separated policies (default: all)"
     )
     parser.add_argument("--no-variants", action="store_true", help="skip the synthesis option sweep")
+    parser.add_argument(
+        "--tradeoff",
+        default=None,
+        help="comma-separated unknown_below values at which every moving policy is also run "
+        "(accuracy-vs-moves curves), e.g. 0,0.02,0.05,0.1,0.2",
+    )
+    parser.add_argument(
+        "--degradation",
+        action="append",
+        default=None,
+        help="also run every protocol with the query frames degraded (repeatable, or 'all'): "
+        "clean, grey, tight_crop, low_res, blur, jpeg30, gamma, noise, roll; the gallery stays clean",
+    )
     parser.add_argument("--url", default=None, help="run the episodes through a running service's HTTP API")
     parser.add_argument("--api-key", default=None, help="API key for --url")
     parser.add_argument("--quiet", action="store_true", help="no progress messages on stderr")
@@ -144,6 +157,7 @@ def run_eval(args: argparse.Namespace) -> int:
             threshold=threshold,
             steps=args.steps,
             settings=settings,
+            tradeoff=tuple(float(v) for v in args.tradeoff.split(",") if v.strip()) if args.tradeoff else (),
             threads=args.threads,
             policies=specs,
             variants=() if args.no_variants else synthesis_variants(),
@@ -154,6 +168,13 @@ def run_eval(args: argparse.Namespace) -> int:
         print(f"activeface eval: {exc}", file=sys.stderr)
         return 2
 
+    degradations = _degradation_names(args.degradation)
+    if degradations is None:
+        print("activeface eval: unknown --degradation (see --help)", file=sys.stderr)
+        return 2
+    if args.url and degradations:
+        print("activeface eval: --degradation runs in-process only", file=sys.stderr)
+        return 2
     if args.url:
         try:
             results = run_remote(dataset, splits, config, url=args.url, api_key=args.api_key)
@@ -168,37 +189,64 @@ def run_eval(args: argparse.Namespace) -> int:
             mode=f"over HTTP ({args.url})",
         )
     else:
-        evaluation = _in_process(args, dataset, splits, config, started)
+        evaluation = _in_process(args, dataset, splits, config, started, degradations)
     paths = write_outputs(evaluation, args.out)
     print(to_markdown(evaluation))
     print("wrote " + ", ".join(str(p) for p in paths), file=sys.stderr)
     return 0
 
 
+def _degradation_names(values: list[str] | None) -> tuple[str, ...] | None:
+    """The degradations asked for (without ``clean``, which is the main run); None if one is unknown."""
+    from clients.evaluation.degradations import DEGRADATIONS
+
+    names: list[str] = []
+    for value in values or []:
+        names += list(DEGRADATIONS) if value == "all" else [v.strip() for v in value.split(",") if v.strip()]
+    if any(n not in DEGRADATIONS for n in names):
+        return None
+    return tuple(n for n in dict.fromkeys(names) if n != "clean")
+
+
 def _in_process(
-    args: argparse.Namespace, dataset: Dataset, splits: list[Split], config: EvalConfig, started: float
+    args: argparse.Namespace,
+    dataset: Dataset,
+    splits: list[Split],
+    config: EvalConfig,
+    started: float,
+    degradations: tuple[str, ...] = (),
 ) -> Evaluation:
     from clients.evaluation.analysis import AnalysisCache
     from clients.evaluation.report import Evaluation
-    from clients.evaluation.runner import evaluate_split, prepare
+    from clients.evaluation.runner import ProtocolResult, evaluate_split, prepare
     from service.config import get_settings
     from service.core import build_pipeline
 
     # One onnxruntime thread per session: the pool's workers supply the parallelism.
     pipeline = build_pipeline(get_settings().model_copy(update={"threads": 1}))
     synthesizer = _synthesizer(pipeline)
-    caches: dict[float, AnalysisCache] = {}
-    for scale in sorted({s.protocol.query_scale for s in splits} | {1.0}):
-        name = AnalysisCache.cache_name(
-            dataset=dataset.name, pipeline=pipeline, scale=scale, synthesizer=synthesizer is not None
-        )
-        caches[scale] = AnalysisCache(
-            pipeline=pipeline,
-            synthesizer=synthesizer,
-            cache_file=None if args.no_cache else args.cache_dir / name,
-            scale=scale,
-            root=dataset.root,
-        )
+
+    def caches_for(degradation: str) -> dict[float, AnalysisCache]:
+        out: dict[float, AnalysisCache] = {}
+        for scale in sorted({s.protocol.query_scale for s in splits} | {1.0}):
+            name = AnalysisCache.cache_name(
+                dataset=dataset.name,
+                pipeline=pipeline,
+                scale=scale,
+                synthesizer=synthesizer is not None,
+                degradation=degradation,
+            )
+            out[scale] = AnalysisCache(
+                pipeline=pipeline,
+                synthesizer=synthesizer,
+                cache_file=None if args.no_cache else args.cache_dir / name,
+                scale=scale,
+                root=dataset.root,
+                degradation=degradation,
+            )
+        return out
+
+    caches = caches_for("clean")
     setup = time.perf_counter() - started
 
     t0 = time.perf_counter()
@@ -206,6 +254,15 @@ def _in_process(
     precompute = time.perf_counter() - t0
     t1 = time.perf_counter()
     results = tuple(evaluate_split(dataset, s, caches, config) for s in splits)
+    robustness: dict[str, tuple[ProtocolResult, ...]] = {}
+    for degradation in degradations:
+        degraded = caches_for(degradation)
+        prepare(dataset, splits, degraded, config, gallery_cache=caches[1.0])
+        robustness[degradation] = tuple(
+            evaluate_split(dataset, s, degraded, config, gallery_cache=caches[1.0]) for s in splits
+        )
+        for cache in degraded.values():
+            cache.save()
     episodes = time.perf_counter() - t1
     for cache in caches.values():
         cache.save()  # records computed lazily during the episodes, if any
@@ -221,6 +278,7 @@ def _in_process(
         results=results,
         seconds=time.perf_counter() - started,
         timings={"setup": setup, "precompute": precompute, "episodes": episodes},
+        robustness=robustness,
     )
 
 

@@ -86,6 +86,7 @@ class OpenSet:
     enrolled_named_right: float
     strangers_named: float
     enrolled_named_wrong: float
+    accuracy: float  # queries answered right: enrolled named right, strangers answered "unknown"
 
 
 def open_set(outcomes: Sequence[Outcome]) -> OpenSet:
@@ -104,6 +105,9 @@ def open_set(outcomes: Sequence[Outcome]) -> OpenSet:
         enrolled_named_right=percent(sum(o.correct for o in enrolled), len(enrolled)),
         strangers_named=percent(sum(o.named for o in strangers), len(strangers)),
         enrolled_named_wrong=percent(sum(o.named and not o.correct for o in enrolled), len(enrolled)),
+        accuracy=percent(
+            sum(o.correct for o in enrolled) + sum(not o.named for o in strangers), len(outcomes)
+        ),
     )
 
 

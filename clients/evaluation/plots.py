@@ -66,12 +66,14 @@ def line_chart(
     size: tuple[int, int] = (900, 560),
     dashed: Sequence[str] = (),
     max_gap: float | None = None,
+    series_x: Mapping[str, Sequence[float]] | None = None,
 ) -> Path:
     """Draw ``series`` (label → y per ``x``) and write a PNG to ``path``; returns ``path``.
 
     ``y_range`` defaults to the data's range, padded; names in ``dashed`` are drawn with dashes
     (reference lines such as the oracle); consecutive points further apart than ``max_gap`` in x
-    are not joined (e.g. the two sides of a yaw axis with no queries near frontal).
+    are not joined (e.g. the two sides of a yaw axis with no queries near frontal). ``series_x`` gives
+    a series its own x values (a trade-off curve); ``x`` then only sets the ticks.
 
     Usage::
 
@@ -89,7 +91,8 @@ def line_chart(
         pad = max(1.0, (hi - lo) * 0.08)
         y_range = (lo - pad, hi + pad)
     y_lo, y_hi = y_range
-    x_lo, x_hi = (min(x), max(x)) if x else (0.0, 1.0)
+    every_x = [*x, *(v for xs in (series_x or {}).values() for v in xs)]
+    x_lo, x_hi = (min(every_x), max(every_x)) if every_x else (0.0, 1.0)
     if x_hi == x_lo:
         x_lo, x_hi = x_lo - 1, x_hi + 1
 
@@ -131,9 +134,10 @@ def line_chart(
     plot = canvas[top : top + plot_h + 1, left : left + plot_w + 1]
     for i, (name, ys) in enumerate(series.items()):
         colour = PALETTE[i % len(PALETTE)]
-        points = [None if yv is None else px(xv, yv) for xv, yv in zip(x, ys, strict=True)]
+        own_x = (series_x or {}).get(name, x)
+        points = [None if yv is None else px(xv, yv) for xv, yv in zip(own_x, ys, strict=True)]
         shifted = [None if p is None else (p[0] - left, p[1] - top) for p in points]
-        for (a, b), (xa, xb) in zip(itertools.pairwise(shifted), itertools.pairwise(x), strict=True):
+        for (a, b), (xa, xb) in zip(itertools.pairwise(shifted), itertools.pairwise(own_x), strict=True):
             if a is None or b is None or (max_gap is not None and xb - xa > max_gap):
                 continue
             if name in dashed:

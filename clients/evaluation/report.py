@@ -44,6 +44,8 @@ class Evaluation:
     seconds: float
     timings: Mapping[str, float] = field(default_factory=dict)
     mode: str = "in-process"
+    #: degradation name → one result per protocol, with the query frames degraded (gallery clean).
+    robustness: Mapping[str, tuple[ProtocolResult, ...]] = field(default_factory=dict)
 
 
 def _f(value: float | None, digits: int = 1) -> str:
@@ -106,7 +108,59 @@ def to_json(evaluation: Evaluation) -> dict[str, Any]:
         best = best_variant(result)
         data["best_synthesis_variant"] = None if best is None else best.spec.label
         out["protocols"][result.split.protocol.key] = data
+    out["robustness"] = {
+        name: {r.split.protocol.key: r.to_dict() for r in results}
+        for name, results in evaluation.robustness.items()
+    }
     return out
+
+
+def robustness_rows(evaluation: Evaluation) -> list[tuple[str, ProtocolResult, PolicyRow, PolicyRow]]:
+    """(degradation, result, static row, moving row at the largest N) for every moving policy, clean
+    first: the robustness suite's table."""
+    out = []
+    runs = [("clean", evaluation.results), *evaluation.robustness.items()]
+    top = max(evaluation.config.steps)
+    for name, results in runs:
+        for res in results:
+            static = res.row("static", None)
+            if static is None:
+                continue
+            for row in res.rows:
+                if row.steps == top:
+                    out.append((name, res, static, row))
+    return out
+
+
+def _robustness_table(evaluation: Evaluation) -> list[str]:
+    body = []
+    for name, res, static, row in robustness_rows(evaluation):
+        ok = row.open_set.strangers_named <= static.open_set.strangers_named + 1e-9
+        body.append(
+            [
+                name,
+                f"({res.split.protocol.key})",
+                row.spec.label,
+                _f(static.open_set.enrolled_named_right),
+                _f(static.open_set.strangers_named),
+                _f(row.open_set.enrolled_named_right),
+                _f(row.open_set.strangers_named),
+                _f(row.moves.mean, 2),
+                "yes" if ok else "**NO**",
+            ]
+        )
+    header = [
+        "frames",
+        "protocol",
+        f"policy (N={max(evaluation.config.steps)})",
+        "static: enrolled named right",
+        "static: strangers named",
+        "active: enrolled named right",
+        "active: strangers named",
+        "mean moves",
+        "active ≤ static strangers",
+    ]
+    return _table(header, body)
 
 
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]], align: str = "") -> list[str]:
@@ -344,6 +398,13 @@ def to_markdown(evaluation: Evaluation) -> str:
         *_summary_table(evaluation),
         "",
     ]
+    if evaluation.robustness:
+        lines += [
+            "## Robustness: open-set rates per degradation of the query frames (gallery clean)",
+            "",
+            *_robustness_table(evaluation),
+            "",
+        ]
     for res in evaluation.results:
         p = res.split.protocol
         lines += [
@@ -381,6 +442,13 @@ def to_markdown(evaluation: Evaluation) -> str:
             ]
             if best is not None:
                 lines += [_best_line(res, best), ""]
+        if res.tradeoff_rows:
+            lines += [
+                "Stop rule trade-off (`unknown_below` = u):",
+                "",
+                *_open_set_table(res.tradeoff_rows),
+                "",
+            ]
         lines += ["Static policy per labelled yaw:", "", *_yaw_table(res), ""]
         if res.synth_views:
             lines += [
@@ -435,6 +503,37 @@ def _plots(evaluation: Evaluation, out: Path) -> list[Path]:
     return paths
 
 
+def tradeoff_curves(res: ProtocolResult) -> dict[str, list[tuple[float, float]]]:
+    """Per moving policy at each N: (mean moves, open-set accuracy %) over the stop rule's knob, fewest
+    moves first; ``static`` as one point."""
+    curves: dict[str, list[tuple[float, float]]] = {}
+    static = res.row("static", None)
+    if static is not None:
+        curves["static"] = [(0.0, static.open_set.accuracy)]
+    for row in res.tradeoff_rows:
+        base = row.spec.label.rsplit(" u=", 1)[0]
+        curves.setdefault(f"{base} N={row.steps}", []).append((row.moves.mean, row.open_set.accuracy))
+    return {k: sorted(v) for k, v in curves.items()}
+
+
+def _tradeoff_plot(evaluation: Evaluation, res: ProtocolResult, out: Path) -> Path | None:
+    curves = tradeoff_curves(res)
+    if len(curves) <= 1:
+        return None
+    top = max(evaluation.config.steps)
+    chosen = {k: v for k, v in curves.items() if k == "static" or k.endswith(f"N={top}")}
+    key = res.split.protocol.key
+    return line_chart(
+        out / f"accuracy_vs_moves_{key}.png",
+        x=[i * 0.5 for i in range(2 * top + 1)],
+        series={k: [a for _, a in v] for k, v in chosen.items()},
+        series_x={k: [m for m, _ in v] for k, v in chosen.items()},
+        title=f"Protocol ({key}): open-set accuracy vs mean moves (unknown_below swept), N = {top}",
+        x_label="mean moves",
+        y_label="answered right % (named right or unknown)",
+    )
+
+
 def write_outputs(evaluation: Evaluation, out: Path) -> list[Path]:
     """Write ``report.json``, ``report.md`` and the plots into ``out``; returns the paths written."""
     out.mkdir(parents=True, exist_ok=True)
@@ -442,4 +541,5 @@ def write_outputs(evaluation: Evaluation, out: Path) -> list[Path]:
     json_path.write_text(json.dumps(to_json(evaluation), indent=2) + "\n", encoding="utf-8")
     md_path = out / "report.md"
     md_path.write_text(to_markdown(evaluation), encoding="utf-8")
-    return [json_path, md_path, *_plots(evaluation, out)]
+    tradeoffs = [_tradeoff_plot(evaluation, res, out) for res in evaluation.results]
+    return [json_path, md_path, *_plots(evaluation, out), *(p for p in tradeoffs if p is not None)]

@@ -154,6 +154,8 @@ class EvalConfig:
         threads: worker threads of the precomputation.
         policies: the main table's policies.
         variants: extra configurations (options of ``synthesis``), reported in their own table.
+        tradeoff: ``unknown_below`` values (the settled stop rule's knob) at which every moving policy
+            is also run, for the accuracy-vs-moves curves.
         synth_views: ``static+synthetic``'s k (views at ±θ … ±kθ).
         by_yaw_steps: the N at which accuracy by start yaw is reported per policy.
     """
@@ -167,6 +169,7 @@ class EvalConfig:
     variants: tuple[PolicySpec, ...] = ()
     synth_views: int = 4
     by_yaw_steps: int = 2
+    tradeoff: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.steps or any(n < 1 for n in self.steps):
@@ -200,8 +203,17 @@ class EvalConfig:
         options.update(theta=self.theta)
         return options
 
+    def tradeoff_specs(self) -> tuple[PolicySpec, ...]:
+        """Every moving policy once per ``tradeoff`` value (labelled ``"<label> u=<value>"``)."""
+        return tuple(
+            PolicySpec(f"{spec.label} u={u:g}", spec.name, (*spec.options, ("unknown_below", u)))
+            for spec in self.policies
+            if spec.uses_steps
+            for u in self.tradeoff
+        )
+
     def all_specs(self) -> tuple[PolicySpec, ...]:
-        return self.policies + self.variants
+        return self.policies + self.variants + self.tradeoff_specs()
 
 
 # --- gallery and scorer ---------------------------------------------------------------------------
@@ -418,7 +430,12 @@ def _needs(config: EvalConfig) -> tuple[bool, bool, bool]:
 
 
 def prepare(
-    dataset: Dataset, splits: Sequence[Split], caches: Mapping[float, AnalysisCache], config: EvalConfig
+    dataset: Dataset,
+    splits: Sequence[Split],
+    caches: Mapping[float, AnalysisCache],
+    config: EvalConfig,
+    *,
+    gallery_cache: AnalysisCache | None = None,
 ) -> None:
     """Compute every record the splits' episodes will read, in bulk (the run's slow part).
 
@@ -429,9 +446,14 @@ def prepare(
     moving, multi, frontal = _needs(config)
     theta = config.theta
     reach = _reach(dataset, config)
+    if gallery_cache is not None:
+        gallery_cache.precompute([img for s in splits for img in s.gallery], threads=config.threads)
+        gallery_cache.save()
     for scale in sorted({s.protocol.query_scale for s in splits} | {1.0}, reverse=True):
         cache = caches[scale]
-        gallery_images = [img for s in splits for img in s.gallery] if scale == 1.0 else []
+        gallery_images = (
+            [img for s in splits for img in s.gallery] if scale == 1.0 and gallery_cache is None else []
+        )
         scaled = [s for s in splits if s.protocol.query_scale == scale]
         queries = list(dict.fromkeys(q for s in scaled for q in s.queries))
         rows = _reachable_row_images(dataset, queries, reach)
@@ -569,6 +591,8 @@ class ProtocolResult:
     seconds: float
     notes: tuple[str, ...] = field(default=())
     synth_views: tuple[SynthRow, ...] = field(default=())
+    #: the moving policies at several ``unknown_below`` settings (the stop rule's knob), every N.
+    tradeoff_rows: tuple[PolicyRow, ...] = field(default=())
 
     def row(self, label: str, steps: int | None) -> PolicyRow | None:
         """The row of ``label`` at ``steps`` (an N-independent policy matches any ``steps``)."""
@@ -598,6 +622,7 @@ class ProtocolResult:
             "oracle_closed_set": {str(n): a for n, a in self.oracle_closed_set.items()},
             "policies": [r.to_dict() for r in self.rows],
             "synthesis_variants": [r.to_dict() for r in self.variant_rows],
+            "stop_rule_tradeoff": [r.to_dict() for r in self.tradeoff_rows],
             "static_per_yaw": [r.to_dict() for r in self.per_yaw],
             "synthesized_views": [r.to_dict() for r in self.synth_views],
             "seconds": self.seconds,
@@ -697,10 +722,19 @@ def _by_yaw(outcomes: Sequence[Outcome]) -> dict[float, float]:
 
 
 def evaluate_split(
-    dataset: Dataset, split: Split, caches: Mapping[float, AnalysisCache], config: EvalConfig
+    dataset: Dataset,
+    split: Split,
+    caches: Mapping[float, AnalysisCache],
+    config: EvalConfig,
+    *,
+    gallery_cache: AnalysisCache | None = None,
 ) -> ProtocolResult:
-    """Enroll the split's gallery in memory and evaluate it in-process (see :func:`evaluate_backend`)."""
-    enrolled = enroll(split.gallery, caches[1.0])
+    """Enroll the split's gallery in memory and evaluate it in-process (see :func:`evaluate_backend`).
+
+    Queries read ``caches[split.protocol.query_scale]``; the gallery reads ``gallery_cache`` (default
+    ``caches[1.0]``): a degraded run keeps the clean enrolment photos.
+    """
+    enrolled = enroll(split.gallery, gallery_cache or caches[1.0])
     try:
         cache = caches[split.protocol.query_scale]
         recognizer = config.recognizer(pipeline=cache.pipeline, gallery=enrolled.gallery)
@@ -757,6 +791,7 @@ def evaluate_backend(
 
     rows = rows_of(config.policies)
     variant_rows = rows_of(config.variants)
+    tradeoff_rows = rows_of(config.tradeoff_specs())
     # The per-yaw table and detection rate come from the static episodes (one frame each).
     static = outcomes.get(("static", None))
     if static is None:
@@ -772,6 +807,7 @@ def evaluate_backend(
         oracle_closed_set=oracle_closed,
         rows=rows,
         variant_rows=variant_rows,
+        tradeoff_rows=tradeoff_rows,
         per_yaw=_per_yaw(static, yaw_oracle, levels),
         seconds=time.perf_counter() - started,
         notes=tuple(notes),

@@ -9,10 +9,14 @@ Procedure (documented in ``docs/calibration.md``):
 
 1. Rows are binned by estimated |yaw| (``yaw_edges``); in each bin an L2-regularised logistic regression
    is fitted by Newton's method (IRLS) on the six features of :mod:`service.calibration.model`.
-2. The operating table: for each FAR on a log grid, the confidence that the named (nearest) person of
-   that share of the "should not be named" events still reaches: strangers, and enrolled faces whose
-   nearest listed person is someone else.
-3. ``prior``: the share of rows labelled 1.
+2. The operating table: for each FAR on a log grid, the lowest confidence at which, IN EVERY yaw bin,
+   the "should not be named" events (strangers, and enrolled faces whose nearest listed person is
+   someone else) that still reach it are few enough that the 95 % upper (Wilson) bound of their share
+   stays within the FAR. Per bin, because strangers seen in profile reach far higher confidences than
+   frontal ones: one global cut would spend the whole FAR on profiles. The upper bound leaves room for
+   the next dataset being a little harder than the fit data.
+3. ``prior``: the share of events whose nearest listed person is right (the base rate a view's
+   evidence is weighed against when a session pools views).
 
 Usage::
 
@@ -141,26 +145,32 @@ def fit_model(
                 "the fit data needs genuine and impostor faces at every pose"
             )
         weights.append(tuple(float(v) for v in fit_logistic(x[mask], y[mask], ridge=ridge)))
-    prior = float(np.clip(y.mean(), 1e-4, 1 - 1e-4))
     provisional = ConfidenceModel(
         yaw_edges=tuple(float(e) for e in yaw_edges),
         weights=tuple(weights),
         far_table=((0.5, 0.5),),
         evidence_weight=evidence_weight,
-        prior=prior,
+        prior=0.5,
         version=version,
         fitted_on=fitted_on,
     )
     conf, right = answer_confidences(provisional, events)
-    negatives = np.sort(conf[~right])
-    if len(negatives) == 0:
+    prior = float(np.clip(right.mean(), 1e-4, 1 - 1e-4))
+    answer_yaw = np.asarray([abs(e.ctx.yaw) for e in events if e.distances])
+    answer_bin = np.searchsorted(np.asarray(yaw_edges, dtype=np.float64), answer_yaw, side="right")
+    if not (~right).any():
         raise ValueError("no event should go unnamed: the fit data needs strangers")
     table = []
     for far in sorted(far_grid):
-        # The smallest confidence that names at most `far` of the negatives.
-        allowed = math.floor(far * len(negatives))
-        cut = negatives[len(negatives) - allowed - 1] if allowed < len(negatives) else 0.0
-        table.append((float(far), float(min(1.0, np.nextafter(cut, 2.0)))))
+        cuts = [0.0]
+        for b in range(len(yaw_edges) + 1):
+            negatives = np.sort(conf[(~right) & (answer_bin == b)])
+            if len(negatives) == 0:
+                continue
+            allowed = _allowed(len(negatives), far)
+            cut = negatives[len(negatives) - allowed - 1] if allowed < len(negatives) else 0.0
+            cuts.append(float(np.nextafter(cut, 2.0)))
+        table.append((float(far), float(min(1.0, max(cuts)))))
     # Confidences must not increase with FAR (ties at the top of a small negative set).
     for i in range(1, len(table)):
         table[i] = (table[i][0], min(table[i][1], table[i - 1][1]))
@@ -173,6 +183,20 @@ def fit_model(
         version=version,
         fitted_on=fitted_on,
     )
+
+
+def _allowed(n: int, far: float, *, z: float = 1.645) -> int:
+    """The most of ``n`` negatives that may be accepted while the one-sided 95 % Wilson upper bound of
+    the accepted share stays ≤ ``far``."""
+    best = 0
+    for k in range(n + 1):
+        p = k / n
+        centre = p + z * z / (2 * n)
+        spread = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+        if (centre + spread) / (1 + z * z / n) > far:
+            break
+        best = k
+    return best
 
 
 def reliability(
