@@ -1,9 +1,15 @@
-"""Pick the recognition threshold from genuine / impostor pairs of a labelled folder.
+"""Refit the confidence model, and report the distance threshold, on an operator's labelled folder.
 
-``activeface calibrate DIR`` embeds the largest face of every image in ``DIR/<person>/<image>``, forms
-all same-person (genuine) and different-person (impostor) pairs, and chooses the L2 distance threshold
-that maximises balanced accuracy — or, with ``--target-far``, the largest threshold whose false-accept
-rate stays at or below the target. Set the result as ``ACTIVEFACE_RECOGNITION_THRESHOLD``.
+``activeface calibrate DIR`` analyses the largest face of every image in ``DIR/<person>/<image>`` with
+the service's pipeline and
+
+* refits the calibrated confidence model (:mod:`service.calibration`) on open-set events drawn from the
+  folder (:func:`clients.evaluation.calibration.build_events`: random halves of the people enrolled,
+  every face queried), keeping the shipped model's weights for poses the folder does not cover, and
+  writes it to ``--out`` (set ``ACTIVEFACE_CONFIDENCE_MODEL_PATH`` to it);
+* reports the L2 distance threshold from all same-person (genuine) and different-person (impostor)
+  pairs: the one maximising balanced accuracy or, with ``--target-far``, the largest whose false-accept
+  rate stays at or below the target (``ACTIVEFACE_RECOGNITION_THRESHOLD``, the FRC's scale).
 """
 
 from __future__ import annotations
@@ -15,9 +21,21 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from clients.evaluation.calibration import LabelledFace, build_events
+from service.active import DetectedFace, select_target
+from service.calibration import ConfidenceModel
+from service.calibration.fit import fit_model
+from service.recognition import face_context
 from service.vision.pipeline import VisionPipeline
 
-__all__ = ["Calibration", "choose_threshold", "embed_folder", "pair_distances"]
+__all__ = [
+    "Calibration",
+    "choose_threshold",
+    "embed_folder",
+    "labelled_faces",
+    "pair_distances",
+    "refit_model",
+]
 
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".webp"})
 
@@ -33,22 +51,46 @@ class Calibration:
     impostor_pairs: int
 
 
-def embed_folder(pipeline: VisionPipeline, root: Path) -> tuple[np.ndarray, list[str], list[Path]]:
-    """Embed the largest face of every image under ``root/<label>/``; images with no face are skipped."""
-    vectors, labels, skipped = [], [], []
+def labelled_faces(pipeline: VisionPipeline, root: Path) -> tuple[list[LabelledFace], list[Path]]:
+    """The subject's face (the service's first-frame rule) of every image under ``root/<label>/``,
+    and the images without a face."""
+    faces_out: list[LabelledFace] = []
+    skipped: list[Path] = []
     for folder in sorted(p for p in root.iterdir() if p.is_dir()):
         for path in sorted(folder.iterdir()):
             if path.suffix.lower() not in IMAGE_SUFFIXES:
                 continue
             image = cv2.imread(str(path), cv2.IMREAD_COLOR)
             faces = pipeline.analyze(image).faces if image is not None else ()
-            if not faces:
+            index = select_target([DetectedFace(box=f.detection.box, embedding=f.embedding) for f in faces])
+            if index is None:
                 skipped.append(path)
                 continue
-            vectors.append(faces[0].embedding)
-            labels.append(folder.name)
+            face = faces[index]
+            faces_out.append(LabelledFace(folder.name, face.embedding, face_context(face), str(path)))
+    return faces_out, skipped
+
+
+def embed_folder(pipeline: VisionPipeline, root: Path) -> tuple[np.ndarray, list[str], list[Path]]:
+    """Embed the subject's face of every image under ``root/<label>/``; images with no face are skipped."""
+    faces, skipped = labelled_faces(pipeline, root)
     dim = pipeline.embedder.dim
-    return (np.stack(vectors) if vectors else np.zeros((0, dim), np.float32)), labels, skipped
+    vectors = np.stack([f.embedding for f in faces]) if faces else np.zeros((0, dim), np.float32)
+    return vectors, [f.identity for f in faces], skipped
+
+
+def refit_model(faces: list[LabelledFace], *, version: str, base: ConfidenceModel) -> ConfidenceModel:
+    """The confidence model refitted on ``faces`` (see the module docstring)."""
+    events = build_events(faces, faces)
+    people = len({f.identity for f in faces})
+    return fit_model(
+        events,
+        version=version,
+        fitted_on=f"{len(faces)} labelled faces of {people} people (operator folder)",
+        yaw_edges=base.yaw_edges,
+        evidence_weight=base.evidence_weight,
+        fallback=base,
+    )
 
 
 def pair_distances(vectors: np.ndarray, labels: Iterable[str]) -> tuple[np.ndarray, np.ndarray]:

@@ -1,7 +1,7 @@
 """``activeface`` command line: serve, calibrate, eval, and SDK commands against a running service.
 
     activeface serve [--host 127.0.0.1] [--port 8080]
-    activeface calibrate DIR [--target-far 0.001]
+    activeface calibrate DIR [--target-far 0.001] [--out confidence.json]
     activeface eval [--dataset pointing04] [--protocol a] [--out out/eval]
     activeface enroll DIR [--reuse] [--progress-every 10] [--json]       DIR/<person>/<images>
     activeface recognize IMAGE [--json]
@@ -47,13 +47,28 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
-    from clients.calibrate import choose_threshold, embed_folder, pair_distances
+    import datetime as dt
+
+    import numpy as np
+
+    from clients.calibrate import choose_threshold, labelled_faces, pair_distances, refit_model
+    from service.calibration import load_model
     from service.core import build_pipeline
 
-    pipeline = build_pipeline(get_settings())
-    vectors, labels, skipped = embed_folder(pipeline, Path(args.folder))
+    settings = get_settings()
+    pipeline = build_pipeline(settings)
+    faces, skipped = labelled_faces(pipeline, Path(args.folder))
+    labels = [f.identity for f in faces]
+    vectors = np.stack([f.embedding for f in faces]) if faces else np.zeros((0, pipeline.embedder.dim))
     genuine, impostor = pair_distances(vectors, labels)
     result = choose_threshold(genuine, impostor, target_far=args.target_far)
+    model = refit_model(
+        faces,
+        version=f"operator-{dt.date.today().isoformat()}",
+        base=load_model(settings.confidence_model_path),
+    )
+    out = Path(args.out) if args.out else settings.data_dir / "confidence.json"
+    model.save(out)
     report = {
         "images": len(labels),
         "skipped_no_face": [str(p) for p in skipped],
@@ -64,9 +79,12 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         "eer": round(result.eer, 4),
         "genuine_pairs": result.genuine_pairs,
         "impostor_pairs": result.impostor_pairs,
+        "confidence_model": str(out),
+        "min_confidence_at_target_far": round(model.min_confidence(settings.target_far), 4),
     }
     print(json.dumps(report, indent=2))
-    print(f"\nexport ACTIVEFACE_RECOGNITION_THRESHOLD={result.threshold:.4f}", file=sys.stderr)
+    print(f"\nexport ACTIVEFACE_CONFIDENCE_MODEL_PATH={out}", file=sys.stderr)
+    print(f"export ACTIVEFACE_RECOGNITION_THRESHOLD={result.threshold:.4f}", file=sys.stderr)
     return 0
 
 
@@ -370,9 +388,14 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--port", type=int)
     serve.set_defaults(func=_cmd_serve)
 
-    calibrate = sub.add_parser("calibrate", help="pick the recognition threshold from a labelled folder")
+    calibrate = sub.add_parser(
+        "calibrate", help="refit the confidence model (and report the threshold) on a labelled folder"
+    )
     calibrate.add_argument("folder", help="DIR/<person>/<images>")
     calibrate.add_argument("--target-far", type=float, default=None, help="max false-accept rate")
+    calibrate.add_argument(
+        "--out", default=None, help="where to write the refitted model (default <data_dir>/confidence.json)"
+    )
     calibrate.set_defaults(func=_cmd_calibrate)
 
     reembed = sub.add_parser(

@@ -132,18 +132,28 @@ def fit_model(
     far_grid: Sequence[float] = DEFAULT_FAR_GRID,
     evidence_weight: float = 0.5,
     ridge: float = 1e-3,
+    fallback: ConfidenceModel | None = None,
 ) -> ConfidenceModel:
-    """Fit the per-bin logistic regressions and the operating table (see the module docstring)."""
+    """Fit the per-bin logistic regressions and the operating table (see the module docstring).
+
+    A yaw bin without enough rows of both labels (an operator's photos are mostly frontal) keeps
+    ``fallback``'s weights for that bin (same ``yaw_edges`` required); without a fallback it is an error.
+    """
     x, y, yaw = _rows(events)
+    if fallback is not None and tuple(fallback.yaw_edges) != tuple(float(e) for e in yaw_edges):
+        raise ValueError("the fallback model must use the same yaw_edges")
     bins = np.searchsorted(np.asarray(yaw_edges, dtype=np.float64), yaw, side="right")
     weights: list[tuple[float, ...]] = []
     for b in range(len(yaw_edges) + 1):
         mask = bins == b
-        if mask.sum() < 2 * len(FEATURE_NAMES) or len(np.unique(y[mask])) < 2:
-            raise ValueError(
-                f"yaw bin {b} has too few rows ({int(mask.sum())}) or a single label: "
-                "the fit data needs genuine and impostor faces at every pose"
-            )
+        if int(y[mask].sum()) < len(FEATURE_NAMES) or int((1 - y[mask]).sum()) < len(FEATURE_NAMES):
+            if fallback is None:
+                raise ValueError(
+                    f"yaw bin {b} has too few genuine or impostor rows ({int(mask.sum())} rows): "
+                    "the fit data needs both at every pose (or a fallback model)"
+                )
+            weights.append(tuple(fallback.weights[b]))
+            continue
         weights.append(tuple(float(v) for v in fit_logistic(x[mask], y[mask], ridge=ridge)))
     provisional = ConfidenceModel(
         yaw_edges=tuple(float(e) for e in yaw_edges),

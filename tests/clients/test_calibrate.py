@@ -13,6 +13,7 @@ from clients.calibrate import choose_threshold, embed_folder, pair_distances
 from clients.cli import main
 from gallery.service import Gallery
 from gallery.store import open_store
+from service.calibration import load_model
 from service.config import Settings
 from service.core import build_core
 from service.enrollment import enroll_face
@@ -80,3 +81,27 @@ def test_reembed_command_rebuilds_a_gallery_of_another_embedder(
     reopened = build_core(settings, pipeline=pipeline)
     assert isinstance(reopened.gallery, Gallery) and reopened.gallery.count_faces() == 1
     reopened.close()
+
+
+def test_calibrate_command_refits_the_confidence_model(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, model_cache: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder = tmp_path / "photos"
+    for person in ("Person01", "Person02", "Person03"):
+        (folder / person).mkdir(parents=True)
+        for image in sorted((P04_FIXTURE / person).glob("*.jpg")):
+            shutil.copy(image, folder / person / image.name)
+    monkeypatch.setenv("ACTIVEFACE_DATA_DIR", str(tmp_path / "data"))
+    monkeypatch.setenv("ACTIVEFACE_MODEL_CACHE_DIR", str(model_cache))
+    out = tmp_path / "confidence.json"
+    assert main(["calibrate", str(folder), "--out", str(out)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["confidence_model"] == str(out) and 0.0 < report["min_confidence_at_target_far"] <= 1.0
+    refitted = load_model(out)
+    shipped = load_model()
+    assert refitted.version.startswith("operator-") and refitted.yaw_edges == shipped.yaw_edges
+    # The fixture covers frontal views: that bin is refitted, so it differs from the shipped weights.
+    assert refitted.weights[0] != shipped.weights[0]
+    # The refitted model is what the service loads when pointed at it.
+    settings = Settings(data_dir=tmp_path / "data", model_cache_dir=model_cache, confidence_model_path=out)
+    assert load_model(settings.confidence_model_path).to_dict() == refitted.to_dict()
