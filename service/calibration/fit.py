@@ -5,7 +5,7 @@ distances, its :class:`FaceContext`, and which listed person is the face's ident
 stranger, or when the identity is enrolled but not listed). Every listed person is one training row
 (label 1 for the true one), so the model also learns how unlikely a runner-up is.
 
-Procedure (documented in ``docs/calibration.md``):
+Procedure (documented in ``docs/results/open-set.md``):
 
 1. Rows are binned by estimated |yaw| (``yaw_edges``); in each bin an L2-regularised logistic regression
    is fitted by Newton's method (IRLS) on the six features of :mod:`service.calibration.model`.
