@@ -508,6 +508,7 @@ class PolicyRow:
                 "enrolled_named_right": self.open_set.enrolled_named_right,
                 "strangers_named": self.open_set.strangers_named,
                 "enrolled_named_wrong": self.open_set.enrolled_named_wrong,
+                "accuracy": self.open_set.accuracy,
             },
         }
 
