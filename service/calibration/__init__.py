@@ -4,7 +4,8 @@
   (distance, margin to the nearest other person, estimated yaw/pitch, detector score, face size) into
   the probability that the person is right, and picks the open-set operating point from a target FAR.
 * :mod:`service.calibration.fit` fits that model on labelled events (genuine / impostor / stranger).
-* ``assets/confidence.json`` is the fitted model the service loads by default (see ``docs/results/open-set.md``).
+* ``assets/confidence.json`` is the fitted model the service loads by default
+  (see ``docs/results/open-set.md``).
 
 Pure numpy: no FastAPI, ONNX or I/O besides reading and writing the asset.
 """
