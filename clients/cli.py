@@ -267,6 +267,7 @@ def _cmd_recognize(args: argparse.Namespace) -> int:
             face.identity.person_id if face.identity else "-",
             f"{face.distance:.3f}" if face.distance is not None else "-",
             f"{face.frc:.3f}",
+            "-" if face.confidence is None else f"{face.confidence:.3f}",
             f"{face.pose.yaw:+.1f}",
         )
         for i, face in enumerate(result.faces)
@@ -274,7 +275,7 @@ def _cmd_recognize(args: argparse.Namespace) -> int:
     width, height = result.image_size
     print(f"{args.image}: {width}×{height}, {len(result.faces)} face(s), threshold {result.threshold:.3f}")
     if rows:
-        print(_table(rows, ("#", "box x y w h", "name", "person id", "distance", "frc", "yaw")))
+        print(_table(rows, ("#", "box x y w h", "name", "person id", "distance", "frc", "confidence", "yaw")))
     return 0
 
 

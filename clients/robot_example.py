@@ -36,7 +36,7 @@ def control_loop(client: ActiveFaceClient, robot: VirtualRobot, *, max_frames: i
         who = answer.identity.name if answer.identity else "unknown"
         print(
             f"{frame.name}: {answer.action:<5} {answer.yaw_change_deg:+5.1f}°  {who} frc={answer.frc:.2f} "
-            f"step={answer.step} reason={answer.reason}"
+            f"confidence={answer.confidence or 0.0:.2f} step={answer.step} reason={answer.reason}"
         )
         if answer.done:
             return answer
