@@ -1,7 +1,11 @@
 """1:1 verification: is the face of a probe image the same person as a reference image or an enrolled person?
 
-The answer uses the recognizer's own rule — Euclidean distance between unit embeddings against the one
-recognition threshold, FRC = 1 − distance / threshold — so ``/v1/verify`` and ``/v1/recognize`` agree.
+The answer uses the recognizer's own rule, so ``/v1/verify`` and ``/v1/recognize`` agree: the distance
+between unit embeddings gives the paper's FRC = 1 − distance / threshold, and the calibrated confidence
+model (:mod:`service.calibration`) turns the distance and the probe face's pose, detector score and size
+into the probability that the two are the same person; ``same_person`` needs FRC > 0 and that probability
+at the recognizer's operating point (the target false-accept rate). With no runner-up person in a 1:1
+comparison, the margin feature takes its capped value, as for a gallery of one person.
 Each image contributes its largest face (the first the pipeline returns). Nothing here imports FastAPI.
 """
 
@@ -15,6 +19,7 @@ import numpy as np
 from common.errors import NoFace
 from service.active import frc_from_distance
 from service.core import Core
+from service.recognition import face_context
 from service.vision.pipeline import AnalyzedFace
 
 __all__ = ["Verification", "verify"]
@@ -29,6 +34,7 @@ class Verification:
     same_person: bool
     distance: float
     frc: float
+    confidence: float
     threshold: float
     # Set when compared with an image:
     reference_face: AnalyzedFace | None
@@ -87,12 +93,15 @@ def verify(
         distances = [float(np.linalg.norm(face.embedding - s.embedding)) for s in samples]
         best = int(np.argmin(distances))
         distance, face_id = distances[best], samples[best].id
+    frc = frc_from_distance(distance, threshold)
+    confidence = core.recognizer.model.confidences([distance], face_context(face))[0]
     return Verification(
         face=face,
         faces_in_image=count,
-        same_person=distance < threshold,
+        same_person=frc > 0.0 and confidence >= core.recognizer.operating_point.min_confidence,
         distance=distance,
-        frc=frc_from_distance(distance, threshold),
+        frc=frc,
+        confidence=confidence,
         threshold=threshold,
         reference_face=reference_face,
         person_id=person.id if person else None,

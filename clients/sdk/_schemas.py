@@ -1,6 +1,6 @@
 """Request and response models of the ActiveFace API, generated from the server's OpenAPI.
 
-Do not edit: regenerate with ``python -m tests.clients.sdk_codegen > clients/sdk/_schemas.py`` (a test
+Do not edit: regenerate with ``python -m tests.clients.sdk_codegen --write`` (a test
 fails when this file and the server's OpenAPI disagree). Unknown fields in an answer are ignored, so an
 older SDK keeps working against a newer server that adds fields.
 """
@@ -13,6 +13,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 
 __all__ = [
+    "CandidatePublic",
     "ErrorBody",
     "ErrorResponse",
     "FacePublic",
@@ -20,6 +21,7 @@ __all__ = [
     "HealthPublic",
     "IdentityPublic",
     "NextMoveResponse",
+    "OperatingPointPublic",
     "PersonCreate",
     "PersonPublic",
     "PersonUpdate",
@@ -40,6 +42,14 @@ __all__ = [
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="ignore", frozen=True)
+
+
+class CandidatePublic(_Model):
+    person_id: str
+    name: str
+    distance: float = Field(description="L2 distance to this person's nearest enrolled sample.")
+    frc: float = Field(description="The paper's 1 - distance / threshold, clamped to [0, 1].")
+    confidence: float = Field(description="Calibrated probability that this person is the face's identity.")
 
 
 class ErrorBody(_Model):
@@ -89,9 +99,18 @@ class NextMoveResponse(_Model):
     )
     done: bool
     identity: IdentityPublic | None = Field(
-        description="Best REAL frame's identity so far (never a synthetic)."
+        description="The person the session names (from REAL frames only); null while, or when, unknown."
     )
-    frc: float
+    frc: float = Field(description="The paper's FRC of the answer's best real view.")
+    confidence: float | None = Field(
+        default=None,
+        description="Calibrated probability, pooled over the session's real views, that the best person is right (null only from a server older than the calibration).",
+    )
+    candidates: list[CandidatePublic] | None = Field(
+        default=None,
+        description="The session's k most likely persons (pooled confidence), even when identity is null.",
+    )
+    operating_point: OperatingPointPublic | None = None
     distance: float | None
     step: int = Field(description="Moves made so far.")
     reason: str
@@ -103,6 +122,13 @@ class NextMoveResponse(_Model):
     faces_in_frame: int
     total_yaw_change_deg: float
     timings_ms: dict[str, float]
+
+
+class OperatingPointPublic(_Model):
+    target_far: float = Field(
+        description="Share of strangers the service accepts to name (ACTIVEFACE_TARGET_FAR)."
+    )
+    min_confidence: float = Field(description="A face is named only when its confidence is at least this.")
 
 
 class PersonCreate(_Model):
@@ -141,6 +167,9 @@ class RecognizeResponse(_Model):
     faces: list[RecognizedFacePublic]
     image_size: list[int] = Field(description="[width, height]")
     threshold: float
+    operating_point: OperatingPointPublic | None = Field(
+        default=None, description="When a face is named (null only from a server older than the calibration)."
+    )
     timings_ms: dict[str, float]
 
 
@@ -149,9 +178,18 @@ class RecognizedFacePublic(_Model):
     landmarks: list[list[float]] = Field(description="5 × [x, y]: eyes, nose tip, mouth corners.")
     score: float = Field(description="Detection score.")
     pose: PosePublic
-    identity: IdentityPublic | None
+    identity: IdentityPublic | None = Field(
+        description="The named person; null when the confidence is below the operating point (unknown)."
+    )
     distance: float | None = Field(description="L2 distance to the nearest enrolled sample (unit vectors).")
-    frc: float = Field(description="1 - distance / threshold, clamped to [0, 1]; 0 when unknown.")
+    frc: float = Field(description="1 - distance / threshold, clamped to [0, 1] (the paper's number).")
+    confidence: float | None = Field(
+        default=None,
+        description="Calibrated probability that the nearest person is right (0 with an empty gallery; null only from a server older than the calibration).",
+    )
+    candidates: list[CandidatePublic] | None = Field(
+        default=None, description="The k nearest persons, nearest first, listed even when identity is null."
+    )
 
 
 class RootPublic(_Model):
@@ -199,6 +237,9 @@ class SynthesizedViewPublic(_Model):
     identity: IdentityPublic | None = None
     distance: float | None = None
     frc: float | None = Field(default=None, description="Present when recognize=true.")
+    confidence: float | None = Field(
+        default=None, description="Calibrated probability that the nearest person is right (recognize=true)."
+    )
 
 
 class VerifyReferencePublic(_Model):
@@ -212,9 +253,13 @@ class VerifyReferencePublic(_Model):
 
 
 class VerifyResponse(_Model):
-    same_person: bool = Field(description="distance < threshold (the recognition threshold).")
+    same_person: bool = Field(
+        description="frc > 0 and confidence at the operating point (as /v1/recognize names a person)."
+    )
     distance: float = Field(description="L2 distance between the unit embeddings.")
     frc: float = Field(description="1 - distance / threshold, clamped to [0, 1], as in /v1/recognize.")
+    confidence: float = Field(description="Calibrated probability that the two are the same person.")
+    operating_point: OperatingPointPublic
     threshold: float
     face: RecognizedFacePublic = Field(description="The probe's largest face (identity: the reference's).")
     faces_in_image: int = Field(description="Faces found in the probe; the largest is compared.")
@@ -227,6 +272,7 @@ class ViewFRCPublic(_Model):
     frc: float
 
 
+CandidatePublic.model_rebuild()
 ErrorBody.model_rebuild()
 ErrorResponse.model_rebuild()
 FacePublic.model_rebuild()
@@ -234,6 +280,7 @@ FacesPublic.model_rebuild()
 HealthPublic.model_rebuild()
 IdentityPublic.model_rebuild()
 NextMoveResponse.model_rebuild()
+OperatingPointPublic.model_rebuild()
 PersonCreate.model_rebuild()
 PersonPublic.model_rebuild()
 PersonUpdate.model_rebuild()

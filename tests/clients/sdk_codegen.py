@@ -5,7 +5,7 @@ The SDK must import without the server (no ``service``, onnxruntime, faiss or Op
 the running server publishes. ``tests/clients/test_sdk_standalone.py`` regenerates them and fails when the
 committed file differs, so the SDK can never drift from the API. After changing a public schema, run::
 
-    .venv/bin/python -m tests.clients.sdk_codegen > clients/sdk/_schemas.py
+    .venv/bin/python -m tests.clients.sdk_codegen --write
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ _SKIP_PREFIXES = ("Body_", "HTTPValidationError", "ValidationError")
 
 _HEADER = '''"""Request and response models of the ActiveFace API, generated from the server's OpenAPI.
 
-Do not edit: regenerate with ``python -m tests.clients.sdk_codegen > clients/sdk/_schemas.py`` (a test
+Do not edit: regenerate with ``python -m tests.clients.sdk_codegen --write`` (a test
 fails when this file and the server's OpenAPI disagree). Unknown fields in an answer are ignored, so an
 older SDK keeps working against a newer server that adds fields.
 """
@@ -179,11 +179,18 @@ def _ruff(text: str) -> str:
     ).stdout
 
 
+TARGET = Path(__file__).resolve().parents[2] / "clients" / "sdk" / "_schemas.py"
+
+
 def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "--json":
         print(json.dumps(openapi_document(), indent=2))
         return
-    sys.stdout.write(render(openapi_document()))
+    text = render(openapi_document())  # raises before anything is written
+    if len(sys.argv) > 1 and sys.argv[1] == "--write":
+        TARGET.write_text(text)
+    else:
+        sys.stdout.write(text)
 
 
 if __name__ == "__main__":

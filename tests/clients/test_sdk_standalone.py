@@ -14,8 +14,7 @@ REPO = Path(__file__).resolve().parents[2]
 def test_sdk_models_are_generated_from_the_current_openapi() -> None:
     committed = (REPO / "clients" / "sdk" / "_schemas.py").read_text()
     assert render(openapi_document()) == committed, (
-        "clients/sdk/_schemas.py is stale: run "
-        "`.venv/bin/python -m tests.clients.sdk_codegen > clients/sdk/_schemas.py`"
+        "clients/sdk/_schemas.py is stale: run `.venv/bin/python -m tests.clients.sdk_codegen --write`"
     )
 
 

@@ -77,7 +77,14 @@ def keyed(keyed_settings: Settings, keyed_core: Core) -> Iterator[TestClient]:
         yield client
 
 
+# A session that does not settle on its first frame (the calibrated stop rule would answer a frontal
+# enrolled face at once): these tests need a second frame to apply, retry and skip.
+KEEP_GOING = {"stop": "paper", "threshold_t": 0.99}
+
+
 def _move(client: TestClient, key: str, frame: str, **fields: Any) -> Any:
+    if "session_id" not in fields:
+        fields = {**KEEP_GOING, **fields}
     data = {k: str(v) for k, v in fields.items()}
     return client.post("/v1/next-move", files=_frame(frame), data=data, headers=auth(key))
 

@@ -9,7 +9,6 @@ from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from common.errors import Unprocessable
-from service.active import Identity
 from service.api.deps import CoreDep, MetricsDep
 from service.api.frames import (
     MAX_ANGLE_DEG,
@@ -20,13 +19,20 @@ from service.api.frames import (
     read_frame,
     str_field,
 )
-from service.api.routes.recognize import recognized_public
-from service.api.schemas import IdentityPublic, NextMoveResponse, SessionPublic, ViewFRCPublic
+from service.api.routes.recognize import (
+    K_FIELD,
+    candidates_field,
+    candidates_public,
+    identity_public,
+    operating_point_public,
+    recognized_public,
+)
+from service.api.schemas import NextMoveResponse, SessionPublic, ViewFRCPublic
 from service.api.security import Caller, require_role
 from service.auth import Role
+from service.core import Core
 from service.next_move import NextMoveRequest, NextMoveResult, NextMoveService
 from service.observability import Metrics
-from service.recognition import Score
 from service.sessions import SessionRecord, owned
 
 router = APIRouter(prefix="/v1", tags=["active"], dependencies=[Depends(require_role(Role.robot))])
@@ -48,6 +54,15 @@ _FIELDS = {
     "policy": {"type": "string", "description": "First frame only: policy name (default from settings)."},
     "fusion": {"type": "string", "description": "First frame only: max | mean_distance | sum_similarity."},
     "side": {"type": "string", "description": "First frame only: synthesis | pose | combined."},
+    "stop": {
+        "type": "string",
+        "description": "First frame only: settled (stop once named or confidently unknown) | paper.",
+    },
+    "unknown_below": {
+        "type": "number",
+        "description": "First frame only: stop as unknown once the best confidence is below this (0..1).",
+    },
+    **K_FIELD,
 }
 
 
@@ -68,6 +83,8 @@ def _request(
         "threshold_t": float_field(fields, "threshold_t"),
         "fusion": str_field(fields, "fusion"),
         "side": str_field(fields, "side"),
+        "stop": str_field(fields, "stop"),
+        "unknown_below": float_field(fields, "unknown_below"),
     }
     return NextMoveRequest(
         data=data,
@@ -82,32 +99,26 @@ def _request(
     )
 
 
-def _response(result: NextMoveResult, metrics: Metrics) -> NextMoveResponse:
+def _response(result: NextMoveResult, core: Core, metrics: Metrics, *, k: int) -> NextMoveResponse:
     d = result.decision
     metrics.observe_stages(result.timings_ms)
     metrics.observe_decision(action=d.action, reason=d.reason.value)
     face = None
+    recognizer = core.recognizer
     if result.face is not None and result.face_score is not None:
         real = result.face_score
-        known = real.identity is not None and real.frc > 0
-        score = Score(
-            identity=Identity(real.identity.person_id, real.identity.name)
-            if known and real.identity
-            else None,
-            distance=real.distance,
-            frc=real.frc,
-        )
-        face = recognized_public(result.face, score)
+        face = recognized_public(result.face, real, recognizer.named(real), k=k)
     return NextMoveResponse(
         session_id=result.session_id,
         seq=result.seq,
         action=d.action,
         yaw_change_deg=d.yaw_change_deg,
         done=d.done,
-        identity=IdentityPublic(person_id=d.identity.person_id, name=d.identity.name)
-        if d.identity and d.frc > 0
-        else None,
+        identity=identity_public(d.identity if d.recognized else None),
         frc=d.frc,
+        confidence=d.confidence,
+        candidates=candidates_public(d.candidates, k),
+        operating_point=operating_point_public(recognizer.operating_point),
         distance=d.distance,
         step=d.step,
         reason=d.reason.value,
@@ -133,12 +144,16 @@ async def next_move(request: Request, core: CoreDep, metrics: MetricsDep, princi
     """The first frame (no `session_id`) starts a session; send each next frame with that `session_id`,
     its `seq` and `moved_deg` (the observed-yaw change actually made) or `moved=false` if the robot could
     not move. Turn `yaw_change_deg` into a move on a circle around the person (README, robot
-    integration); stop when `done` is true: `identity` / `frc` are then the best REAL frame's."""
+    integration); stop when `done` is true: `identity` is then the session's answer from the evidence of
+    all its real frames (`null` = unknown at the operating point), with its `confidence` and `candidates`."""
     frame = await read_frame(request, max_bytes=core.settings.max_upload_bytes)
     move = _request(frame.fields, frame.data, frame.media_type, owner=principal.key_id)
+    k = candidates_field(frame.fields)
     service = NextMoveService(core=core, sessions=core.sessions)
     outcome = await run_in_threadpool(
-        service.handle, move, render=lambda result: _response(result, metrics).model_dump(mode="json")
+        service.handle,
+        move,
+        render=lambda result: _response(result, core, metrics, k=k).model_dump(mode="json"),
     )
     headers = {"Idempotent-Replay": "true"} if outcome.replayed else None
     return JSONResponse(outcome.reply, headers=headers)

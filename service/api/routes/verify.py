@@ -6,14 +6,14 @@ from fastapi import APIRouter, Depends, Request
 from starlette.concurrency import run_in_threadpool
 
 from common.errors import Unprocessable
-from service.active import Identity
+from service.active import Identity, ViewScore
 from service.api.deps import CoreDep
 from service.api.frames import frame_openapi, read_extra_image, read_frame, str_field
-from service.api.routes.recognize import recognized_public
+from service.api.routes.recognize import operating_point_public, recognized_public
 from service.api.schemas import VerifyReferencePublic, VerifyResponse
 from service.api.security import require_role
 from service.auth import Role
-from service.recognition import Score
+from service.core import Core
 from service.verification import Verification, verify
 
 router = APIRouter(prefix="/v1", tags=["recognition"], dependencies=[Depends(require_role(Role.robot))])
@@ -39,13 +39,22 @@ def _openapi() -> dict[str, object]:
     return spec
 
 
-def _public(result: Verification) -> VerifyResponse:
+def _public(result: Verification, core: Core) -> VerifyResponse:
     identity = (
         Identity(person_id=result.person_id, name=result.person_name or "")
         if result.person_id is not None and result.same_person
         else None
     )
-    score = Score(identity=identity, distance=result.distance, frc=result.frc)
+    # The probe face against the reference person: one candidate (none for an image reference).
+    score = (
+        ViewScore.from_distances(
+            [(result.person_id, result.person_name or "", result.distance)],
+            threshold=result.threshold,
+            confidences=[result.confidence],
+        )
+        if result.person_id is not None
+        else ViewScore()
+    )
     if result.reference_face is not None:
         reference = VerifyReferencePublic(
             kind="image", box=[float(v) for v in result.reference_face.detection.box]
@@ -58,8 +67,10 @@ def _public(result: Verification) -> VerifyResponse:
         same_person=result.same_person,
         distance=result.distance,
         frc=result.frc,
+        confidence=result.confidence,
+        operating_point=operating_point_public(core.recognizer.operating_point),
         threshold=result.threshold,
-        face=recognized_public(result.face, score),
+        face=recognized_public(result.face, score, identity, k=1),
         faces_in_image=result.faces_in_image,
         reference=reference,
         timings_ms=result.timings_ms,
@@ -72,7 +83,8 @@ def _public(result: Verification) -> VerifyResponse:
 async def verify_faces(request: Request, core: CoreDep) -> VerifyResponse:
     """Send the probe as `image` and **either** a second image (`image2`, or `image2_base64` in JSON)
     **or** `person_id`. The largest face of each image is used; against a person, the nearest of its
-    enrolled samples. `same_person` applies the same threshold as `/v1/recognize`, so the two agree."""
+    enrolled samples. `same_person` applies the calibrated confidence at the same operating point as
+    `/v1/recognize`, so the two agree."""
     max_bytes = core.settings.max_upload_bytes
     frame = await read_frame(request, max_bytes=max_bytes)
     second = await read_extra_image(request, frame, "image2", max_bytes=max_bytes)
@@ -91,4 +103,4 @@ async def verify_faces(request: Request, core: CoreDep) -> VerifyResponse:
         reference_media_type=second.media_type if second else None,
         person_id=person_id,
     )
-    return _public(result)
+    return _public(result, core)
