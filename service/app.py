@@ -12,6 +12,7 @@ from starlette.concurrency import run_in_threadpool
 
 from service.api.errors import install_error_handlers
 from service.api.middleware import BodyLimits, RequestGuard, RouteRule
+from service.api.readiness import Readiness
 from service.api.routes import health, metrics, next_move, persons, recognize, synthesize
 from service.api.security import Security
 from service.auth import KeyRing, RateLimiter
@@ -43,12 +44,24 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
         owned = core is None
         if not keyring.enabled:
             app_logger.warning("no API keys configured: the API is open to every client of %s", settings.host)
-        app.state.core = core or await run_in_threadpool(build_core, settings)
+        built: Core = core or await run_in_threadpool(build_core, settings)
+        sessions = built.sessions
+        app.state.readiness = Readiness(
+            {
+                "gallery_store": built.gallery.count_faces,
+                # A ping where the store has one: counting Redis sessions walks every key.
+                "sessions": getattr(sessions, "ping", None) or sessions.count,
+            },
+            budget_s=settings.readiness_budget_s,
+        )
+        app.state.core = built
         try:
             yield
         finally:
+            app.state.readiness.close()
+            app.state.readiness = None
             if owned:
-                app.state.core.close()
+                built.close()
             app.state.core = None
 
     app = FastAPI(
@@ -59,6 +72,7 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
         generate_unique_id_function=_operation_id,
     )
     app.state.core = None
+    app.state.readiness = None
     app.state.security = Security(
         keyring=keyring, limiter=RateLimiter(rate=settings.rate_limit_per_s, burst=settings.rate_limit_burst)
     )

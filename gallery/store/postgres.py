@@ -748,7 +748,9 @@ class ChangeFeed:
 
     def read(self, *, after: int, limit: int = 1000) -> ChangeBatch:
         """Up to ``limit`` changes with ``seq > after``, oldest first, with the state they touched."""
-        with self._store._translated():
+        # Under the store's client deadline too: the follower applies a batch while holding the
+        # gallery's write lock, so a read stuck on a stalled server would block every enrollment.
+        with self._deadline():
             self._conn.execute(_BEGIN_SNAPSHOT)
             try:
                 batch = self._read(after, limit)
@@ -760,8 +762,21 @@ class ChangeFeed:
 
     def head(self) -> int:
         """The highest committed change seq (0 for a new store)."""
-        with self._store._translated():
+        with self._deadline():
             return int(_one(self._conn, "SELECT COALESCE(max(seq), 0) FROM changes")[0])
+
+    @contextmanager
+    def _deadline(self) -> Iterator[None]:
+        watchdog = _Watchdog(self._conn, timeout=self._store._client_timeout_s)
+        try:
+            with self._store._translated():
+                yield
+        except BackendUnavailable as exc:
+            if watchdog.fired:
+                raise self._store._timed_out() from exc
+            raise
+        finally:
+            watchdog.stop()
 
     def close(self) -> None:
         """Close the connection (idempotent). Never raises: it runs on error paths."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 
+from service.api.readiness import Readiness
 from service.api.schemas import HealthPublic
 
 router = APIRouter(tags=["health"])
@@ -24,16 +25,13 @@ def readyz(request: Request) -> JSONResponse:
     balancer at once would turn a database outage into a full outage.
     """
     core = getattr(request.app.state, "core", None)
-    if core is None:
+    readiness: Readiness | None = getattr(request.app.state, "readiness", None)
+    if core is None or readiness is None:
         body = HealthPublic(status="not_ready", checks={"models": "loading"})
         return JSONResponse(body.model_dump(), status_code=503)
-    checks = {"models": "ok", "index": f"ok ({core.gallery.indexed_faces} faces)"}
-    for name, probe in (("gallery_store", core.gallery.count_faces), ("sessions", core.sessions.count)):
-        try:
-            probe()
-            checks[name] = "ok"
-        except Exception as exc:  # readiness reports a backend failure instead of raising
-            checks[name] = f"unavailable: {type(exc).__name__}"
+    # Cached backend checks within a fixed budget (service.api.readiness): a stalled backend shows as
+    # "unavailable" within the budget instead of holding the probe past its timeout.
+    checks = {"models": "ok", "index": f"ok ({core.gallery.indexed_faces} faces)", **readiness.report()}
     degraded = any(v.startswith("unavailable") for v in checks.values())
     body = HealthPublic(status="degraded" if degraded else "ready", checks=checks)
     return JSONResponse(body.model_dump(), status_code=200)
