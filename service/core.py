@@ -20,7 +20,7 @@ from service.recognition import Recognizer
 from service.sessions import SessionStore, open_session_store
 from service.vision.detector import YuNetDetector
 from service.vision.embedder import SFaceEmbedder
-from service.vision.image import DecodedImage, decode_image
+from service.vision.image import DecodeBudget, DecodedImage, decode_image
 from service.vision.models import DETECTOR, EMBEDDER, ModelSpec, prepare_model
 from service.vision.pipeline import VisionPipeline
 from service.vision.pose import HeadPoseEstimator
@@ -46,6 +46,8 @@ class Core:
     sessions: SessionStore
     # Follows the shared gallery's change sequence when it lives in PostgreSQL (several replicas).
     gallery_sync: GallerySync | None = None
+    # Decoded pixels held at once by this replica's requests (None: unbounded, e.g. offline tools).
+    decode_budget: DecodeBudget | None = None
 
     def decode(self, data: bytes, *, media_type: str | None = None) -> DecodedImage:
         """Decode an uploaded image under this service's byte and pixel limits (4xx errors on bad input)."""
@@ -54,6 +56,7 @@ class Core:
             max_bytes=self.settings.max_upload_bytes,
             max_pixels=self.settings.max_image_pixels,
             media_type=media_type,
+            budget=self.decode_budget,
         )
 
     def close(self) -> None:
@@ -140,4 +143,7 @@ def build_core(
         synthesizer=synthesizer,
         sessions=sessions,
         gallery_sync=gallery_sync,
+        decode_budget=DecodeBudget(
+            limit_bytes=settings.decode_memory_budget_mb << 20, wait_s=settings.decode_wait_s
+        ),
     )

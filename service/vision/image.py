@@ -2,23 +2,32 @@
 
 The order of checks matters: size in bytes, then format and pixel count read from the *header* (Pillow
 parses headers lazily, so a 30000×30000 PNG bomb is refused before a single pixel is allocated), then a
-cheap truncation check, then the actual decode with OpenCV (faster than Pillow; applies EXIF rotation).
+cheap truncation check, then a reservation from the replica's decode memory budget
+(:class:`DecodeBudget`), then the actual decode with OpenCV (faster than Pillow; applies EXIF rotation).
 """
 
 from __future__ import annotations
 
 import hashlib
 import io
+import threading
+import time
 import warnings
+import weakref
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import simplejpeg
 from PIL import Image, UnidentifiedImageError
 
-from service.errors import InvalidImage, PayloadTooLarge, UnsupportedMediaType
+from service.errors import InvalidImage, Overloaded, PayloadTooLarge, UnsupportedMediaType
 
-__all__ = ["SUPPORTED_FORMATS", "DecodedImage", "decode_image"]
+__all__ = ["SUPPORTED_FORMATS", "DecodeBudget", "DecodedImage", "decode_image"]
+
+#: Bytes a decode holds per pixel: the BGR result, plus the decoder's own copy for formats OpenCV
+#: converts after decoding (16-bit, alpha, palette): budget for the worse case.
+_BYTES_PER_PIXEL = 6
 
 SUPPORTED_FORMATS = frozenset({"JPEG", "PNG", "WEBP", "BMP", "TIFF"})
 _IMAGE_MEDIA_PREFIX = "image/"
@@ -36,21 +45,75 @@ class DecodedImage:
 def _looks_truncated(data: bytes, fmt: str) -> bool:
     """OpenCV silently decodes a truncated JPEG/PNG (grey bottom rows), so look before decoding."""
     if fmt == "JPEG":
-        if b"\xff\xd9" in data[-64:]:
-            return False  # ends with EOI (a little padding after it is common): the fast path
-        # No EOI at the end: truncated, or data appended after the image (phones append motion clips).
-        # A 1/8-scale Pillow decode reads every entropy-coded segment cheaply and fails if one is cut.
+        # libjpeg-turbo in strict mode fails on any corrupt or cut entropy-coded segment, including a
+        # truncated scan with an EOI marker appended (which an "ends with FF D9" check accepts). Decoding
+        # at the smallest DCT scale reads every segment for a fraction of a full decode (~0.2 ms at 384×288).
         try:
-            with warnings.catch_warnings(), Image.open(io.BytesIO(data)) as image:
-                warnings.simplefilter("ignore")
-                image.draft("RGB", (max(1, image.width // 8), max(1, image.height // 8)))
-                image.load()
-        except Exception:  # Pillow reports truncation as OSError, corrupt markers as others
+            header = simplejpeg.decode_jpeg_header(data)
+            colorspace = {"Gray": "GRAY", "CMYK": "CMYK"}.get(str(header[2]), "RGB")
+            simplejpeg.decode_jpeg(
+                data, colorspace=colorspace, min_height=1, min_width=1, min_factor=8, strict=True
+            )
+        except (ValueError, RuntimeError):
             return True
         return False
     if fmt == "PNG":
         return b"IEND" not in data[-16:]
     return False
+
+
+class DecodeBudget:
+    """Decoded pixels held at once by every request of one replica, in bytes. Thread-safe.
+
+    A decode reserves its size before it starts and the reservation ends when the decoded array is
+    freed (a ``weakref.finalize`` on it), so the budget counts what is really held, however long a
+    request keeps its frame. A decode that does not fit waits up to ``wait_s`` for others to finish,
+    then raises :class:`~service.errors.Overloaded` (503): eight concurrent 36 MP decodes used to take
+    a replica from 0.4 to 1.8 GB.
+
+    Usage::
+
+        budget = DecodeBudget(limit_bytes=512 << 20, wait_s=2.0)
+        image = decode_image(data, max_bytes=..., max_pixels=..., budget=budget)
+    """
+
+    def __init__(self, *, limit_bytes: int, wait_s: float) -> None:
+        if limit_bytes <= 0:
+            raise ValueError("limit_bytes must be positive")
+        self.limit_bytes = limit_bytes
+        self.wait_s = wait_s
+        self._used = 0
+        self._cond = threading.Condition()
+
+    @property
+    def used_bytes(self) -> int:
+        with self._cond:
+            return self._used
+
+    def reserve(self, nbytes: int) -> None:
+        """Take ``nbytes`` (at most the whole budget); waits, then raises ``Overloaded``."""
+        nbytes = min(nbytes, self.limit_bytes)  # one image larger than the budget runs alone
+        deadline = time.monotonic() + self.wait_s
+        with self._cond:
+            while self._used + nbytes > self.limit_bytes:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise Overloaded(
+                        "too many large images are being decoded at once; retry shortly",
+                        detail={"needed_bytes": nbytes, "budget_bytes": self.limit_bytes},
+                    )
+                self._cond.wait(remaining)
+            self._used += nbytes
+
+    def release(self, nbytes: int) -> None:
+        nbytes = min(nbytes, self.limit_bytes)
+        with self._cond:
+            self._used -= nbytes
+            self._cond.notify_all()
+
+    def hold(self, pixels: np.ndarray, nbytes: int) -> None:
+        """Release ``nbytes`` when ``pixels`` (and every view of it) is freed."""
+        weakref.finalize(pixels, self.release, nbytes)
 
 
 def decode_image(
@@ -59,6 +122,7 @@ def decode_image(
     max_bytes: int,
     max_pixels: int,
     media_type: str | None = None,
+    budget: DecodeBudget | None = None,
 ) -> DecodedImage:
     """Decode ``data`` (JPEG, PNG, WebP, BMP or TIFF) into BGR uint8.
 
@@ -67,11 +131,13 @@ def decode_image(
         max_bytes: larger uploads raise :class:`PayloadTooLarge`.
         max_pixels: images whose header announces more pixels raise :class:`PayloadTooLarge`.
         media_type: the declared content type, if any; a declared non-image type is refused (415).
+        budget: the replica's decode memory budget; ``None`` decodes without one (tools, tests).
 
     Raises:
         InvalidImage: empty, unidentifiable, truncated or undecodable bytes (400).
         UnsupportedMediaType: a declared non-image type, or an image format we do not decode (415).
         PayloadTooLarge: too many bytes or pixels (413).
+        Overloaded: the budget stayed full for its whole wait (503).
     """
     if len(data) == 0:
         raise InvalidImage("the image is empty (0 bytes)")
@@ -109,8 +175,20 @@ def decode_image(
         )
     if width < 1 or height < 1 or _looks_truncated(data, fmt):
         raise InvalidImage(f"the {fmt} data is truncated or has no pixels")
-    # IMREAD_COLOR converts grey/alpha/CMYK/16-bit to 8-bit BGR and applies the EXIF orientation.
-    pixels = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    cost = width * height * _BYTES_PER_PIXEL
+    if budget is not None:
+        budget.reserve(cost)
+    try:
+        # IMREAD_COLOR converts grey/alpha/CMYK/16-bit to 8-bit BGR and applies the EXIF orientation.
+        pixels = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    except BaseException:
+        if budget is not None:
+            budget.release(cost)
+        raise
     if pixels is None or pixels.size == 0:
+        if budget is not None:
+            budget.release(cost)
         raise InvalidImage(f"the {fmt} data could not be decoded")
+    if budget is not None:
+        budget.hold(pixels, cost)
     return DecodedImage(pixels=pixels, format=fmt, sha256=hashlib.sha256(data).hexdigest())

@@ -116,6 +116,10 @@ def build_corpus(*, max_upload_bytes: int, seed: int = 20240611) -> list[Entry]:
         entry("random-bytes-octet-stream", "application/octet-stream", Expect.INVALID, rng.bytes(777)),
         entry("jpeg-magic-only", "image/jpeg", Expect.INVALID, b"\xff\xd8\xff"),
         entry("truncated-jpeg", "image/jpeg", Expect.INVALID, jpeg[: len(jpeg) // 2]),
+        # Cut mid-scan, then an EOI appended: ends like a whole JPEG, decodes silently with grey rows.
+        entry(
+            "truncated-jpeg-eoi-appended", "image/jpeg", Expect.INVALID, jpeg[: len(jpeg) // 2] + b"\xff\xd9"
+        ),
         entry("truncated-png", "image/png", Expect.INVALID, png[: len(png) // 2]),
         entry("png-header-only", "image/png", Expect.INVALID, png[:33]),
         entry("1x1-png", "image/png", Expect.NO_FACE, _pil(Image.new("RGB", (1, 1), (90, 60, 30)), "PNG")),

@@ -120,3 +120,54 @@ def test_jpeg_with_appended_data_is_accepted_but_cut_jpeg_is_not(jpeg: bytes) ->
     assert decode_image(jpeg + b"\x00ftypmp42" + b"\x01" * 4096, **LIMITS).pixels.shape == (512, 512, 3)
     with pytest.raises(InvalidImage, match="truncated"):
         decode_image(jpeg[: len(jpeg) * 3 // 4], **LIMITS)
+
+
+# --- decode memory budget (issue 14 item 11) ---------------------------------------------------------------
+
+
+def _jpeg(width: int, height: int) -> bytes:
+    noise = np.random.default_rng(7).integers(0, 256, (height, width, 3), dtype=np.uint8)
+    return cv2.imencode(".jpg", noise)[1].tobytes()
+
+
+def test_decode_budget_is_held_while_the_pixels_live_and_released_after() -> None:
+    import gc
+
+    from service.vision.image import DecodeBudget
+
+    budget = DecodeBudget(limit_bytes=10 * 400 * 300 * 6, wait_s=0.0)
+    image = decode_image(_jpeg(400, 300), max_bytes=1 << 20, max_pixels=1 << 24, budget=budget)
+    assert budget.used_bytes == 400 * 300 * 6
+    view = image.pixels[10:20]
+    del image
+    gc.collect()
+    assert budget.used_bytes == 400 * 300 * 6  # a view keeps the decoded frame (and its reservation)
+    del view
+    gc.collect()
+    assert budget.used_bytes == 0
+
+
+def test_a_decode_beyond_the_budget_waits_then_answers_overloaded() -> None:
+    import threading
+
+    from service.errors import Overloaded
+    from service.vision.image import DecodeBudget
+
+    data = _jpeg(400, 300)
+    budget = DecodeBudget(limit_bytes=400 * 300 * 6, wait_s=0.05)
+    held = decode_image(data, max_bytes=1 << 20, max_pixels=1 << 24, budget=budget)
+    with pytest.raises(Overloaded):
+        decode_image(data, max_bytes=1 << 20, max_pixels=1 << 24, budget=budget)
+    # A waiting decode proceeds as soon as the held frame is freed.
+    budget.wait_s = 5.0
+    holder = [held]
+    del held
+    threading.Timer(0.1, holder.clear).start()
+    second = decode_image(data, max_bytes=1 << 20, max_pixels=1 << 24, budget=budget)
+    assert second.pixels.shape == (300, 400, 3)
+
+
+def test_truncated_jpeg_with_eoi_appended_is_invalid() -> None:
+    data = _jpeg(400, 300)
+    with pytest.raises(InvalidImage):
+        decode_image(data[: len(data) // 2] + b"\xff\xd9", max_bytes=1 << 20, max_pixels=1 << 24)
