@@ -72,6 +72,7 @@ def main(argv: list[str] | None = None) -> None:
         port=settings.port,
         log_level=settings.log_level.lower(),
         access_log=False,  # the app logs one JSON line per request itself (with request id and key id)
+        log_config=None,  # keep configure_logging's JSON handler; uvicorn's would print plain text
     )
 
 

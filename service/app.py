@@ -18,7 +18,7 @@ from service.api.security import Security
 from service.auth import KeyRing, RateLimiter
 from service.config import Settings, get_settings
 from service.core import Core, build_core
-from service.observability import Metrics
+from service.observability import Metrics, configure_logging
 
 __all__ = ["create_app"]
 
@@ -34,9 +34,14 @@ def _operation_id(route: APIRoute) -> str:
 def create_app(settings: Settings | None = None, *, core: Core | None = None) -> FastAPI:
     """Build the app. ``core`` lets tests inject a prebuilt core (its lifecycle stays the caller's).
 
-    With no ``settings``, they are read from the environment (``uvicorn 'service.app:create_app' --factory``).
+    With no ``settings``, they are read from the environment (``uvicorn 'service.app:create_app' --factory``)
+    and, that being a server entry point, logging is configured as ``python -m service`` does. Whatever
+    address the server binds, without API keys only connections accepted on a loopback address are
+    served (service.api.middleware checks the socket, not ``Settings.host``).
     """
-    settings = settings or get_settings()
+    if settings is None:
+        settings = get_settings()
+        configure_logging(level=settings.log_level, json_lines=settings.log_json)
     keyring = KeyRing.from_lines(settings.key_lines())
 
     @asynccontextmanager
@@ -46,7 +51,7 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
             app_logger.warning("no API keys configured: the API is open to every client of %s", settings.host)
         built: Core = core or await run_in_threadpool(build_core, settings)
         sessions = built.sessions
-        app.state.readiness = Readiness(
+        readiness = app.state.readiness = Readiness(
             {
                 "gallery_store": built.gallery.count_faces,
                 # A ping where the store has one: counting Redis sessions walks every key.
@@ -58,7 +63,7 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
         try:
             yield
         finally:
-            app.state.readiness.close()
+            readiness.close()
             app.state.readiness = None
             if owned:
                 built.close()

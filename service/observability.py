@@ -114,8 +114,16 @@ class JsonFormatter(logging.Formatter):
         return json.dumps(payload, default=str)
 
 
+#: Loggers the server configures with its own plain-text handlers; they are routed through ours instead.
+_SERVER_LOGGERS = ("uvicorn", "uvicorn.error", "uvicorn.access", "uvicorn.asgi")
+
+
 def configure_logging(*, level: str, json_lines: bool) -> None:
-    """Configure the root logger once (called by the server entry point, never on import)."""
+    """Configure the root logger once (called by the server entry points, never on import).
+
+    Uvicorn's loggers lose their own handlers and propagate to the root one, so with ``json_lines``
+    every line the process writes is one JSON object (a traceback is a field, not extra lines).
+    """
     handler = logging.StreamHandler()
     handler.setFormatter(
         JsonFormatter() if json_lines else logging.Formatter("%(asctime)s %(levelname)s %(name)s %(message)s")
@@ -123,3 +131,7 @@ def configure_logging(*, level: str, json_lines: bool) -> None:
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(level.upper())
+    for name in _SERVER_LOGGERS:
+        server_logger = logging.getLogger(name)
+        server_logger.handlers[:] = []
+        server_logger.propagate = True
