@@ -49,7 +49,7 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
         owned = core is None
         if not keyring.enabled:
             app_logger.warning("no API keys configured: the API is open to every client of %s", settings.host)
-        built: Core = core or await run_in_threadpool(build_core, settings)
+        built = core if core is not None else await run_in_threadpool(build_core, settings)
         sessions = built.sessions
         readiness = app.state.readiness = Readiness(
             {

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Any
 
@@ -59,7 +60,15 @@ def error_response(
     headers: dict[str, str] | None = None,
 ) -> JSONResponse:
     body = error_body(_request_id(request), code=code, message=message, detail=detail)
-    return JSONResponse(body, status_code=status, headers=headers)
+    return _ErrorJSON(body, status_code=status, headers=headers)
+
+
+class _ErrorJSON(JSONResponse):
+    """ASCII-escaped JSON: an error may quote client input, and a lone surrogate in it must not turn
+    the error into a 500 while encoding (it becomes a ``\\udc00`` escape instead)."""
+
+    def render(self, content: Any) -> bytes:
+        return json.dumps(content, separators=(",", ":")).encode("ascii")
 
 
 async def _service_error(request: Request, exc: Exception) -> JSONResponse:

@@ -193,12 +193,22 @@ def bool_field(fields: dict[str, Any], name: str, *, default: bool = False) -> b
     raise Unprocessable(f"field {name!r} must be true or false, got {value!r}")
 
 
-def str_field(fields: dict[str, Any], name: str) -> str | None:
+def str_field(fields: dict[str, Any], name: str, *, max_length: int = 256) -> str | None:
+    """A short text field; 422 for non-strings, NUL, lone surrogates (not UTF-8) or more than
+    ``max_length`` characters (every string field here is an id or a name from a small set)."""
     value = fields.get(name)
     if value is None or value == "":
         return None
     if not isinstance(value, str):
         raise Unprocessable(f"field {name!r} must be a string")
+    if len(value) > max_length:
+        raise Unprocessable(f"field {name!r} must be at most {max_length} characters")
+    if "\x00" in value:
+        raise Unprocessable(f"field {name!r} must not contain NUL characters")
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        raise Unprocessable(f"field {name!r} must be valid Unicode (it holds a lone surrogate)") from exc
     return value
 
 

@@ -13,6 +13,9 @@ frames are almost never decodable images, so the models rarely run (the image co
 
 from __future__ import annotations
 
+import base64
+import json
+import urllib.parse
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -34,6 +37,7 @@ from schemathesis.specs.openapi.checks import (
 
 from service.app import create_app
 from service.config import Settings
+from tests.conftest import fixture_image
 from tests.hardening.conftest import FRONT_FACES, enroll
 
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]
@@ -105,3 +109,156 @@ def test_list_persons_offset_beyond_sqlite_integer_is_a_4xx_or_an_empty_page(api
     assert response.status_code in (200, 422), response.text
     if response.status_code == 200:
         assert response.json()["items"] == []
+
+
+# --- every field × every hostile value ------------------------------------------------------------------
+#
+# Generated cases rarely hit the values that broke the service (lone surrogates, integers beyond float
+# range, NaN, nesting past the parsers' limits), so every field the OpenAPI document declares — path,
+# query, JSON body and multipart field — also gets each of these, one field at a time, on an otherwise
+# valid request. JSON values are written as raw JSON text: an encoder would refuse NaN or a surrogate
+# before the server ever saw them, and a hostile client has no such encoder.
+
+HOSTILE_JSON = {
+    "nan": "NaN",
+    "infinity": "Infinity",
+    "-infinity": "-Infinity",
+    "huge-int": "1" + "0" * 400,
+    "-huge-int": "-1" + "0" * 400,
+    "max-float": "1.7976931348623157e308",
+    "float-overflow": "1e400",
+    "lone-surrogate": '"\\udc00"',
+    "surrogate-key": '{"\\ud800": 1}',
+    "nul": '"a\\u0000b"',
+    "deep-list": "[" * 5000 + "]" * 5000,
+    "deep-object": '{"k":' * 300 + "1" + "}" * 300,
+    "long-string": '"' + "x" * 100_000 + '"',
+    "true": "true",
+    "null": "null",
+    "empty-object": "{}",
+}
+HOSTILE_TEXT: dict[str, bytes] = {
+    "nan": b"nan",
+    "inf": b"inf",
+    "-inf": b"-inf",
+    "huge-int": b"1" + b"0" * 400,
+    "float-overflow": b"1e400",
+    "nul": b"a\x00b",
+    "invalid-utf8": b"\xed\xb3\x80",
+    "long": b"x" * 10_000,
+    "brackets": b"[" * 5000,
+}
+_PLACEHOLDER = "__hostile__"
+
+
+def _fields(document: dict[str, Any], method: str, path: str) -> dict[str, list[str]]:
+    """The fields of one operation by location: path, query, json, multipart."""
+    operation = document["paths"][path][method.lower()]
+    out: dict[str, list[str]] = {"path": [], "query": [], "json": [], "multipart": []}
+    for parameter in operation.get("parameters", []):
+        out[parameter["in"]].append(parameter["name"])
+    for media, content in operation.get("requestBody", {}).get("content", {}).items():
+        schema = content["schema"]
+        if "$ref" in schema:
+            schema = document["components"]["schemas"][schema["$ref"].rsplit("/", 1)[1]]
+        names = [n for n in schema.get("properties", {}) if n != "image"]
+        out["json" if media == "application/json" else "multipart"] = names
+    return out
+
+
+def _send(
+    api: TestClient,
+    method: str,
+    url: str,
+    *,
+    json_body: dict[str, Any] | None,
+    hostile_json: tuple[str, str] | None = None,
+    form: dict[str, bytes] | None = None,
+    query: str = "",
+) -> Any:
+    target = url + (f"?{query}" if query else "")
+    if form is not None:
+        files = {"image": ("f.jpg", FACE_BYTES, "image/jpeg")}
+        return api.request(method, target, files=files, data=form)  # type: ignore[arg-type]
+    if json_body is None:
+        return api.request(method, target)
+    text = json.dumps(json_body)
+    if hostile_json is not None:
+        _name, value = hostile_json
+        text = text.replace(json.dumps(_PLACEHOLDER), value, 1)
+    return api.request(method, target, content=text.encode(), headers={"content-type": "application/json"})
+
+
+FACE_BYTES = fixture_image(FRONT_FACES[1]).read_bytes()
+
+
+def _baseline(path: str, fields: dict[str, list[str]]) -> dict[str, Any] | None:
+    if "image_base64" in fields["json"]:
+        return {"image_base64": base64.b64encode(FACE_BYTES).decode()}
+    if fields["json"]:
+        return {"name": "Fuzz", "metadata": {}}
+    return None
+
+
+INPUT_OPERATIONS = [op for op in OPERATIONS if op not in NO_INPUT]
+
+
+@pytest.mark.parametrize(("method", "path"), INPUT_OPERATIONS, ids=[f"{m} {p}" for m, p in INPUT_OPERATIONS])
+def test_every_field_survives_hostile_values(app: FastAPI, api: TestClient, method: str, path: str) -> None:
+    document = app.openapi()
+    fields = _fields(document, method, path)
+    person_id = enroll(api, name="Fuzz Target", image=FRONT_FACES[0])
+    face_id = api.get(f"/v1/persons/{person_id}/faces").json()["items"][0]["id"]
+    session_id = api.post("/v1/next-move", files={"image": ("f.jpg", FACE_BYTES, "image/jpeg")}).json()[
+        "session_id"
+    ]
+    real = {"person_id": person_id, "face_id": face_id, "session_id": session_id}
+    answers: list[tuple[str, int]] = []
+
+    def url(replace: str | None = None, value: str = "") -> str:
+        out = path
+        for name in fields["path"]:
+            out = out.replace("{" + name + "}", value if name == replace else real[name])
+        return out
+
+    def check(label: str, response: Any) -> None:
+        answers.append((label, response.status_code))
+        assert response.status_code < 500, (
+            f"{method} {path} {label}: {response.status_code} {response.text[:300]}"
+        )
+        if response.status_code >= 400 and response.headers.get("content-type", "").startswith(
+            "application/json"
+        ):
+            assert set(response.json()) == {"error", "request_id"}, response.text[:300]
+
+    baseline = _baseline(path, fields)
+    for name in fields["path"]:
+        for label, raw in HOSTILE_TEXT.items():
+            check(
+                f"path {name}={label}",
+                _send(api, method, url(name, urllib.parse.quote(raw)), json_body=baseline),
+            )
+    for name in fields["query"]:
+        for label, raw in HOSTILE_TEXT.items():
+            query = f"{name}={urllib.parse.quote(raw)}"
+            check(f"query {name}={label}", _send(api, method, url(), json_body=baseline, query=query))
+    for name in fields["json"]:
+        for label, snippet in HOSTILE_JSON.items():
+            body = {**(baseline or {}), name: _PLACEHOLDER}
+            check(
+                f"json {name}={label}",
+                _send(api, method, url(), json_body=body, hostile_json=(label, snippet)),
+            )
+        if name == "metadata":  # and one level down, where stored values live
+            for label, snippet in HOSTILE_JSON.items():
+                body = {**(baseline or {}), name: {"k": _PLACEHOLDER}}
+                check(
+                    f"json {name}.k={label}",
+                    _send(api, method, url(), json_body=body, hostile_json=(label, snippet)),
+                )
+    for name in fields["multipart"]:
+        for label, raw in HOSTILE_TEXT.items():
+            check(f"form {name}={label}", _send(api, method, url(), json_body=None, form={name: raw}))
+    assert answers, f"{method} {path} declares no field"
+    # Whatever was stored on the way must still be answerable.
+    assert api.get("/v1/persons", params={"limit": 500}).status_code == 200
