@@ -12,7 +12,7 @@ from typing import Any
 from fastapi import Request
 from starlette.datastructures import UploadFile
 
-from service.errors import InvalidImage, PayloadTooLarge, Unprocessable, UnsupportedMediaType
+from service.errors import InvalidImage, Unprocessable, UnsupportedMediaType
 
 __all__ = [
     "FRAME_OPENAPI",
@@ -72,11 +72,11 @@ FRAME_OPENAPI = frame_openapi()
 
 
 async def read_frame(request: Request, *, max_bytes: int) -> Frame:
-    """Parse the request body; raises 4xx service errors for every malformed shape."""
-    declared = request.headers.get("content-length")
-    # Base64 inflates by 4/3 and multipart adds headers; allow for both before refusing on length alone.
-    if declared and declared.isdigit() and int(declared) > max_bytes * 4 // 3 + 64 * 1024:
-        raise PayloadTooLarge(f"the request body is {declared} bytes; the limit is {max_bytes}")
+    """Parse the request body; raises 4xx service errors for every malformed shape.
+
+    The body's size is bounded before this runs, as it arrives (service.api.middleware.RequestGuard:
+    the upload limit plus base64 and multipart overhead); ``max_bytes`` bounds the image itself.
+    """
     content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if content_type == "multipart/form-data":
         try:
@@ -93,8 +93,6 @@ async def read_frame(request: Request, *, max_bytes: int) -> Frame:
         return Frame(data=data, media_type=upload.content_type, fields=fields)
     if content_type in ("application/json", ""):
         raw = await request.body()
-        if len(raw) > max_bytes * 4 // 3 + 64 * 1024:
-            raise PayloadTooLarge(f"the request body is {len(raw)} bytes; the limit is {max_bytes}")
         try:
             payload = json.loads(raw)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
