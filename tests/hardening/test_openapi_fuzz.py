@@ -63,6 +63,24 @@ NO_INPUT = {("GET", "/healthz"), ("GET", "/readyz"), ("GET", "/metrics")}
 @pytest.fixture
 def schema(app: FastAPI) -> Iterator[schemathesis.BaseSchema]:
     loaded = schemathesis.openapi.from_asgi("/openapi.json", app)
+
+    # Besides what schemathesis derives from the schema, every generated body and query may have one
+    # field replaced by a hostile value (HOSTILE_JSON / HOSTILE_TEXT below): the classes of input
+    # that broke the service were all schema-valid in type but not in value.
+    @loaded.hook
+    def flatmap_body(context: Any, body: Any) -> st.SearchStrategy[Any]:
+        variants = _hostile_bodies(body)
+        return st.one_of(st.just(body), st.sampled_from(variants)) if variants else st.just(body)
+
+    @loaded.hook
+    def flatmap_query(context: Any, query: Any) -> st.SearchStrategy[Any]:
+        variants = [
+            {**query, name: value.decode("utf-8", "replace")}
+            for name in (query or {})
+            for value in HOSTILE_TEXT.values()
+        ]
+        return st.one_of(st.just(query), st.sampled_from(variants)) if variants else st.just(query)
+
     yield loaded
     # schemathesis keeps an app's lifespan running for the whole process; end it with the test.
     shutdown_lifespans()
@@ -98,10 +116,15 @@ def test_operation_conforms_to_its_schema(
     def check(case: schemathesis.Case[Any]) -> None:
         response = case.call()
         statuses.append(response.status_code)
+        if _is_hostile(case):
+            hostile.append(response.status_code)
         case.validate_response(response, checks=CHECKS)
 
+    hostile: list[int] = []
     check()
     assert len(statuses) >= (1 if (method, path) in NO_INPUT else MIN_CASES)
+    if method in ("POST", "PATCH") or (path == "/v1/persons" and method == "GET"):
+        assert hostile, "no hostile value was generated for an operation with a body or query"
 
 
 def test_list_persons_offset_beyond_sqlite_integer_is_a_4xx_or_an_empty_page(api: TestClient) -> None:
@@ -149,6 +172,34 @@ HOSTILE_TEXT: dict[str, bytes] = {
     "brackets": b"[" * 5000,
 }
 _PLACEHOLDER = "__hostile__"
+
+
+def _is_hostile(case: schemathesis.Case[Any]) -> bool:
+    texts = {v.decode("utf-8", "replace") for v in HOSTILE_TEXT.values()}
+    body = case.body
+    if isinstance(body, bytes):
+        return True
+    if isinstance(body, dict) and any(
+        v in HOSTILE_TEXT.values() for v in body.values() if isinstance(v, bytes)
+    ):
+        return True
+    return any(isinstance(v, str) and v in texts for v in (case.query or {}).values())
+
+
+def _hostile_bodies(body: Any) -> list[Any]:
+    """``body`` with one field replaced by each hostile value: raw JSON bytes, or multipart bytes."""
+    if not isinstance(body, dict) or not body:
+        return [body]
+    if "image" in body:  # multipart: text fields travel as bytes
+        return [{**body, name: raw} for name in body if name != "image" for raw in HOSTILE_TEXT.values()]
+    out: list[Any] = []
+    for name in body:
+        try:
+            text = json.dumps({**body, name: _PLACEHOLDER})
+        except (TypeError, ValueError):
+            return [body]
+        out += [text.replace(json.dumps(_PLACEHOLDER), value, 1).encode() for value in HOSTILE_JSON.values()]
+    return out
 
 
 def _fields(document: dict[str, Any], method: str, path: str) -> dict[str, list[str]]:
