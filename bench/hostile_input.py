@@ -36,10 +36,9 @@ import cv2
 import httpx
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from service.auth import generate_key, hash_key_line
 
-from service.auth import generate_key, hash_key_line  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 HOST = "127.0.0.1"
 ROUTES = ("/v1/persons", "/v1/persons/abc", "/v1/recognize", "/v1/next-move", "/v1/persons/abc/faces")

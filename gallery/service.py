@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from common.errors import EmbedderMismatch, FaceNotFound, ServiceError
 from gallery._checks import (
     check_digest,
     check_name,
@@ -39,7 +40,6 @@ from gallery.index import FaceIndex, Hit
 from gallery.models import FaceSample, Match, Person, Pose
 from gallery.store._common import face_not_found
 from gallery.store.base import GalleryStore
-from service.errors import EmbedderMismatch, FaceNotFound, ServiceError
 
 __all__ = ["Gallery", "IndexDelta", "ReembedReport", "reembed_store"]
 
@@ -88,7 +88,7 @@ def reembed_store(
 
     Usage (the offline path, when :meth:`Gallery.open` raised ``EmbedderMismatch``)::
 
-        report = reembed_store(store=store, embed=pipeline.embed_image, embedder_fingerprint=fp)
+        report = reembed_store(store=store, embed=embed, embedder_fingerprint=fp)  # embed: bytes → embedding
         gallery = Gallery.open(store=store, embedder_fingerprint=fp)
 
     Faces are handled as follows, and the result is applied in one store transaction:

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from common.errors import FrameOutOfOrder, SessionDone, Unprocessable
 from service.active import (
     Decision,
     DetectedFace,
@@ -28,7 +29,6 @@ from service.active import (
     select_target,
 )
 from service.core import Core
-from service.errors import FrameOutOfOrder, SessionDone, Unprocessable
 from service.sessions import REPLAY_WINDOW, SessionRecord, SessionStore, owned
 from service.vision.pipeline import AnalyzedFace
 

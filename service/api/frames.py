@@ -12,7 +12,7 @@ from typing import Any
 from fastapi import Request
 from starlette.datastructures import UploadFile
 
-from service.errors import InvalidImage, Unprocessable, UnsupportedMediaType
+from common.errors import InvalidImage, Unprocessable, UnsupportedMediaType
 
 __all__ = [
     "FRAME_OPENAPI",

@@ -38,9 +38,9 @@ from fastapi.routing import APIRoute
 from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from common.errors import Forbidden, PayloadTooLarge, ServiceError
 from service.api.errors import error_body
 from service.api.security import Security, presented_key, requires_role
-from service.errors import Forbidden, PayloadTooLarge, ServiceError
 from service.observability import Metrics
 
 __all__ = ["REQUEST_ID_PATTERN", "BodyLimits", "RequestGuard", "RouteRule"]

@@ -17,10 +17,7 @@ from fastapi import Depends, Request
 from service.auth import KeyRing, Principal, RateLimiter, Role
 
 __all__ = [
-    "AdminKey",
     "Caller",
-    "OperatorKey",
-    "RobotKey",
     "Security",
     "caller",
     "presented_key",
@@ -87,7 +84,4 @@ def caller(request: Request) -> Principal:
     return _principal(request)
 
 
-RobotKey = Annotated[Principal, Depends(require_role(Role.robot))]
-OperatorKey = Annotated[Principal, Depends(require_role(Role.operator))]
-AdminKey = Annotated[Principal, Depends(require_role(Role.admin))]
 Caller = Annotated[Principal, Depends(caller)]

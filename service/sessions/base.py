@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
-from service.errors import SessionNotFound
+from common.errors import SessionNotFound
 
 __all__ = ["REPLAY_WINDOW", "SessionRecord", "SessionStore", "owned"]
 

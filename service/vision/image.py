@@ -21,7 +21,7 @@ import numpy as np
 import simplejpeg
 from PIL import Image, UnidentifiedImageError
 
-from service.errors import InvalidImage, Overloaded, PayloadTooLarge, UnsupportedMediaType
+from common.errors import InvalidImage, Overloaded, PayloadTooLarge, UnsupportedMediaType
 
 __all__ = ["SUPPORTED_FORMATS", "DecodeBudget", "DecodedImage", "decode_image"]
 

@@ -16,11 +16,11 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
+from common.errors import BackendUnavailable
 from service.app import create_app
 from service.auth import generate_key, hash_key_line
 from service.config import Settings
 from service.core import Core, build_core
-from service.errors import BackendUnavailable
 from service.sessions import SessionRecord, SessionStore
 from service.vision.pipeline import VisionPipeline
 from tests.conftest import fixture_image

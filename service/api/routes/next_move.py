@@ -8,6 +8,7 @@ from fastapi import APIRouter, Depends, Request, Response, status
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
+from common.errors import Unprocessable
 from service.active import Identity
 from service.api.deps import CoreDep, MetricsDep
 from service.api.errors import ERROR_RESPONSES
@@ -24,7 +25,6 @@ from service.api.routes.recognize import recognized_public
 from service.api.schemas import IdentityPublic, NextMoveResponse, SessionPublic, ViewFRCPublic
 from service.api.security import Caller, require_role
 from service.auth import Role
-from service.errors import Unprocessable
 from service.next_move import NextMoveRequest, NextMoveResult, NextMoveService
 from service.observability import Metrics
 from service.recognition import Score

@@ -8,6 +8,7 @@ import cv2
 from fastapi import APIRouter, Depends, Request, Response
 from starlette.concurrency import run_in_threadpool
 
+from common.errors import Unprocessable
 from service.api.deps import CoreDep, MetricsDep
 from service.api.errors import ERROR_RESPONSES
 from service.api.frames import (
@@ -22,7 +23,6 @@ from service.api.frames import (
 from service.api.schemas import IdentityPublic, PosePublic, SynthesizedViewPublic, SynthesizeResponse
 from service.api.security import require_role
 from service.auth import Role
-from service.errors import Unprocessable
 from service.synthesize import SynthesisResult, synthesize_frame
 
 router = APIRouter(

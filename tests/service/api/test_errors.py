@@ -8,10 +8,10 @@ import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
-import service.errors as errors_module
+import common.errors as errors_module
+from common.errors import ServiceError
 from service.app import create_app
 from service.config import Settings
-from service.errors import ServiceError
 
 
 def _all_subclasses(cls: type) -> list[type]:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from service.errors import InvalidImage, PayloadTooLarge, UnsupportedMediaType
+from common.errors import InvalidImage, PayloadTooLarge, UnsupportedMediaType
 from service.vision.image import decode_image
 
 LIMITS = {"max_bytes": 2_000_000, "max_pixels": 4_000_000}
@@ -151,6 +151,7 @@ def test_a_decode_beyond_the_budget_waits_then_answers_overloaded() -> None:
     import threading
 
     from service.errors import Overloaded
+
     from service.vision.image import DecodeBudget
 
     data = _jpeg(400, 300)
