@@ -68,7 +68,7 @@ class DecodeBudget:
     A decode reserves its size before it starts and the reservation ends when the decoded array is
     freed (a ``weakref.finalize`` on it), so the budget counts what is really held, however long a
     request keeps its frame. A decode that does not fit waits up to ``wait_s`` for others to finish,
-    then raises :class:`~service.errors.Overloaded` (503): eight concurrent 36 MP decodes used to take
+    then raises :class:`~common.errors.Overloaded` (503): eight concurrent 36 MP decodes used to take
     a replica from 0.4 to 1.8 GB.
 
     Usage::

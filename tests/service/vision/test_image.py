@@ -150,8 +150,7 @@ def test_decode_budget_is_held_while_the_pixels_live_and_released_after() -> Non
 def test_a_decode_beyond_the_budget_waits_then_answers_overloaded() -> None:
     import threading
 
-    from service.errors import Overloaded
-
+    from common.errors import Overloaded
     from service.vision.image import DecodeBudget
 
     data = _jpeg(400, 300)
