@@ -14,6 +14,7 @@ from starlette.concurrency import run_in_threadpool
 from service.api.errors import install_error_handlers
 from service.api.middleware import BodyLimits, RequestGuard, RouteRule
 from service.api.openapi import build_openapi
+from service.api.readiness import Readiness
 from service.api.routes import (
     health,
     metrics,
@@ -29,7 +30,7 @@ from service.api.web import install_web
 from service.auth import KeyRing, Limiter, RateLimiter
 from service.config import Settings, get_settings
 from service.core import Core, GalleryLoading, build_core
-from service.observability import Metrics
+from service.observability import Metrics, configure_logging
 
 __all__ = ["create_app"]
 
@@ -85,30 +86,44 @@ def _limiter(settings: Settings) -> Limiter:
 def create_app(settings: Settings | None = None, *, core: Core | None = None) -> FastAPI:
     """Build the app. ``core`` lets tests inject a prebuilt core (its lifecycle stays the caller's).
 
-    With no ``settings``, they are read from the environment (``uvicorn 'service.app:create_app' --factory``).
+    With no ``settings``, they are read from the environment (``uvicorn 'service.app:create_app' --factory``)
+    and, that being a server entry point, logging is configured as ``python -m service`` does. Whatever
+    address the server binds, without API keys only connections accepted on a loopback address are
+    served (service.api.middleware checks the socket, not ``Settings.host``).
     """
-    settings = settings or get_settings()
+    if settings is None:
+        settings = get_settings()
+        configure_logging(level=settings.log_level, json_lines=settings.log_json)
     keyring = KeyRing.from_lines(settings.key_lines())
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if not keyring.enabled:
             app_logger.warning("no API keys configured: the API is open to every client of %s", settings.host)
-        if core is not None:
-            app.state.core = core
-            try:
-                yield
-            finally:
-                app.state.core = None
-            return
+        owned = core is None
         loading = app.state.loading = GalleryLoading()
 
-        async def build() -> None:
-            app.state.core = await run_in_threadpool(build_core, settings, loading=loading)
+        def serve(built: Core) -> None:
+            # Readiness checks cached backend answers within a fixed budget (service.api.readiness).
+            sessions = built.sessions
+            app.state.readiness = Readiness(
+                {
+                    "gallery_store": built.gallery.count_faces,
+                    # A ping where the store has one: counting Redis sessions walks every key.
+                    "sessions": getattr(sessions, "ping", None) or sessions.count,
+                },
+                budget_s=settings.readiness_budget_s,
+            )
+            app.state.core = built
 
-        if not settings.serve_while_loading:
+        async def build() -> None:
+            serve(await run_in_threadpool(build_core, settings, loading=loading))
+
+        building = None
+        if core is not None:
+            serve(core)
+        elif not settings.serve_while_loading:
             await build()
-            building = None
         else:
             # Listen at once; requests get 503 "still starting" and /readyz "loading n / N" meanwhile.
             building = asyncio.get_running_loop().create_task(build())
@@ -118,7 +133,10 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
             if building is not None:
                 # The build thread cannot be interrupted; wait for it so its core is closed too.
                 await asyncio.gather(building, return_exceptions=True)
-            if app.state.core is not None:
+            if app.state.readiness is not None:
+                app.state.readiness.close()
+                app.state.readiness = None
+            if owned and app.state.core is not None:
                 app.state.core.close()
             app.state.core = None
             app.state.security.limiter.close()
@@ -138,6 +156,7 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
     app.openapi = lambda: build_openapi(app)  # type: ignore[method-assign]
     app.state.core = None
     app.state.loading = None
+    app.state.readiness = None
     app.state.security = Security(keyring=keyring, limiter=_limiter(settings))
 
     def _gallery_size() -> tuple[int, int]:

@@ -12,7 +12,7 @@ from typing import Any
 from fastapi import Request
 from starlette.datastructures import UploadFile
 
-from common.errors import InvalidImage, PayloadTooLarge, Unprocessable, UnsupportedMediaType
+from common.errors import InvalidImage, Unprocessable, UnsupportedMediaType
 
 __all__ = [
     "FRAME_OPENAPI",
@@ -73,11 +73,11 @@ FRAME_OPENAPI = frame_openapi()
 
 
 async def read_frame(request: Request, *, max_bytes: int) -> Frame:
-    """Parse the request body; raises 4xx service errors for every malformed shape."""
-    declared = request.headers.get("content-length")
-    # Base64 inflates by 4/3 and multipart adds headers; allow for both before refusing on length alone.
-    if declared and declared.isdigit() and int(declared) > max_bytes * 4 // 3 + 64 * 1024:
-        raise PayloadTooLarge(f"the request body is {declared} bytes; the limit is {max_bytes}")
+    """Parse the request body; raises 4xx service errors for every malformed shape.
+
+    The body's size is bounded before this runs, as it arrives (service.api.middleware.RequestGuard:
+    the upload limit plus base64 and multipart overhead); ``max_bytes`` bounds the image itself.
+    """
     content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if content_type == "multipart/form-data":
         try:
@@ -94,8 +94,6 @@ async def read_frame(request: Request, *, max_bytes: int) -> Frame:
         return Frame(data=data, media_type=upload.content_type, fields=fields)
     if content_type in ("application/json", ""):
         raw = await request.body()
-        if len(raw) > max_bytes * 4 // 3 + 64 * 1024:
-            raise PayloadTooLarge(f"the request body is {len(raw)} bytes; the limit is {max_bytes}")
         try:
             payload = json.loads(raw)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
@@ -216,12 +214,22 @@ def bool_field(fields: dict[str, Any], name: str, *, default: bool = False) -> b
     raise Unprocessable(f"field {name!r} must be true or false, got {value!r}")
 
 
-def str_field(fields: dict[str, Any], name: str) -> str | None:
+def str_field(fields: dict[str, Any], name: str, *, max_length: int = 256) -> str | None:
+    """A short text field; 422 for non-strings, NUL, lone surrogates (not UTF-8) or more than
+    ``max_length`` characters (every string field here is an id or a name from a small set)."""
     value = fields.get(name)
     if value is None or value == "":
         return None
     if not isinstance(value, str):
         raise Unprocessable(f"field {name!r} must be a string")
+    if len(value) > max_length:
+        raise Unprocessable(f"field {name!r} must be at most {max_length} characters")
+    if "\x00" in value:
+        raise Unprocessable(f"field {name!r} must not contain NUL characters")
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        raise Unprocessable(f"field {name!r} must be valid Unicode (it holds a lone surrogate)") from exc
     return value
 
 

@@ -13,6 +13,9 @@ frames are almost never decodable images, so the models rarely run (the image co
 
 from __future__ import annotations
 
+import base64
+import json
+import urllib.parse
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -34,6 +37,7 @@ from schemathesis.specs.openapi.checks import (
 
 from service.app import create_app
 from service.config import Settings
+from tests.conftest import fixture_image
 from tests.hardening.conftest import FRONT_FACES, enroll
 
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]
@@ -59,6 +63,24 @@ NO_INPUT = {("GET", "/"), ("GET", "/healthz"), ("GET", "/readyz"), ("GET", "/met
 @pytest.fixture
 def schema(app: FastAPI) -> Iterator[schemathesis.BaseSchema]:
     loaded = schemathesis.openapi.from_asgi("/openapi.json", app)
+
+    # Besides what schemathesis derives from the schema, every generated body and query may have one
+    # field replaced by a hostile value (HOSTILE_JSON / HOSTILE_TEXT below): the classes of input
+    # that broke the service were all schema-valid in type but not in value.
+    @loaded.hook
+    def flatmap_body(context: Any, body: Any) -> st.SearchStrategy[Any]:
+        variants = _hostile_bodies(body)
+        return st.one_of(st.just(body), st.sampled_from(variants)) if variants else st.just(body)
+
+    @loaded.hook
+    def flatmap_query(context: Any, query: Any) -> st.SearchStrategy[Any]:
+        variants = [
+            {**query, name: value.decode("utf-8", "replace")}
+            for name in (query or {})
+            for value in HOSTILE_TEXT.values()
+        ]
+        return st.one_of(st.just(query), st.sampled_from(variants)) if variants else st.just(query)
+
     yield loaded
     # schemathesis keeps an app's lifespan running for the whole process; end it with the test.
     shutdown_lifespans()
@@ -94,10 +116,15 @@ def test_operation_conforms_to_its_schema(
     def check(case: schemathesis.Case[Any]) -> None:
         response = case.call()
         statuses.append(response.status_code)
+        if _is_hostile(case):
+            hostile.append(response.status_code)
         case.validate_response(response, checks=CHECKS)
 
+    hostile: list[int] = []
     check()
     assert len(statuses) >= (1 if (method, path) in NO_INPUT else MIN_CASES)
+    if method in ("POST", "PATCH") or (path == "/v1/persons" and method == "GET"):
+        assert hostile, "no hostile value was generated for an operation with a body or query"
 
 
 def test_list_persons_offset_beyond_sqlite_integer_is_a_4xx_or_an_empty_page(api: TestClient) -> None:
@@ -105,3 +132,184 @@ def test_list_persons_offset_beyond_sqlite_integer_is_a_4xx_or_an_empty_page(api
     assert response.status_code in (200, 422), response.text
     if response.status_code == 200:
         assert response.json()["items"] == []
+
+
+# --- every field × every hostile value ------------------------------------------------------------------
+#
+# Generated cases rarely hit the values that broke the service (lone surrogates, integers beyond float
+# range, NaN, nesting past the parsers' limits), so every field the OpenAPI document declares — path,
+# query, JSON body and multipart field — also gets each of these, one field at a time, on an otherwise
+# valid request. JSON values are written as raw JSON text: an encoder would refuse NaN or a surrogate
+# before the server ever saw them, and a hostile client has no such encoder.
+
+HOSTILE_JSON = {
+    "nan": "NaN",
+    "infinity": "Infinity",
+    "-infinity": "-Infinity",
+    "huge-int": "1" + "0" * 400,
+    "-huge-int": "-1" + "0" * 400,
+    "max-float": "1.7976931348623157e308",
+    "float-overflow": "1e400",
+    "lone-surrogate": '"\\udc00"',
+    "surrogate-key": '{"\\ud800": 1}',
+    "nul": '"a\\u0000b"',
+    "deep-list": "[" * 5000 + "]" * 5000,
+    "deep-object": '{"k":' * 300 + "1" + "}" * 300,
+    "long-string": '"' + "x" * 100_000 + '"',
+    "true": "true",
+    "null": "null",
+    "empty-object": "{}",
+}
+HOSTILE_TEXT: dict[str, bytes] = {
+    "nan": b"nan",
+    "inf": b"inf",
+    "-inf": b"-inf",
+    "huge-int": b"1" + b"0" * 400,
+    "float-overflow": b"1e400",
+    "nul": b"a\x00b",
+    "invalid-utf8": b"\xed\xb3\x80",
+    "long": b"x" * 10_000,
+    "brackets": b"[" * 5000,
+}
+_PLACEHOLDER = "__hostile__"
+
+
+def _is_hostile(case: schemathesis.Case[Any]) -> bool:
+    texts = {v.decode("utf-8", "replace") for v in HOSTILE_TEXT.values()}
+    body = case.body
+    if isinstance(body, bytes):
+        return True
+    if isinstance(body, dict) and any(
+        v in HOSTILE_TEXT.values() for v in body.values() if isinstance(v, bytes)
+    ):
+        return True
+    return any(isinstance(v, str) and v in texts for v in (case.query or {}).values())
+
+
+def _hostile_bodies(body: Any) -> list[Any]:
+    """``body`` with one field replaced by each hostile value: raw JSON bytes, or multipart bytes."""
+    if not isinstance(body, dict) or not body:
+        return [body]
+    if "image" in body:  # multipart: text fields travel as bytes
+        return [{**body, name: raw} for name in body if name != "image" for raw in HOSTILE_TEXT.values()]
+    out: list[Any] = []
+    for name in body:
+        try:
+            text = json.dumps({**body, name: _PLACEHOLDER})
+        except (TypeError, ValueError):
+            return [body]
+        out += [text.replace(json.dumps(_PLACEHOLDER), value, 1).encode() for value in HOSTILE_JSON.values()]
+    return out
+
+
+def _fields(document: dict[str, Any], method: str, path: str) -> dict[str, list[str]]:
+    """The fields of one operation by location: path, query, json, multipart."""
+    operation = document["paths"][path][method.lower()]
+    out: dict[str, list[str]] = {"path": [], "query": [], "json": [], "multipart": []}
+    for parameter in operation.get("parameters", []):
+        out[parameter["in"]].append(parameter["name"])
+    for media, content in operation.get("requestBody", {}).get("content", {}).items():
+        schema = content["schema"]
+        if "$ref" in schema:
+            schema = document["components"]["schemas"][schema["$ref"].rsplit("/", 1)[1]]
+        names = [n for n in schema.get("properties", {}) if n != "image"]
+        out["json" if media == "application/json" else "multipart"] = names
+    return out
+
+
+def _send(
+    api: TestClient,
+    method: str,
+    url: str,
+    *,
+    json_body: dict[str, Any] | None,
+    hostile_json: tuple[str, str] | None = None,
+    form: dict[str, bytes] | None = None,
+    query: str = "",
+) -> Any:
+    target = url + (f"?{query}" if query else "")
+    if form is not None:
+        files = {"image": ("f.jpg", FACE_BYTES, "image/jpeg")}
+        return api.request(method, target, files=files, data=form)  # type: ignore[arg-type]
+    if json_body is None:
+        return api.request(method, target)
+    text = json.dumps(json_body)
+    if hostile_json is not None:
+        _name, value = hostile_json
+        text = text.replace(json.dumps(_PLACEHOLDER), value, 1)
+    return api.request(method, target, content=text.encode(), headers={"content-type": "application/json"})
+
+
+FACE_BYTES = fixture_image(FRONT_FACES[1]).read_bytes()
+
+
+def _baseline(path: str, fields: dict[str, list[str]]) -> dict[str, Any] | None:
+    if "image_base64" in fields["json"]:
+        return {"image_base64": base64.b64encode(FACE_BYTES).decode()}
+    if fields["json"]:
+        return {"name": "Fuzz", "metadata": {}}
+    return None
+
+
+INPUT_OPERATIONS = [op for op in OPERATIONS if op not in NO_INPUT]
+
+
+@pytest.mark.parametrize(("method", "path"), INPUT_OPERATIONS, ids=[f"{m} {p}" for m, p in INPUT_OPERATIONS])
+def test_every_field_survives_hostile_values(app: FastAPI, api: TestClient, method: str, path: str) -> None:
+    document = app.openapi()
+    fields = _fields(document, method, path)
+    person_id = enroll(api, name="Fuzz Target", image=FRONT_FACES[0])
+    face_id = api.get(f"/v1/persons/{person_id}/faces").json()["items"][0]["id"]
+    session_id = api.post("/v1/next-move", files={"image": ("f.jpg", FACE_BYTES, "image/jpeg")}).json()[
+        "session_id"
+    ]
+    real = {"person_id": person_id, "face_id": face_id, "session_id": session_id}
+    answers: list[tuple[str, int]] = []
+
+    def url(replace: str | None = None, value: str = "") -> str:
+        out = path
+        for name in fields["path"]:
+            out = out.replace("{" + name + "}", value if name == replace else real[name])
+        return out
+
+    def check(label: str, response: Any) -> None:
+        answers.append((label, response.status_code))
+        assert response.status_code < 500, (
+            f"{method} {path} {label}: {response.status_code} {response.text[:300]}"
+        )
+        if response.status_code >= 400 and response.headers.get("content-type", "").startswith(
+            "application/json"
+        ):
+            assert set(response.json()) == {"error", "request_id"}, response.text[:300]
+
+    baseline = _baseline(path, fields)
+    for name in fields["path"]:
+        for label, raw in HOSTILE_TEXT.items():
+            check(
+                f"path {name}={label}",
+                _send(api, method, url(name, urllib.parse.quote(raw)), json_body=baseline),
+            )
+    for name in fields["query"]:
+        for label, raw in HOSTILE_TEXT.items():
+            query = f"{name}={urllib.parse.quote(raw)}"
+            check(f"query {name}={label}", _send(api, method, url(), json_body=baseline, query=query))
+    for name in fields["json"]:
+        for label, snippet in HOSTILE_JSON.items():
+            body = {**(baseline or {}), name: _PLACEHOLDER}
+            check(
+                f"json {name}={label}",
+                _send(api, method, url(), json_body=body, hostile_json=(label, snippet)),
+            )
+        if name == "metadata":  # and one level down, where stored values live
+            for label, snippet in HOSTILE_JSON.items():
+                body = {**(baseline or {}), name: {"k": _PLACEHOLDER}}
+                check(
+                    f"json {name}.k={label}",
+                    _send(api, method, url(), json_body=body, hostile_json=(label, snippet)),
+                )
+    for name in fields["multipart"]:
+        for label, raw in HOSTILE_TEXT.items():
+            check(f"form {name}={label}", _send(api, method, url(), json_body=None, form={name: raw}))
+    assert answers, f"{method} {path} declares no field"
+    # Whatever was stored on the way must still be answerable.
+    assert api.get("/v1/persons", params={"limit": 500}).status_code == 200
