@@ -228,6 +228,9 @@ def _serve(args: argparse.Namespace) -> None:
             float(np.mean([h[0].face_id == f for h, f in zip(random_hits, rand_face, strict=True)])), 4
         ),
         "random_query_verdict_agreement": round(float(np.mean(verdict_same)), 4),
+        # Random queries whose exact nearest face is within the SFace threshold: a false accept even for
+        # exact search, and what makes the verdicts above differ (two different false accepts).
+        "random_query_exact_within_threshold": round(float(np.mean(rand_dist < SFACE_L2_THRESHOLD)), 4),
         "rss_now_mb": round(_vm("VmRSS"), 1),
     }
     gallery.close()
