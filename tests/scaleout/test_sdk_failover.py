@@ -80,9 +80,16 @@ def cluster(
 
 
 def _drive(
-    client: ActiveFaceClient, dataset: Dataset, spec: RobotSpec, on_frame: threading.Event
+    client: ActiveFaceClient,
+    dataset: Dataset,
+    spec: RobotSpec,
+    *,
+    first_answered: threading.Event,
+    go_on: threading.Event,
 ) -> tuple[str, tuple[Step, ...], int]:
-    """One session to done through the SDK alone; returns (session id, decisions, frames sent)."""
+    """One session to done through the SDK alone; returns (session id, decisions, frames sent).
+
+    After the first answer the robot sets ``first_answered`` and waits for ``go_on`` (the kill)."""
     start = dataset.lookup(spec.identity, spec.series, tilt_deg=0, yaw_deg=spec.yaw_deg)
     assert start is not None
     robot = VirtualRobot(dataset, start=start)
@@ -103,7 +110,9 @@ def _drive(
             seq=seq,
         )
         assert answer.model_dump().get("seq") == seq
-        on_frame.set()
+        if seq == 1:
+            first_answered.set()
+            assert go_on.wait(timeout=120)
         session_id = answer.session_id
         steps.append(Step.from_response(answer))
         if answer.done:
@@ -123,27 +132,42 @@ def test_sixteen_robots_survive_a_killed_replica_with_no_frame_counted_twice(
     victim = cluster.replicas[1]
     results: dict[str, tuple[str, tuple[Step, ...], int]] = {}
     errors: list[BaseException] = []
+    moved: list[str] = []  # robots whose client ended on another replica than it started with
     first_frames = [threading.Event() for _ in specs]
+    killed = threading.Event()
+    free = threading.Event()
+    free.set()
 
     def robot(i: int, spec: RobotSpec) -> None:
         own = urls[i % len(urls) :] + urls[: i % len(urls)]
+        # Robots homed on the victim pause after their first frame until it is killed, so their
+        # sessions are in flight when it dies; the others run freely meanwhile.
+        go_on = killed if own[0] == victim.url else free
         try:
             with ActiveFaceClient(own[0], failover_urls=own[1:], retry=RETRY) as client:
-                results[spec.key] = _drive(client, fixture_dataset, spec, first_frames[i])
+                results[spec.key] = _drive(
+                    client, fixture_dataset, spec, first_answered=first_frames[i], go_on=go_on
+                )
+                if client.base_url != own[0]:
+                    moved.append(spec.key)
         except BaseException as exc:  # reported below, with the robot it happened to
             errors.append(exc)
 
     threads = [threading.Thread(target=robot, args=(i, s)) for i, s in enumerate(specs)]
     for t in threads:
         t.start()
-    # Kill once every robot has a session: the dead replica holds sessions' next frames for certain.
-    for event in first_frames:
-        event.wait(timeout=120)
+    # Kill once every robot homed on the victim has a session there.
+    for i, event in enumerate(first_frames):
+        if urls[i % len(urls)] == victim.url:
+            assert event.wait(timeout=120)
     victim.kill()
+    killed.set()
     for t in threads:
         t.join(timeout=300)
 
     assert errors == []
+    print(f"{len(moved)} of {len(specs)} robots failed over: {sorted(moved)}")
+    assert moved  # the kill hit sessions in flight: their clients failed over
     assert set(results) == {s.key for s in specs}
     assert {key: steps for key, (_, steps, _) in results.items()} == {s.key: expected[s.key] for s in specs}
     with cluster.client(0) as client:
