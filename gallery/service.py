@@ -174,7 +174,13 @@ class Gallery:
     """
 
     def __init__(
-        self, *, store: GalleryStore, index: FaceIndex, fingerprint: str, names: Mapping[str, str]
+        self,
+        *,
+        store: GalleryStore,
+        index: FaceIndex,
+        fingerprint: str,
+        names: Mapping[str, str],
+        snapshot: Path | None = None,
     ) -> None:
         """Internal: use :meth:`open`, which checks the fingerprint and loads the index."""
         self._store = store
@@ -185,8 +191,8 @@ class Gallery:
         self._names = dict(names)
         self._write_lock = threading.Lock()
         self._closed = False
-        # Where close() saves the index (Gallery.open sets both), and the index version last saved.
-        self._snapshot: Path | None = None
+        # Where close() saves the index, and the index version that the saved snapshot holds.
+        self._snapshot = snapshot
         self._saved_version = -1
 
     @classmethod
@@ -233,7 +239,7 @@ class Gallery:
                 detail={"stored_fingerprint": stored, "expected_fingerprint": embedder_fingerprint},
             )
         try:
-            index, from_snapshot = _open_index(
+            index, from_snapshot, saved_version = _open_index(
                 store,
                 dim=dim,
                 fingerprint=embedder_fingerprint,
@@ -258,9 +264,10 @@ class Gallery:
             embedder_fingerprint,
             time.perf_counter() - started,
         )
-        gallery = cls(store=store, index=index, fingerprint=embedder_fingerprint, names=names)
-        gallery._snapshot = snapshot
-        gallery._saved_version = index.version
+        gallery = cls(
+            store=store, index=index, fingerprint=embedder_fingerprint, names=names, snapshot=snapshot
+        )
+        gallery._saved_version = saved_version
         return gallery
 
     @property
@@ -534,13 +541,14 @@ def _open_index(
     config: IndexConfig,
     snapshot: Path | None,
     progress: LoadProgress | None,
-) -> tuple[FaceIndex, bool]:
+) -> tuple[FaceIndex, bool, int]:
     """The index of ``store``'s faces: the snapshot reconciled with the store, or a fresh build.
 
     Reconciling compares face ids only: ids never change meaning (a face's vector changes only with a
     re-embedding, which changes the fingerprint and so discards the snapshot). Faces deleted since the
     snapshot are removed, faces added since are read one by one, unless they are so many that a bulk
-    rebuild is cheaper. Returns the index and whether it came from the snapshot.
+    rebuild is cheaper. Returns the index, whether it came from the snapshot, and the index version the
+    snapshot on disk matches (so :meth:`Gallery.close` saves again only if something changed since).
     """
     total = store.count_faces()
     index = None
@@ -555,6 +563,7 @@ def _open_index(
             )
             index = None
     if index is not None:
+        loaded_version = index.version
         stored = store.all_face_ids()
         indexed = index.face_ids()
         added = stored - indexed
@@ -575,7 +584,7 @@ def _open_index(
             )
             if progress is not None:
                 progress(len(index), len(index))
-            return index, True
+            return index, True, loaded_version
         logger.info("index snapshot is %d faces behind the store; rebuilding", len(added))
     index = FaceIndex(dim=dim, config=config)
     index.rebuild_batches(batches=store.iter_face_batches(), total=total, progress=progress)
@@ -584,7 +593,8 @@ def _open_index(
             index.save(snapshot, fingerprint=fingerprint)
         except OSError:
             logger.exception("could not save the index snapshot to %s", snapshot)
-    return index, False
+            return index, False, -1
+    return index, False, index.version
 
 
 def _check_fingerprint(fingerprint: str) -> None:
