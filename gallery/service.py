@@ -253,7 +253,7 @@ class Gallery:
                 + _how_to_reembed(embedder_fingerprint),
                 detail={"stored_fingerprint": stored, "expected_fingerprint": embedder_fingerprint},
             ) from exc
-        names = {p.id: p.name for p in store.iter_all_persons()}
+        names = store.person_names()
         logger.info(
             "gallery opened from %r: %d persons, %d faces (%s index%s), embedder %r, in %.2f s",
             store,
@@ -496,7 +496,7 @@ class Gallery:
     def _reload(self) -> None:
         """Replace index and names with the store's content. Write lock held."""
         self._index.rebuild_batches(batches=self._store.iter_face_batches(), total=self._store.count_faces())
-        self._names = {p.id: p.name for p in self._store.iter_all_persons()}
+        self._names = self._store.person_names()
 
     @contextmanager
     def _writing(self) -> Iterator[None]:

@@ -121,6 +121,11 @@ class GalleryStore(Protocol):
         """The id of every stored face (to reconcile a saved index snapshot with the store)."""
         ...
 
+    def person_names(self) -> dict[str, str]:
+        """Every person's id and name in one read (what search results need), without building
+        :class:`Person` objects or counting faces."""
+        ...
+
     def count_faces(self) -> int: ...
 
     # --- embedder bookkeeping -----------------------------------------------------------------------------

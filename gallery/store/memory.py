@@ -195,6 +195,9 @@ class MemoryStore:
             self._check_open()
             return set(self._faces)
 
+    def person_names(self) -> dict[str, str]:
+        return {p.id: p.name for p in self.iter_all_persons()}
+
     def count_faces(self) -> int:
         with self._lock:
             self._check_open()

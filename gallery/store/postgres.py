@@ -490,6 +490,10 @@ class PostgresStore:
         with self._transaction(_BEGIN_READ) as conn:
             return {row[0] for row in conn.execute("SELECT id FROM faces")}
 
+    def person_names(self) -> dict[str, str]:
+        with self._transaction(_BEGIN_READ) as conn:
+            return {row[0]: row[1] for row in conn.execute("SELECT id, name FROM persons")}
+
     def count_faces(self) -> int:
         with self._transaction(_BEGIN_READ) as conn:
             return int(_one(conn, "SELECT count(*) FROM faces")[0])

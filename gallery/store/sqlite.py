@@ -333,6 +333,10 @@ class SqliteStore:
         with self._read() as conn:
             return {row[0] for row in conn.execute("SELECT id FROM faces")}
 
+    def person_names(self) -> dict[str, str]:
+        with self._read() as conn:
+            return dict(conn.execute("SELECT id, name FROM persons").fetchall())
+
     def count_faces(self) -> int:
         with self._read() as conn:
             return int(conn.execute("SELECT COUNT(*) FROM faces").fetchone()[0])

@@ -309,3 +309,27 @@ def test_pose_round_trips_floats(store: GalleryStore, rng: np.random.Generator) 
     pose = Pose(yaw=-33.25, pitch=12.5, roll=0.0)
     face = store.add_face(person_id=person.id, **{**face_kwargs(rng), "pose": pose})
     assert store.get_face(face_id=face.id).pose == pose
+
+
+def test_bulk_reads_match_the_per_face_reads(store: GalleryStore, rng: np.random.Generator) -> None:
+    # The index's bulk load (iter_face_batches), the snapshot reconcile (all_face_ids) and the names
+    # (person_names) must describe exactly what iter_all_faces / iter_all_persons do.
+    people = [enroll(store, rng, faces=n) for n in (1, 3, 2)]
+    store.delete_face(person_id=people[1].person.id, face_id=people[1].faces[0].id)
+    faces = {f.id: f for f in store.iter_all_faces()}
+
+    batches = list(store.iter_face_batches(batch_size=2))
+
+    assert [len(b.face_ids) for b in batches] == [2, 2, 1]
+    rows = {
+        face_id: (person_id, vector)
+        for b in batches
+        for face_id, person_id, vector in zip(b.face_ids, b.person_ids, b.vectors, strict=True)
+    }
+    assert set(rows) == set(faces) == store.all_face_ids()
+    for face_id, (person_id, vector) in rows.items():
+        assert person_id == faces[face_id].person_id
+        np.testing.assert_array_equal(vector, faces[face_id].embedding)
+    assert store.person_names() == {p.person.id: p.person.name for p in people}
+    with pytest.raises(ValueError):
+        next(store.iter_face_batches(batch_size=0))
