@@ -60,7 +60,8 @@ def main() -> None:
     truth = exact.search(queries, 1)[1][:, 0]
     random_truth = exact.search(random_queries, 1)[1][:, 0]
     print(
-        f"| M | efConstruction | build | efSearch | p50 | p99 | recall, {args.gallery} queries | recall, random queries |"
+        f"| M | efConstruction | build | efSearch | p50 | p99 | recall, {args.gallery} queries "
+        "| recall, random queries |"
     )
     print("|---:|---:|---:|---:|---:|---:|---:|---:|")
     for m, ef_construction in GRID:
@@ -81,8 +82,9 @@ def main() -> None:
             recall = float(np.mean(np.asarray(found) == truth))
             random_recall = float(np.mean(graph.search(random_queries, 1)[1][:, 0] == random_truth))
             print(
-                f"| {m} | {ef_construction} | {build:.0f} s | {ef} | {np.percentile(times, 50) * 1e3:.2f} ms | "
-                f"{np.percentile(times, 99) * 1e3:.2f} ms | {recall:.3f} | {random_recall:.2f} |"
+                f"| {m} | {ef_construction} | {build:.0f} s | {ef} | "
+                f"{np.percentile(times, 50) * 1e3:.2f} ms | {np.percentile(times, 99) * 1e3:.2f} ms | "
+                f"{recall:.3f} | {random_recall:.2f} |"
             )
 
 
