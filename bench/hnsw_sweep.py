@@ -20,11 +20,11 @@ import faiss
 import numpy as np
 import numpy.typing as npt
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-from _p04_embeddings import pointing04_embeddings  # noqa: E402
+from _p04_embeddings import pointing04_embeddings
+
+REPO = Path(__file__).resolve().parents[1]
 
 GRID = ((16, 40), (32, 64))
 EF_SEARCH = (16, 32, 64, 128)
