@@ -2,6 +2,8 @@
 
     activeface serve [--host 127.0.0.1] [--port 8080]
     activeface calibrate DIR [--target-far 0.001]
+    activeface reembed
+    activeface augment [--progress-every 50]                           offline: add synthetic samples
     activeface eval [--dataset pointing04] [--protocol a] [--out out/eval]
     activeface enroll DIR [--reuse] [--progress-every 10] [--json]       DIR/<person>/<images>
     activeface recognize IMAGE [--json]
@@ -71,14 +73,18 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def _cmd_reembed(args: argparse.Namespace) -> int:
-    """Offline (server stopped): recompute every stored face with the configured embedder."""
+    """Offline (server stopped): recompute every stored face with the configured embedder, and render
+    its synthetic samples again with the configured views."""
     from gallery.service import reembed_store
     from gallery.store import open_store
     from service.core import build_pipeline
-    from service.enrollment import reembedder
+    from service.enrollment import ViewAugmenter, reembedder, view_renderer
+    from service.vision.pose import HeadPoseEstimator
 
     settings = get_settings()
     pipeline = build_pipeline(settings)
+    pose = pipeline.pose if isinstance(pipeline.pose, HeadPoseEstimator) else None
+    augmenter = ViewAugmenter.from_settings(settings, pose_estimator=pose)
     store = open_store(settings.resolved_gallery_url)
     try:
         report = reembed_store(
@@ -86,6 +92,8 @@ def _cmd_reembed(args: argparse.Namespace) -> int:
             embed=reembedder(pipeline, settings),
             embedder_fingerprint=pipeline.embedder.fingerprint,
             dim=pipeline.embedder.dim,
+            render=view_renderer(pipeline, settings, augmenter),
+            renderer_fingerprint=augmenter.fingerprint,
         )
     finally:
         store.close()
@@ -95,6 +103,7 @@ def _cmd_reembed(args: argparse.Namespace) -> int:
                 "previous_fingerprint": report.previous_fingerprint,
                 "fingerprint": report.fingerprint,
                 "reembedded": report.reembedded,
+                "synthetic_samples": report.synthetic,
                 "deleted_without_image": list(report.without_image),
                 "deleted_unembeddable": list(report.unembeddable),
                 "persons_without_faces": list(report.persons_without_faces),
@@ -103,6 +112,27 @@ def _cmd_reembed(args: argparse.Namespace) -> int:
         )
     )
     return 0
+
+
+def _cmd_augment(args: argparse.Namespace) -> int:
+    """Offline: give every enrolled sample the synthetic samples the configured views call for."""
+    from service.core import build_pipeline
+    from service.enrollment import augment_gallery
+
+    settings = get_settings()
+    report = augment_gallery(
+        settings, pipeline=build_pipeline(settings), progress=_progress_printer(args.progress_every)
+    )
+    print(json.dumps(report.as_dict(), indent=2))
+    return 0
+
+
+def _progress_printer(every: int) -> Callable[[int, int], None]:
+    def progress(done: int, total: int) -> None:
+        if done == total or done % every == 0:
+            print(f"augment: {done}/{total} enrolled samples", file=sys.stderr, flush=True)
+
+    return progress
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
@@ -379,6 +409,14 @@ def build_parser() -> argparse.ArgumentParser:
         "reembed", help="offline: re-embed the gallery's stored images with the configured embedder"
     )
     reembed.set_defaults(func=_cmd_reembed)
+
+    augment = sub.add_parser(
+        "augment",
+        help="offline: add the configured synthetic samples (rendered views) to an existing gallery; "
+        "idempotent",
+    )
+    augment.add_argument("--progress-every", type=_positive_int, default=50, help="samples per progress line")
+    augment.set_defaults(func=_cmd_augment)
 
     evaluate = sub.add_parser("eval", help="evaluate recognition policies on a manifest.csv dataset")
     add_eval_arguments: Callable[[argparse.ArgumentParser], None] | None

@@ -35,11 +35,14 @@ _REBUILD_BATCH = 4096
 
 @dataclass(frozen=True, slots=True)
 class Hit:
-    """One search result: a face, its person, and the Euclidean distance between the unit vectors."""
+    """One search result: a face, its person, and the Euclidean distance between the unit vectors.
+
+    ``synthetic``: the face is a rendered view (:attr:`gallery.models.FaceSample.synthetic`)."""
 
     face_id: str
     person_id: str
     distance: float
+    synthetic: bool = False
 
 
 @dataclass(slots=True)
@@ -48,7 +51,7 @@ class _State:
 
     index: Any  # faiss.IndexIDMap2 (faiss ships no type stubs)
     label_of: dict[str, int]
-    entry_of: dict[int, tuple[str, str]]  # label -> (face_id, person_id)
+    entry_of: dict[int, tuple[str, str, bool]]  # label -> (face_id, person_id, synthetic)
 
 
 def set_search_threads(threads: int) -> None:
@@ -124,7 +127,7 @@ class FaceIndex:
                 return 0
             removed = int(state.index.remove_ids(np.asarray(labels, dtype=np.int64)))
             for label in labels:
-                face_id, _ = state.entry_of.pop(label)
+                face_id, _, _ = state.entry_of.pop(label)
                 del state.label_of[face_id]
             if removed != len(labels):  # the maps and faiss disagreeing would be a bug here, not bad input
                 raise RuntimeError(f"faiss removed {removed} of {len(labels)} faces; index is inconsistent")
@@ -214,7 +217,7 @@ class FaceIndex:
         state.index.add_with_ids(vectors, labels)
         for label, face in zip(labels.tolist(), faces, strict=True):
             state.label_of[face.id] = label
-            state.entry_of[label] = (face.id, face.person_id)
+            state.entry_of[label] = (face.id, face.person_id, face.synthetic)
 
     @staticmethod
     def _hits(state: _State, distances: npt.NDArray[Any], labels: npt.NDArray[Any]) -> Iterator[Hit]:
@@ -222,8 +225,13 @@ class FaceIndex:
         for squared, label in zip(distances.tolist(), labels.tolist(), strict=True):
             if label < 0:  # faiss pads with -1 when it has fewer than k results
                 continue
-            face_id, person_id = state.entry_of[label]
-            yield Hit(face_id=face_id, person_id=person_id, distance=float(np.sqrt(max(squared, 0.0))))
+            face_id, person_id, synthetic = state.entry_of[label]
+            yield Hit(
+                face_id=face_id,
+                person_id=person_id,
+                distance=float(np.sqrt(max(squared, 0.0))),
+                synthetic=synthetic,
+            )
 
 
 def _check_k(k: int) -> None:

@@ -24,6 +24,7 @@ __all__ = [
     "Match",
     "Person",
     "Pose",
+    "SyntheticView",
 ]
 
 #: Person ids appear in URLs (``/gallery/persons/{id}``), so they are restricted to URL-safe characters.
@@ -38,7 +39,8 @@ class Person:
     """An enrolled identity. ``face_count`` is how many samples the store holds for it when read.
 
     ``updated_at`` changes when ``name`` or ``metadata`` change, not when faces are added or removed.
-    Names need not be unique (two people may share a name); ``id`` is.
+    Names need not be unique (two people may share a name); ``id`` is. ``face_count`` counts the real
+    (enrolled) samples only; ``synthetic_face_count`` the views rendered from them (:class:`FaceSample`).
     """
 
     id: str
@@ -48,6 +50,7 @@ class Person:
     created_at: datetime
     updated_at: datetime
     face_count: int = 0
+    synthetic_face_count: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,6 +59,12 @@ class FaceSample:
 
     ``image_digest`` is the SHA-256 (hex) of the uploaded image bytes; ``has_image`` says whether the store
     kept those bytes, which is what makes the sample re-embeddable when the embedder changes.
+
+    A *synthetic* sample is the embedding of a view rendered from a real sample's image at a changed pose
+    (pose-augmented enrollment): ``source_face_id`` names that real sample, ``view_delta`` the
+    ``(yaw, pitch)`` change in degrees it was rendered at, ``pose`` the rendered pose and
+    ``image_digest`` the source image's. The store deletes it with its source and keeps no image for it
+    (re-embedding renders it again from the source's image). Real samples have ``source_face_id=None``.
     """
 
     id: str
@@ -66,6 +75,25 @@ class FaceSample:
     image_digest: str
     created_at: datetime
     has_image: bool = False
+    source_face_id: str | None = None
+    view_delta: tuple[float, float] | None = None
+
+    @property
+    def synthetic(self) -> bool:
+        return self.source_face_id is not None
+
+
+@dataclass(frozen=True, slots=True)
+class SyntheticView:
+    """A rendered view to store as a synthetic sample of a real one (see :class:`FaceSample`).
+
+    ``yaw_delta``/``pitch_delta`` are the pose change it was rendered at; ``pose`` the resulting pose.
+    """
+
+    embedding: npt.NDArray[np.float32] = field(compare=False, hash=False, repr=False)
+    pose: Pose
+    yaw_delta: float
+    pitch_delta: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -74,9 +102,12 @@ class Match:
 
     ``distance`` is the Euclidean distance between unit vectors, in ``[0, 2]``
     (``0`` identical, ``sqrt(2)`` orthogonal); it relates to cosine similarity as ``d² = 2 - 2·cos``.
+    ``synthetic`` says the face is a rendered view, not an enrolled image: more gallery samples mean more
+    chances to match a stranger, so a confidence model may weigh such a match as weaker evidence.
     """
 
     person_id: str
     name: str
     face_id: str
     distance: float
+    synthetic: bool = False

@@ -9,6 +9,11 @@ leave an orphan vector searchable); searches do not take that lock.
 Embeddings from different embedders are not comparable, so the store records the fingerprint of the
 embedder that produced its vectors and :meth:`Gallery.open` refuses a different one. Changing the
 embedder means :func:`reembed_store` (offline, before opening) or :meth:`Gallery.reembed` (live).
+
+Synthetic samples (views rendered from an enrolled image at another pose) also depend on the renderer,
+so the recorded fingerprint covers it too (:func:`gallery_fingerprint`). A gallery holding no synthetic
+samples is comparable under any renderer, so opening one recorded under the bare embedder fingerprint
+(enrolled before synthetic samples existed) or another renderer simply re-marks it.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ import hashlib
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
@@ -36,12 +41,12 @@ from gallery._checks import (
     unit_vector,
 )
 from gallery.index import FaceIndex, Hit
-from gallery.models import FaceSample, Match, Person, Pose
+from gallery.models import FaceSample, Match, Person, Pose, SyntheticView
 from gallery.store._common import face_not_found
 from gallery.store.base import GalleryStore
 from service.errors import EmbedderMismatch, FaceNotFound, ServiceError
 
-__all__ = ["Gallery", "IndexDelta", "ReembedReport", "reembed_store"]
+__all__ = ["Gallery", "IndexDelta", "ReembedReport", "gallery_fingerprint", "reembed_store"]
 
 logger = logging.getLogger(__name__)
 
@@ -51,6 +56,27 @@ DEFAULT_DIM = 128
 #: What ``reembed`` calls per stored image: the raw uploaded bytes in, one ``(dim,)`` embedding out.
 #: It should raise a ``ServiceError`` (``NoFace``, ``InvalidImage``, ...) for an image it cannot embed.
 EmbedFn = Callable[[bytes], npt.ArrayLike]
+
+#: What ``reembed`` calls per stored image to rebuild its synthetic samples: the raw uploaded bytes in,
+#: the rendered views out (empty when the renderer refuses the face). Raises like :data:`EmbedFn`.
+RenderFn = Callable[[bytes], Sequence[SyntheticView]]
+
+# Joins the embedder's and the renderer's fingerprints in the one fingerprint a store records.
+_RENDERER_MARK = "+views:"
+
+
+def gallery_fingerprint(embedder_fingerprint: str, renderer_fingerprint: str | None = None) -> str:
+    """The fingerprint a gallery records: the embedder's, plus the renderer's when one makes views."""
+    _check_fingerprint(embedder_fingerprint)
+    if renderer_fingerprint is None:
+        return embedder_fingerprint
+    if not renderer_fingerprint.strip() or _RENDERER_MARK in renderer_fingerprint:
+        raise ValueError(f"bad renderer fingerprint {renderer_fingerprint!r}")
+    return f"{embedder_fingerprint}{_RENDERER_MARK}{renderer_fingerprint}"
+
+
+def _embedder_part(fingerprint: str) -> str:
+    return fingerprint.split(_RENDERER_MARK, 1)[0]
 
 
 @dataclass(frozen=True, slots=True)
@@ -63,6 +89,8 @@ class ReembedReport:
     without_image: tuple[str, ...]
     unembeddable: tuple[str, ...]
     persons_without_faces: tuple[str, ...]
+    #: Synthetic samples rendered anew (the old ones are always dropped: their vectors are stale).
+    synthetic: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -82,7 +110,13 @@ class IndexDelta:
 
 
 def reembed_store(
-    *, store: GalleryStore, embed: EmbedFn, embedder_fingerprint: str, dim: int = DEFAULT_DIM
+    *,
+    store: GalleryStore,
+    embed: EmbedFn,
+    embedder_fingerprint: str,
+    dim: int = DEFAULT_DIM,
+    render: RenderFn | None = None,
+    renderer_fingerprint: str | None = None,
 ) -> ReembedReport:
     """Recompute every stored face's embedding from its stored image with ``embed``; record the fingerprint.
 
@@ -98,19 +132,26 @@ def reembed_store(
     * ``embed`` raised a ``ServiceError`` (e.g. the new detector finds no face) → **deleted**, listed in
       ``unembeddable``.
 
+    * synthetic samples → **dropped and rendered again** from their source's image with ``render`` (if
+      given; without it they are only dropped). The recorded fingerprint becomes
+      ``gallery_fingerprint(embedder_fingerprint, renderer_fingerprint)``.
+
     Deleting is deliberate: an old-embedder vector kept next to new ones is not comparable and would
     produce wrong matches. Persons are kept even if they lose every face (``persons_without_faces``), so
     they can be re-enrolled under the same id. Any other exception from ``embed`` is a bug: it propagates
     and the store is left exactly as it was. Do not write to the store from elsewhere meanwhile: a face
     added during the run is deleted by the final transaction (it was never re-embedded).
     """
-    _check_fingerprint(embedder_fingerprint)
+    fingerprint = gallery_fingerprint(embedder_fingerprint, renderer_fingerprint)
     started = time.perf_counter()
     previous = store.get_fingerprint()
     vectors: dict[str, npt.NDArray[np.float32]] = {}
+    views: dict[str, list[SyntheticView]] = {}
     without_image: list[str] = []
     unembeddable: list[str] = []
     for face in store.iter_all_faces():
+        if face.synthetic:
+            continue  # not listed, so replace_embeddings drops it; rendered again below
         try:
             image = store.get_face_image(face_id=face.id)
         except FaceNotFound:
@@ -123,21 +164,26 @@ def reembed_store(
         except ServiceError as exc:
             logger.warning("re-embedding face %s of person %s failed: %s", face.id, face.person_id, exc)
             unembeddable.append(face.id)
-    store.replace_embeddings(embeddings=vectors, fingerprint=embedder_fingerprint)
+            continue
+        if render is not None:
+            views[face.id] = checked_views(render(image), dim=dim)
+    store.replace_embeddings(embeddings=vectors, fingerprint=fingerprint, synthetic=views)
     report = ReembedReport(
         previous_fingerprint=previous,
-        fingerprint=embedder_fingerprint,
+        fingerprint=fingerprint,
         reembedded=len(vectors),
         without_image=tuple(without_image),
         unembeddable=tuple(unembeddable),
         persons_without_faces=tuple(p.id for p in store.iter_all_persons() if p.face_count == 0),
+        synthetic=sum(len(v) for v in views.values()),
     )
     logger.info(
-        "gallery re-embedded %r -> %r: %d faces re-embedded, %d deleted without image, "
-        "%d deleted as unembeddable, %d persons left without faces, in %.1f s",
+        "gallery re-embedded %r -> %r: %d faces re-embedded (%d synthetic views), %d deleted without "
+        "image, %d deleted as unembeddable, %d persons left without faces, in %.1f s",
         previous,
-        embedder_fingerprint,
+        fingerprint,
         report.reembedded,
+        report.synthetic,
         len(report.without_image),
         len(report.unembeddable),
         len(report.persons_without_faces),
@@ -182,16 +228,35 @@ class Gallery:
         self._closed = False
 
     @classmethod
-    def open(cls, *, store: GalleryStore, embedder_fingerprint: str, dim: int = DEFAULT_DIM) -> Gallery:
-        """Check that ``store`` was built by this embedder, load every face into the index.
+    def open(
+        cls,
+        *,
+        store: GalleryStore,
+        embedder_fingerprint: str,
+        dim: int = DEFAULT_DIM,
+        renderer_fingerprint: str | None = None,
+    ) -> Gallery:
+        """Check that ``store`` was built by this embedder (and renderer), load every face into the index.
 
-        A new (empty, unmarked) store is marked with ``embedder_fingerprint``. Raises ``EmbedderMismatch``
-        if the store records another fingerprint — its message says how to re-embed — and then leaves
-        ``store`` open for :func:`reembed_store`. On success the gallery owns the store and closes it.
+        The fingerprint checked and recorded is ``gallery_fingerprint(embedder_fingerprint,
+        renderer_fingerprint)``. A new (empty, unmarked) store is marked with it, and so is a store of the
+        same embedder without synthetic samples. Raises ``EmbedderMismatch`` if the store records another
+        fingerprint — its message says how to re-embed — and then leaves ``store`` open for
+        :func:`reembed_store`. On success the gallery owns the store and closes it.
         """
-        _check_fingerprint(embedder_fingerprint)
+        expected = gallery_fingerprint(embedder_fingerprint, renderer_fingerprint)
         started = time.perf_counter()
         stored = store.get_fingerprint()
+        if (
+            stored is not None
+            and stored != expected
+            and _embedder_part(stored) == embedder_fingerprint
+            and store.count_faces(synthetic=True) == 0
+        ):
+            logger.info("gallery in %r re-marked %r -> %r (no synthetic samples)", store, stored, expected)
+            store.set_fingerprint(fingerprint=expected)
+            stored = expected
+        embedder_fingerprint = expected
         if stored is None:
             faces = store.count_faces()
             if faces:
@@ -231,7 +296,7 @@ class Gallery:
 
     @property
     def fingerprint(self) -> str:
-        """The fingerprint of the embedder whose vectors this gallery holds."""
+        """The fingerprint recorded for this gallery's vectors (:func:`gallery_fingerprint`)."""
         return self._fingerprint
 
     @property
@@ -336,19 +401,53 @@ class Gallery:
             raise face_not_found(face_id, person_id=person_id)
         return face
 
-    def delete_face(self, *, person_id: str, face_id: str) -> None:
-        """Delete one sample; it matches no search that starts afterwards."""
+    def add_synthetic_faces(self, *, source_face_id: str, views: Sequence[SyntheticView]) -> list[FaceSample]:
+        """Add rendered views of a real sample as synthetic samples of its person; searchable on return.
+
+        ``FaceNotFound`` if the source is gone (deleted meanwhile), ``ValueError`` if it is synthetic.
+        """
+        checked = checked_views(views, dim=self.dim)
+        if not checked:
+            return []
         with self._writing():
-            self._store.delete_face(person_id=person_id, face_id=face_id)
-            self._index.remove(face_ids=[face_id])
+            faces = self._store.add_synthetic_faces(source_face_id=source_face_id, views=checked)
+            for face in faces:
+                self._index_committed(face)
+        return faces
+
+    def delete_face(self, *, person_id: str, face_id: str) -> list[str]:
+        """Delete one sample and the synthetic samples rendered from it; none matches any search that
+        starts afterwards. Returns the deleted face ids."""
+        with self._writing():
+            deleted = self._store.delete_face(person_id=person_id, face_id=face_id)
+            self._index.remove(face_ids=deleted)
+        return deleted
+
+    def delete_synthetic_faces(self, *, face_ids: Sequence[str]) -> list[str]:
+        """Delete synthetic samples by id (other ids are ignored); returns the ids deleted."""
+        with self._writing():
+            deleted = self._store.delete_synthetic_faces(face_ids=face_ids)
+            self._index.remove(face_ids=deleted)
+        return deleted
 
     def list_faces(self, *, person_id: str) -> list[FaceSample]:
+        """The person's samples, real and synthetic, oldest first."""
         self._check_open()
         return self._store.list_faces(person_id=person_id)
 
-    def count_faces(self) -> int:
+    def iter_all_faces(self) -> Iterator[FaceSample]:
+        """Every stored sample, in batches (see :meth:`GalleryStore.iter_all_faces`)."""
         self._check_open()
-        return self._store.count_faces()
+        return self._store.iter_all_faces()
+
+    def get_face_image(self, *, face_id: str) -> bytes | None:
+        self._check_open()
+        return self._store.get_face_image(face_id=face_id)
+
+    def count_faces(self, *, synthetic: bool | None = None) -> int:
+        """All samples, or only synthetic (``True``) / real (``False``) ones."""
+        self._check_open()
+        return self._store.count_faces(synthetic=synthetic)
 
     @property
     def indexed_faces(self) -> int:
@@ -413,20 +512,33 @@ class Gallery:
             )
         return delta
 
-    def reembed(self, *, embed: EmbedFn, embedder_fingerprint: str) -> ReembedReport:
-        """Re-embed the open gallery with a new embedder (see :func:`reembed_store` for what is deleted).
+    def reembed(
+        self,
+        *,
+        embed: EmbedFn,
+        embedder_fingerprint: str,
+        render: RenderFn | None = None,
+        renderer_fingerprint: str | None = None,
+    ) -> ReembedReport:
+        """Re-embed the open gallery with a new embedder, rebuilding its synthetic samples with
+        ``render`` (see :func:`reembed_store` for what is deleted).
 
         Writes wait until it finishes; searches keep answering from the old vectors until the index is
-        reloaded at the end. Afterwards :attr:`fingerprint` is ``embedder_fingerprint``, and callers must
-        query with the new embedder.
+        reloaded at the end. Afterwards :attr:`fingerprint` is the report's, and callers must query with
+        the new embedder.
         """
         with self._writing():
             report = reembed_store(
-                store=self._store, embed=embed, embedder_fingerprint=embedder_fingerprint, dim=self.dim
+                store=self._store,
+                embed=embed,
+                embedder_fingerprint=embedder_fingerprint,
+                dim=self.dim,
+                render=render,
+                renderer_fingerprint=renderer_fingerprint,
             )
             self._index.rebuild(faces=self._store.iter_all_faces())
             self._names = {p.id: p.name for p in self._store.iter_all_persons()}
-            self._fingerprint = embedder_fingerprint
+            self._fingerprint = report.fingerprint
         return report
 
     def close(self) -> None:
@@ -476,10 +588,29 @@ class Gallery:
                 if name is None:  # deleted between the index search and now: no longer a valid answer
                     continue
                 row.append(
-                    Match(person_id=hit.person_id, name=name, face_id=hit.face_id, distance=hit.distance)
+                    Match(
+                        person_id=hit.person_id,
+                        name=name,
+                        face_id=hit.face_id,
+                        distance=hit.distance,
+                        synthetic=hit.synthetic,
+                    )
                 )
             out.append(row)
         return out
+
+
+def checked_views(views: Sequence[SyntheticView], *, dim: int) -> list[SyntheticView]:
+    """``views`` with unit-length embeddings and checked poses (``ValueError`` for a malformed one)."""
+    return [
+        SyntheticView(
+            embedding=unit_vector(v.embedding, dim=dim),
+            pose=check_pose(v.pose),
+            yaw_delta=float(v.yaw_delta),
+            pitch_delta=float(v.pitch_delta),
+        )
+        for v in views
+    ]
 
 
 def _check_fingerprint(fingerprint: str) -> None:

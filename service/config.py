@@ -77,6 +77,18 @@ class Settings(BaseSettings):
     rate_limit_per_s: float = Field(0.0, ge=0.0)
     rate_limit_burst: int = Field(20, ge=1)
 
+    # --- pose-augmented enrollment (issue 10) ---------------------------------------------------------
+    # Each enrolled image is also rendered at these yaw changes (degrees; and at these pitch changes with
+    # yaw unchanged) and the views' embeddings are stored as synthetic samples of the person. Empty lists
+    # turn it off. Chosen by bench/enrollment_views.py on Pointing'04 series 1
+    # (docs/results/enrollment_views.md).
+    enrollment_view_yaws: list[float] = Field(default_factory=lambda: [-30.0, -15.0, 15.0, 30.0])
+    enrollment_view_pitches: list[float] = Field(default_factory=list)
+    # Fill surface the source hid with its mirror image when rendering enrollment views.
+    enrollment_view_symmetry: bool = False
+    # Enrollment images whose |yaw| is at least this are enrolled without synthetic samples.
+    enrollment_view_max_source_yaw: float = Field(75.0, gt=0.0, le=90.0)
+
     # glibc malloc arenas for the server process (service.__main__.limit_malloc_arenas); 0 = glibc default.
     malloc_arenas: int = Field(2, ge=0, le=64)
 
@@ -87,6 +99,15 @@ class Settings(BaseSettings):
     @classmethod
     def _expand(cls, value: Path | None) -> Path | None:
         return value.expanduser() if value is not None else None
+
+    @field_validator("enrollment_view_yaws", "enrollment_view_pitches", mode="after")
+    @classmethod
+    def _check_view_deltas(cls, value: list[float]) -> list[float]:
+        if any(not -90.0 <= d <= 90.0 or d == 0.0 for d in value):
+            raise ValueError("view deltas must be non-zero degrees within [-90, 90]")
+        if len(set(value)) != len(value):
+            raise ValueError("view deltas must not repeat")
+        return value
 
     @model_validator(mode="after")
     def _refuse_unsafe(self) -> Settings:

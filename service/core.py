@@ -16,6 +16,7 @@ from gallery.index import set_search_threads
 from gallery.service import Gallery
 from gallery.store import open_store
 from service.config import Settings
+from service.enrollment import ViewAugmenter
 from service.recognition import Recognizer
 from service.sessions import SessionStore, open_session_store
 from service.vision.detector import YuNetDetector
@@ -44,6 +45,8 @@ class Core:
     recognizer: Recognizer
     synthesizer: ViewSynthesizer
     sessions: SessionStore
+    # Renders each enrolled face at the configured poses (synthetic samples); names the gallery's renderer.
+    enrollment_views: ViewAugmenter
     # Follows the shared gallery's change sequence when it lives in PostgreSQL (several replicas).
     gallery_sync: GallerySync | None = None
 
@@ -97,10 +100,11 @@ def build_core(
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     set_search_threads(settings.search_threads)
     pipeline = pipeline or build_pipeline(settings)
+    # Share the pipeline's pose estimator so synthesis and /recognize report the same source pose.
+    pose = pipeline.pose if isinstance(pipeline.pose, HeadPoseEstimator) else None
     if synthesizer is None:
-        # Share the pipeline's pose estimator so synthesis and /recognize report the same source pose.
-        pose = pipeline.pose if isinstance(pipeline.pose, HeadPoseEstimator) else None
         synthesizer = ViewSynthesizer(pose_estimator=pose)
+    enrollment_views = ViewAugmenter.from_settings(settings, pose_estimator=pose)
     url = settings.resolved_gallery_url
     store = open_store(url)
     since: int | None = None
@@ -111,7 +115,10 @@ def build_core(
         # Read the change position BEFORE loading the index, so no change between the two is missed.
         since = store.last_change_seq()
     gallery = Gallery.open(
-        store=store, embedder_fingerprint=pipeline.embedder.fingerprint, dim=pipeline.embedder.dim
+        store=store,
+        embedder_fingerprint=pipeline.embedder.fingerprint,
+        dim=pipeline.embedder.dim,
+        renderer_fingerprint=enrollment_views.fingerprint,
     )
     gallery_sync = None
     if since is not None:
@@ -136,5 +143,6 @@ def build_core(
         recognizer=recognizer,
         synthesizer=synthesizer,
         sessions=sessions,
+        enrollment_views=enrollment_views,
         gallery_sync=gallery_sync,
     )

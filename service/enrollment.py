@@ -1,27 +1,143 @@
-"""Enrollment: one uploaded image → exactly one face → a stored, indexed sample."""
+"""Enrollment: one uploaded image → exactly one face → a stored, indexed sample, plus its synthetic views.
+
+Pose-augmented enrollment: a robot sees a person from the side far more often than the frontal photo
+they were enrolled with. The renderer is good at the easy direction — turning a frontal face away hides
+texture instead of inventing it — so each enrolled face is also rendered at a few yaw changes and the
+views' embeddings are stored as *synthetic samples* linked to the real one (see
+:class:`gallery.models.FaceSample`). A face the renderer refuses is enrolled with its real sample only.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import logging
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from gallery.models import FaceSample
+from gallery.models import FaceSample, SyntheticView
+from gallery.service import Gallery
+from gallery.store import open_store
 from service.config import Settings
-from service.core import Core
-from service.errors import NoFace, TooManyFaces
+from service.errors import FaceNotFound, NoFace, ServiceError, TooManyFaces
 from service.vision.image import decode_image
 from service.vision.pipeline import AnalyzedFace, VisionPipeline
-from service.vision.types import Detection
+from service.vision.pose import HeadPoseEstimator
+from service.vision.synthesis import SynthesizedView, ViewSynthesizer
+from service.vision.types import Detection, Pose
 
-__all__ = ["EnrolledFace", "enroll_face", "reembedder", "single_face"]
+if TYPE_CHECKING:
+    from service.core import Core
+
+__all__ = [
+    "AugmentReport",
+    "EnrolledFace",
+    "ViewAugmenter",
+    "augment_gallery",
+    "enroll_face",
+    "reembedder",
+    "single_face",
+    "view_renderer",
+]
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, slots=True)
 class EnrolledFace:
     sample: FaceSample
     detection: Detection
+    synthetic: tuple[FaceSample, ...] = ()
+
+
+class ViewAugmenter:
+    """Render an enrollment face at fixed pose changes and embed the views as synthetic samples.
+
+    Usage::
+
+        augmenter = ViewAugmenter(synthesizer=ViewSynthesizer(), yaw_deltas=[-30, -15, 15, 30])
+        views = augmenter.render(pipeline, pixels, face)   # [] if the renderer refuses the face
+        gallery.add_synthetic_faces(source_face_id=sample.id, views=views)
+
+    Views are rendered at each ``yaw_deltas`` entry (pitch unchanged) and each ``pitch_deltas`` entry
+    (yaw unchanged). A view is embedded at the landmarks the renderer reports for it, not re-detected:
+    the renderer places them exactly, and a detector miss on a good render would only lose a sample.
+    """
+
+    def __init__(
+        self,
+        *,
+        synthesizer: ViewSynthesizer,
+        yaw_deltas: Sequence[float],
+        pitch_deltas: Sequence[float] = (),
+    ) -> None:
+        self._synthesizer = synthesizer
+        self._yaws = tuple(float(d) for d in yaw_deltas)
+        self._pitches = tuple(float(d) for d in pitch_deltas)
+
+    @classmethod
+    def from_settings(
+        cls, settings: Settings, *, pose_estimator: HeadPoseEstimator | None = None
+    ) -> ViewAugmenter:
+        """The augmenter ``settings`` describe (``enrollment_view_*``); it renders nothing when both
+        delta lists are empty, but still names the renderer for the gallery's fingerprint."""
+        synthesizer = ViewSynthesizer(
+            pose_estimator=pose_estimator,
+            symmetry=settings.enrollment_view_symmetry,
+            max_source_yaw=settings.enrollment_view_max_source_yaw,
+        )
+        return cls(
+            synthesizer=synthesizer,
+            yaw_deltas=settings.enrollment_view_yaws,
+            pitch_deltas=settings.enrollment_view_pitches,
+        )
+
+    @property
+    def fingerprint(self) -> str:
+        """The renderer's fingerprint, which the gallery records next to the embedder's."""
+        return self._synthesizer.fingerprint
+
+    @property
+    def deltas(self) -> tuple[tuple[float, float], ...]:
+        """Every ``(yaw, pitch)`` change rendered, in order."""
+        return tuple((y, 0.0) for y in self._yaws) + tuple((0.0, p) for p in self._pitches)
+
+    def render(self, pipeline: VisionPipeline, pixels: np.ndarray, face: AnalyzedFace) -> list[SyntheticView]:
+        """The embedded views of ``face`` (the one face of ``pixels``) the renderer accepts."""
+        return self.render_deltas(pipeline, pixels, face, self.deltas)
+
+    def render_deltas(
+        self,
+        pipeline: VisionPipeline,
+        pixels: np.ndarray,
+        face: AnalyzedFace,
+        deltas: Sequence[tuple[float, float]],
+    ) -> list[SyntheticView]:
+        """Like :meth:`render`, for the given ``(yaw, pitch)`` changes (the offline command fills gaps)."""
+        if not deltas:
+            return []
+        by_pitch: dict[float, list[float]] = {}
+        for yaw, pitch in deltas:
+            by_pitch.setdefault(pitch, []).append(yaw)
+        rendered: list[SynthesizedView] = []
+        for pitch, yaws in by_pitch.items():
+            # render_many shares the mesh fit and texture analysis between the views of one pitch.
+            views = self._synthesizer.render_many(pixels, face.detection.landmarks, yaws, pitch)
+            rendered.extend(v for v in views if v.ok)
+        if not rendered:
+            return []
+        embeddings = pipeline.embed_views([(v.image, v.landmarks) for v in rendered])
+        source = face.pose
+        return [
+            SyntheticView(
+                embedding=embedding,
+                pose=Pose(yaw=source.yaw + v.yaw_delta, pitch=source.pitch + v.pitch_delta, roll=source.roll),
+                yaw_delta=v.yaw_delta,
+                pitch_delta=v.pitch_delta,
+            )
+            for v, embedding in zip(rendered, embeddings, strict=True)
+        ]
 
 
 def single_face(pipeline: VisionPipeline, pixels: np.ndarray) -> AnalyzedFace:
@@ -53,8 +169,20 @@ def reembedder(pipeline: VisionPipeline, settings: Settings) -> Callable[[bytes]
     return embed
 
 
+def view_renderer(
+    pipeline: VisionPipeline, settings: Settings, augmenter: ViewAugmenter
+) -> Callable[[bytes], list[SyntheticView]]:
+    """``bytes → synthetic views`` for :func:`gallery.service.reembed_store`, with enrollment's rules."""
+
+    def render(data: bytes) -> list[SyntheticView]:
+        image = decode_image(data, max_bytes=settings.max_upload_bytes, max_pixels=settings.max_image_pixels)
+        return augmenter.render(pipeline, image.pixels, single_face(pipeline, image.pixels))
+
+    return render
+
+
 def enroll_face(core: Core, *, person_id: str, data: bytes, media_type: str | None = None) -> EnrolledFace:
-    """Decode, require exactly one face, embed it and store it under ``person_id``.
+    """Decode, require exactly one face, embed it and store it under ``person_id``, then its views.
 
     Raises:
         IdentityNotFound: unknown person (checked before any model runs).
@@ -64,6 +192,8 @@ def enroll_face(core: Core, *, person_id: str, data: bytes, media_type: str | No
     core.gallery.get_person(person_id=person_id)
     image = core.decode(data, media_type=media_type)
     face = single_face(core.pipeline, image.pixels)
+    # Rendered before anything is stored, so a failure here leaves no half-enrolled sample.
+    views = core.enrollment_views.render(core.pipeline, image.pixels, face)
     sample = core.gallery.add_face(
         person_id=person_id,
         embedding=face.embedding,
@@ -71,4 +201,109 @@ def enroll_face(core: Core, *, person_id: str, data: bytes, media_type: str | No
         image_digest=image.sha256,
         image_bytes=data if core.settings.store_face_images else None,
     )
-    return EnrolledFace(sample=sample, detection=face.detection)
+    # A separate write: if the process dies in between, the real sample stands alone and
+    # `activeface augment` renders its views later.
+    synthetic = core.gallery.add_synthetic_faces(source_face_id=sample.id, views=views)
+    return EnrolledFace(sample=sample, detection=face.detection, synthetic=tuple(synthetic))
+
+
+@dataclass(frozen=True, slots=True)
+class AugmentReport:
+    """What :func:`augment_gallery` did. Counts are of real (enrolled) samples unless named otherwise."""
+
+    samples: int
+    complete: int  # already had every configured view: nothing to do
+    augmented: int  # got at least one new view
+    refused: int  # the renderer accepted none of the missing views
+    without_image: int  # no stored image to render from
+    unusable: int  # the stored image no longer shows exactly one face
+    added: int  # synthetic samples added
+    removed: int  # synthetic samples of views no longer configured, deleted
+
+    def as_dict(self) -> dict[str, int]:
+        return {name: getattr(self, name) for name in self.__slots__}
+
+
+def augment_gallery(
+    settings: Settings,
+    *,
+    pipeline: VisionPipeline,
+    progress: Callable[[int, int], None] | None = None,
+) -> AugmentReport:
+    """Bring a gallery's synthetic samples in line with the configured views (``enrollment_view_*``).
+
+    For a gallery enrolled before pose-augmented enrollment, or after the view set changed: every real
+    sample with a stored image gets the views it lacks, and synthetic samples of views no longer
+    configured are deleted. Idempotent: a second run adds and removes nothing (faces the renderer refuses
+    are tried again and counted as ``refused``). ``progress(done, total)`` is called after each sample.
+    Run it with the server stopped (SQLite) or against the shared PostgreSQL gallery, whose replicas
+    follow the change sequence.
+    """
+    pose = pipeline.pose if isinstance(pipeline.pose, HeadPoseEstimator) else None
+    augmenter = ViewAugmenter.from_settings(settings, pose_estimator=pose)
+    wanted = {_delta_key(d) for d in augmenter.deltas}
+    with Gallery.open(
+        store=open_store(settings.resolved_gallery_url),
+        embedder_fingerprint=pipeline.embedder.fingerprint,
+        dim=pipeline.embedder.dim,
+        renderer_fingerprint=augmenter.fingerprint,
+    ) as gallery:
+        real: list[FaceSample] = []
+        have: dict[str, set[tuple[float, float]]] = {}
+        stale: list[str] = []
+        for face in gallery.iter_all_faces():
+            if not face.synthetic:
+                real.append(face)
+            elif face.view_delta is None or _delta_key(face.view_delta) not in wanted:
+                stale.append(face.id)
+            else:
+                have.setdefault(str(face.source_face_id), set()).add(_delta_key(face.view_delta))
+        removed = len(gallery.delete_synthetic_faces(face_ids=stale)) if stale else 0
+        counts = dict.fromkeys(("complete", "augmented", "refused", "without_image", "unusable", "added"), 0)
+        for done, face in enumerate(real, start=1):
+            missing = [d for d in augmenter.deltas if _delta_key(d) not in have.get(face.id, set())]
+            outcome, added = _augment_one(gallery, pipeline, settings, augmenter, face, missing)
+            counts[outcome] += 1
+            counts["added"] += added
+            if progress is not None:
+                progress(done, len(real))
+    report = AugmentReport(samples=len(real), removed=removed, **counts)
+    logger.info("gallery augmented: %s", report.as_dict())
+    return report
+
+
+def _augment_one(
+    gallery: Gallery,
+    pipeline: VisionPipeline,
+    settings: Settings,
+    augmenter: ViewAugmenter,
+    face: FaceSample,
+    missing: Sequence[tuple[float, float]],
+) -> tuple[str, int]:
+    if not missing:
+        return "complete", 0
+    try:
+        data = gallery.get_face_image(face_id=face.id)
+    except FaceNotFound:
+        return "unusable", 0  # deleted since it was listed
+    if data is None:
+        return "without_image", 0
+    try:
+        image = decode_image(data, max_bytes=settings.max_upload_bytes, max_pixels=settings.max_image_pixels)
+        analyzed = single_face(pipeline, image.pixels)
+    except ServiceError as exc:
+        logger.warning("augmenting face %s of person %s: %s", face.id, face.person_id, exc)
+        return "unusable", 0
+    views = augmenter.render_deltas(pipeline, image.pixels, analyzed, missing)
+    if not views:
+        return "refused", 0
+    try:
+        added = gallery.add_synthetic_faces(source_face_id=face.id, views=views)
+    except FaceNotFound:
+        return "unusable", 0
+    return "augmented", len(added)
+
+
+def _delta_key(delta: tuple[float, float]) -> tuple[float, float]:
+    # Stored as REAL/double: round so 15.0 read back equals the configured 15.0 whatever the backend.
+    return (round(float(delta[0]), 3) + 0.0, round(float(delta[1]), 3) + 0.0)

@@ -15,13 +15,13 @@ messages, so it must never include credentials (a PostgreSQL store shows host an
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
 
-from gallery.models import FaceSample, Person, Pose
+from gallery.models import FaceSample, Person, Pose, SyntheticView
 
 __all__ = ["GalleryStore"]
 
@@ -98,9 +98,24 @@ class GalleryStore(Protocol):
         """The stored image bytes, or ``None`` if stored without them; ``FaceNotFound`` if absent."""
         ...
 
-    def delete_face(self, *, person_id: str, face_id: str) -> None:
-        """Delete one sample of one person: ``IdentityNotFound`` if no such person, ``FaceNotFound`` if the
-        face does not exist *or belongs to someone else* (one person's URL cannot delete another's face)."""
+    def add_synthetic_faces(self, *, source_face_id: str, views: Sequence[SyntheticView]) -> list[FaceSample]:
+        """Store rendered views of a real sample as synthetic samples of its person, in one transaction.
+
+        Each gets a new id, ``source_face_id``, the source's person and image digest, and no image.
+        ``FaceNotFound`` if the source does not exist; ``ValueError`` if it is itself synthetic.
+        """
+        ...
+
+    def delete_face(self, *, person_id: str, face_id: str) -> list[str]:
+        """Delete one sample of one person and, atomically, the synthetic samples rendered from it;
+        returns every deleted face id (the sample first). ``IdentityNotFound`` if no such person,
+        ``FaceNotFound`` if the face does not exist *or belongs to someone else* (one person's URL cannot
+        delete another's face)."""
+        ...
+
+    def delete_synthetic_faces(self, *, face_ids: Sequence[str]) -> list[str]:
+        """Delete the listed synthetic samples (ids of real or unknown samples are ignored); returns the
+        ids deleted. For bringing a gallery's rendered views in line with a new view set."""
         ...
 
     def list_faces(self, *, person_id: str) -> list[FaceSample]:
@@ -112,7 +127,9 @@ class GalleryStore(Protocol):
         the caller works on an item (re-embedding one image can take tens of milliseconds)."""
         ...
 
-    def count_faces(self) -> int: ...
+    def count_faces(self, *, synthetic: bool | None = None) -> int:
+        """Every sample (``None``), only synthetic ones (``True``) or only real ones (``False``)."""
+        ...
 
     # --- embedder bookkeeping -----------------------------------------------------------------------------
     def get_fingerprint(self) -> str | None:
@@ -122,13 +139,18 @@ class GalleryStore(Protocol):
     def set_fingerprint(self, *, fingerprint: str) -> None: ...
 
     def replace_embeddings(
-        self, *, embeddings: Mapping[str, npt.NDArray[np.float32]], fingerprint: str
+        self,
+        *,
+        embeddings: Mapping[str, npt.NDArray[np.float32]],
+        fingerprint: str,
+        synthetic: Mapping[str, Sequence[SyntheticView]] | None = None,
     ) -> list[str]:
-        """Atomically: set each listed face's vector, delete every face *not* listed, record ``fingerprint``.
+        """Atomically: set each listed face's vector, delete every face *not* listed, add the synthetic
+        views ``synthetic[source_id]`` of each listed real face, record ``fingerprint``.
 
         Deleting the unlisted faces is what keeps the gallery comparable: a vector from the old embedder
         left next to new ones would match nothing or, worse, the wrong person. Listed ids that no longer
-        exist are ignored. Returns the deleted face ids.
+        exist are ignored (and so are their views). Returns the deleted face ids.
         """
         ...
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from datetime import datetime
 from typing import Any
@@ -12,7 +12,7 @@ import numpy as np
 import numpy.typing as npt
 
 from gallery._checks import copy_metadata, frozen_vector
-from gallery.models import FaceSample, Person, Pose
+from gallery.models import FaceSample, Person, Pose, SyntheticView
 from gallery.store._common import face_not_found, new_id, person_exists, person_not_found, utcnow
 
 __all__ = ["MemoryStore"]
@@ -152,14 +152,36 @@ class MemoryStore:
             self._face(face_id)
             return self._images.get(face_id)
 
-    def delete_face(self, *, person_id: str, face_id: str) -> None:
+    def add_synthetic_faces(self, *, source_face_id: str, views: Sequence[SyntheticView]) -> list[FaceSample]:
+        with self._lock:
+            source = self._face(source_face_id)
+            added = [_synthetic(source, view) for view in views]
+            self._faces.update((face.id, face) for face in added)
+            return added
+
+    def delete_face(self, *, person_id: str, face_id: str) -> list[str]:
         with self._lock:
             self._row(person_id)
             face = self._faces.get(face_id)
             if face is None or face.person_id != person_id:
                 raise face_not_found(face_id, person_id=person_id)
-            del self._faces[face_id]
-            self._images.pop(face_id, None)
+            deleted = [face_id, *(f.id for f in self._faces.values() if f.source_face_id == face_id)]
+            for gone in deleted:
+                del self._faces[gone]
+                self._images.pop(gone, None)
+            return deleted
+
+    def delete_synthetic_faces(self, *, face_ids: Sequence[str]) -> list[str]:
+        with self._lock:
+            self._check_open()
+            deleted = [
+                face_id
+                for face_id in dict.fromkeys(face_ids)
+                if face_id in self._faces and self._faces[face_id].synthetic
+            ]
+            for face_id in deleted:
+                del self._faces[face_id]
+            return deleted
 
     def list_faces(self, *, person_id: str) -> list[FaceSample]:
         with self._lock:
@@ -172,10 +194,10 @@ class MemoryStore:
             snapshot = list(self._faces.values())
         yield from snapshot
 
-    def count_faces(self) -> int:
+    def count_faces(self, *, synthetic: bool | None = None) -> int:
         with self._lock:
             self._check_open()
-            return len(self._faces)
+            return sum(1 for f in self._faces.values() if synthetic is None or f.synthetic == synthetic)
 
     # --- embedder bookkeeping -----------------------------------------------------------------------------
     def get_fingerprint(self) -> str | None:
@@ -189,10 +211,15 @@ class MemoryStore:
             self._fingerprint = fingerprint
 
     def replace_embeddings(
-        self, *, embeddings: Mapping[str, npt.NDArray[np.float32]], fingerprint: str
+        self,
+        *,
+        embeddings: Mapping[str, npt.NDArray[np.float32]],
+        fingerprint: str,
+        synthetic: Mapping[str, Sequence[SyntheticView]] | None = None,
     ) -> list[str]:
         # Copy the vectors before touching any state, so a bad input leaves the store unchanged.
         vectors = {face_id: frozen_vector(v) for face_id, v in embeddings.items()}
+        views = {face_id: list(v) for face_id, v in (synthetic or {}).items()}
         with self._lock:
             self._check_open()
             dropped = [face_id for face_id in self._faces if face_id not in vectors]
@@ -202,6 +229,10 @@ class MemoryStore:
             for face_id, vector in vectors.items():
                 if face_id in self._faces:
                     self._faces[face_id] = replace(self._faces[face_id], embedding=vector)
+            for source_id, rendered in views.items():
+                source = self._faces.get(source_id)
+                if source is not None and source_id in vectors and not source.synthetic:
+                    self._faces.update((f.id, f) for f in (_synthetic(source, v) for v in rendered))
             self._fingerprint = fingerprint
             return dropped
 
@@ -243,5 +274,25 @@ class MemoryStore:
             metadata=copy_metadata(row.metadata),
             created_at=row.created_at,
             updated_at=row.updated_at,
-            face_count=sum(1 for f in self._faces.values() if f.person_id == row.id),
+            face_count=sum(1 for f in self._faces.values() if f.person_id == row.id and not f.synthetic),
+            synthetic_face_count=sum(
+                1 for f in self._faces.values() if f.person_id == row.id and f.synthetic
+            ),
         )
+
+
+def _synthetic(source: FaceSample, view: SyntheticView) -> FaceSample:
+    """A synthetic sample of ``source`` (caller holds the lock)."""
+    if source.synthetic:
+        raise ValueError(f"face {source.id} is synthetic; views are rendered from real samples only")
+    return FaceSample(
+        id=new_id(),
+        person_id=source.person_id,
+        embedding=frozen_vector(view.embedding),
+        pose=Pose(yaw=view.pose.yaw, pitch=view.pose.pitch, roll=view.pose.roll),
+        image_digest=source.image_digest,
+        created_at=utcnow(),
+        has_image=False,
+        source_face_id=source.id,
+        view_delta=(float(view.yaw_delta), float(view.pitch_delta)),
+    )

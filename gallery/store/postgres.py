@@ -54,7 +54,7 @@ from psycopg.conninfo import conninfo_to_dict, make_conninfo
 from psycopg.rows import TupleRow
 
 from gallery._checks import copy_metadata, frozen_vector
-from gallery.models import FaceSample, Person, Pose
+from gallery.models import FaceSample, Person, Pose, SyntheticView
 from gallery.store._common import face_not_found, new_id, person_exists, person_not_found
 from service.errors import BackendUnavailable, ServiceError, Unprocessable
 
@@ -77,11 +77,11 @@ CHANNEL = "activeface_gallery"
 
 #: The schema this code writes. ``_MIGRATIONS[v]`` takes a database from version ``v`` to ``v + 1``;
 #: add a tuple to migrate, never edit a released one.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 ChangeKind = Literal[
     "create_person", "update_person", "delete_person", "add_face", "delete_face",
-    "set_fingerprint", "replace_embeddings",
+    "set_fingerprint", "replace_embeddings", "add_synthetic_faces", "delete_synthetic_faces",
 ]  # fmt: skip
 
 _MIGRATIONS: tuple[tuple[str, ...], ...] = (
@@ -125,6 +125,14 @@ _MIGRATIONS: tuple[tuple[str, ...], ...] = (
         )""",
         "INSERT INTO schema_version (version) VALUES (0)",
     ),
+    # 1 -> 2: synthetic samples (pose-augmented enrollment), deleted with the real sample they were
+    # rendered from by the foreign key's cascade.
+    (
+        "ALTER TABLE faces ADD COLUMN source_face_id text REFERENCES faces (id) ON DELETE CASCADE",
+        "ALTER TABLE faces ADD COLUMN view_yaw_delta double precision",
+        "ALTER TABLE faces ADD COLUMN view_pitch_delta double precision",
+        "CREATE INDEX faces_by_source ON faces (source_face_id)",
+    ),
 )
 
 _FINGERPRINT_KEY = "embedder_fingerprint"
@@ -145,11 +153,18 @@ _CONNECT_DEFAULTS: dict[str, str] = {
 
 _PERSON_COLUMNS = (
     "p.id, p.name, p.metadata, p.created_at, p.updated_at, "
-    "(SELECT count(*) FROM faces f WHERE f.person_id = p.id)"
+    "(SELECT count(*) FROM faces f WHERE f.person_id = p.id AND f.source_face_id IS NULL), "
+    "(SELECT count(*) FROM faces f WHERE f.person_id = p.id AND f.source_face_id IS NOT NULL)"
 )
 _FACE_COLUMNS = (
     "f.id, f.person_id, f.embedding, f.yaw, f.pitch, f.roll, f.image_digest, f.created_at, "
-    "EXISTS (SELECT 1 FROM face_images i WHERE i.face_id = f.id)"
+    "EXISTS (SELECT 1 FROM face_images i WHERE i.face_id = f.id), "
+    "f.source_face_id, f.view_yaw_delta, f.view_pitch_delta"
+)
+_INSERT_SYNTHETIC = (
+    "INSERT INTO faces (id, person_id, embedding, yaw, pitch, roll, image_digest, created_at, "
+    "source_face_id, view_yaw_delta, view_pitch_delta) "
+    "VALUES (%s, %s, %s, %s, %s, %s, %s, clock_timestamp(), %s, %s, %s)"
 )
 
 _BEGIN_WRITE = "BEGIN"
@@ -424,19 +439,62 @@ class PostgresStore:
             raise face_not_found(face_id)
         return None if row[0] is None else bytes(row[0])
 
-    def delete_face(self, *, person_id: str, face_id: str) -> None:
+    def add_synthetic_faces(self, *, source_face_id: str, views: Sequence[SyntheticView]) -> list[FaceSample]:
+        _check_lookup_id(source_face_id, face_not_found)
+        with self._transaction(_BEGIN_WRITE) as conn:
+            # FOR SHARE: a delete of the source waits for this insert (and then cascades to its views).
+            if (
+                conn.execute("SELECT 1 FROM faces WHERE id = %s FOR SHARE", (source_face_id,)).fetchone()
+                is None
+            ):
+                raise face_not_found(source_face_id)
+            source = _fetch_face(conn, source_face_id)
+            ids = _insert_synthetic(conn, source, views)
+            self._record(conn, "add_synthetic_faces", person_id=source.person_id, face_ids=ids)
+            return [_fetch_face(conn, face_id) for face_id in ids]
+
+    def delete_face(self, *, person_id: str, face_id: str) -> list[str]:
         _check_lookup_id(person_id, person_not_found)
         with self._transaction(_BEGIN_WRITE) as conn:
             if conn.execute("SELECT 1 FROM persons WHERE id = %s", (person_id,)).fetchone() is None:
                 raise person_not_found(person_id)
             if "\x00" in face_id:
                 raise face_not_found(face_id, person_id=person_id)
-            deleted = conn.execute(
-                "DELETE FROM faces WHERE id = %s AND person_id = %s", (face_id, person_id)
-            ).rowcount
-            if deleted == 0:
+            # RETURNING does not list the rows the cascade removes, so the views are read first (under
+            # the row lock the DELETE takes, no view can be added in between: see add_synthetic_faces).
+            if (
+                conn.execute(
+                    "SELECT 1 FROM faces WHERE id = %s AND person_id = %s FOR UPDATE", (face_id, person_id)
+                ).fetchone()
+                is None
+            ):
                 raise face_not_found(face_id, person_id=person_id)
-            self._record(conn, "delete_face", person_id=person_id, face_ids=[face_id])
+            views = [
+                r[0]
+                for r in conn.execute(
+                    "SELECT id FROM faces WHERE source_face_id = %s ORDER BY pos", (face_id,)
+                )
+            ]
+            conn.execute("DELETE FROM faces WHERE id = %s", (face_id,))
+            deleted = [face_id, *views]
+            self._record(conn, "delete_face", person_id=person_id, face_ids=deleted)
+            return deleted
+
+    def delete_synthetic_faces(self, *, face_ids: Sequence[str]) -> list[str]:
+        ids = [face_id for face_id in dict.fromkeys(face_ids) if "\x00" not in face_id]
+        with self._transaction(_BEGIN_WRITE) as conn:
+            deleted = [
+                r[0]
+                for r in conn.execute(
+                    "WITH gone AS (DELETE FROM faces "
+                    "WHERE id = ANY(%s::text[]) AND source_face_id IS NOT NULL RETURNING id, pos) "
+                    "SELECT id FROM gone ORDER BY pos",
+                    (ids,),
+                )
+            ]
+            if deleted:
+                self._record(conn, "delete_synthetic_faces", face_ids=deleted)
+            return deleted
 
     def list_faces(self, *, person_id: str) -> list[FaceSample]:
         _check_lookup_id(person_id, person_not_found)
@@ -464,9 +522,10 @@ class PostgresStore:
                 return
             after = rows[-1][0]
 
-    def count_faces(self) -> int:
+    def count_faces(self, *, synthetic: bool | None = None) -> int:
+        where = {None: "", True: " WHERE source_face_id IS NOT NULL", False: " WHERE source_face_id IS NULL"}
         with self._transaction(_BEGIN_READ) as conn:
-            return int(_one(conn, "SELECT count(*) FROM faces")[0])
+            return int(_one(conn, "SELECT count(*) FROM faces" + where[synthetic])[0])
 
     # --- embedder bookkeeping -----------------------------------------------------------------------------
     def get_fingerprint(self) -> str | None:
@@ -479,11 +538,16 @@ class PostgresStore:
             self._record(conn, "set_fingerprint")
 
     def replace_embeddings(
-        self, *, embeddings: Mapping[str, npt.NDArray[np.float32]], fingerprint: str
+        self,
+        *,
+        embeddings: Mapping[str, npt.NDArray[np.float32]],
+        fingerprint: str,
+        synthetic: Mapping[str, Sequence[SyntheticView]] | None = None,
     ) -> list[str]:
         # Convert before the transaction, so a bad vector leaves the store untouched.
         ids = [face_id for face_id in embeddings if "\x00" not in face_id]
         blobs = [_blob(embeddings[face_id]) for face_id in ids]
+        listed = set(ids)
         with self._transaction(_BEGIN_WRITE) as conn:
             # SHARE ROW EXCLUSIVE blocks concurrent inserts and deletes of faces for this transaction, so
             # "every face not listed" means the same set from the DELETE to the COMMIT.
@@ -502,6 +566,12 @@ class PostgresStore:
                     "FROM unnest(%s::text[], %s::bytea[]) AS v (id, embedding) WHERE faces.id = v.id",
                     (ids, blobs),
                 )
+            for source_id, views in (synthetic or {}).items():
+                if source_id in listed:
+                    row = conn.execute(f"SELECT {_FACE_COLUMNS} FROM faces f WHERE f.id = %s", (source_id,))
+                    found = row.fetchone()
+                    if found is not None:
+                        _insert_synthetic(conn, _face(found), views)
             _set_fingerprint(conn, fingerprint)
             self._record(conn, "replace_embeddings", face_ids=dropped)
             return dropped
@@ -938,6 +1008,22 @@ def _set_fingerprint(conn: Connection, fingerprint: str) -> None:
     )
 
 
+def _insert_synthetic(conn: Connection, source: FaceSample, views: Sequence[SyntheticView]) -> list[str]:
+    if source.synthetic:
+        raise ValueError(f"face {source.id} is synthetic; views are rendered from real samples only")
+    ids = [new_id() for _ in views]
+    with conn.cursor() as cur:
+        cur.executemany(
+            _INSERT_SYNTHETIC,
+            [
+                (face_id, source.person_id, _blob(v.embedding), v.pose.yaw, v.pose.pitch, v.pose.roll,
+                 source.image_digest, source.id, float(v.yaw_delta), float(v.pitch_delta))
+                for face_id, v in zip(ids, views, strict=True)
+            ],
+        )  # fmt: skip
+    return ids
+
+
 def _fetch_person(conn: Connection, person_id: str) -> Person:
     _check_lookup_id(person_id, person_not_found)
     row = conn.execute(f"SELECT {_PERSON_COLUMNS} FROM persons p WHERE p.id = %s", (person_id,)).fetchone()
@@ -958,7 +1044,7 @@ def _blob(vector: npt.NDArray[np.float32]) -> bytes:
 
 
 def _person(row: Sequence[Any]) -> Person:
-    pid, name, metadata, created_at, updated_at, face_count = row
+    pid, name, metadata, created_at, updated_at, face_count, synthetic_count = row
     return Person(
         id=pid,
         name=name,
@@ -966,11 +1052,12 @@ def _person(row: Sequence[Any]) -> Person:
         created_at=created_at,
         updated_at=updated_at,
         face_count=int(face_count),
+        synthetic_face_count=int(synthetic_count),
     )
 
 
 def _face(row: Sequence[Any]) -> FaceSample:
-    face_id, person_id, blob, yaw, pitch, roll, digest, created_at, has_image = row
+    face_id, person_id, blob, yaw, pitch, roll, digest, created_at, has_image, source, dyaw, dpitch = row
     return FaceSample(
         id=face_id,
         person_id=person_id,
@@ -979,4 +1066,6 @@ def _face(row: Sequence[Any]) -> FaceSample:
         image_digest=digest,
         created_at=created_at,
         has_image=bool(has_image),
+        source_face_id=source,
+        view_delta=None if source is None else (float(dyaw), float(dpitch)),
     )

@@ -26,7 +26,7 @@ import json
 import logging
 import sqlite3
 import threading
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from datetime import datetime
 from os import PathLike
@@ -37,7 +37,7 @@ import numpy as np
 import numpy.typing as npt
 
 from gallery._checks import copy_metadata, frozen_vector
-from gallery.models import FaceSample, Person, Pose
+from gallery.models import FaceSample, Person, Pose, SyntheticView
 from gallery.store._common import face_not_found, new_id, person_exists, person_not_found, utcnow
 from service.errors import BackendUnavailable
 
@@ -47,7 +47,7 @@ logger = logging.getLogger(__name__)
 
 #: The schema this code writes. ``_MIGRATIONS[v]`` takes a database from version ``v`` to ``v + 1``;
 #: add a tuple to migrate, never edit a released one.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 _MIGRATIONS: tuple[tuple[str, ...], ...] = (
     (
@@ -78,6 +78,14 @@ _MIGRATIONS: tuple[tuple[str, ...], ...] = (
         )""",
         "INSERT INTO schema_version (version) VALUES (0)",
     ),
+    # 1 -> 2: synthetic samples (pose-augmented enrollment), deleted with the real sample they were
+    # rendered from by the foreign key's cascade.
+    (
+        "ALTER TABLE faces ADD COLUMN source_face_id TEXT REFERENCES faces (id) ON DELETE CASCADE",
+        "ALTER TABLE faces ADD COLUMN view_yaw_delta REAL",
+        "ALTER TABLE faces ADD COLUMN view_pitch_delta REAL",
+        "CREATE INDEX faces_by_source ON faces (source_face_id)",
+    ),
 )
 
 _FINGERPRINT_KEY = "embedder_fingerprint"
@@ -87,11 +95,17 @@ _BATCH = 1000
 
 _PERSON_COLUMNS = (
     "p.id, p.name, p.metadata, p.created_at, p.updated_at, "
-    "(SELECT COUNT(*) FROM faces f WHERE f.person_id = p.id)"
+    "(SELECT COUNT(*) FROM faces f WHERE f.person_id = p.id AND f.source_face_id IS NULL), "
+    "(SELECT COUNT(*) FROM faces f WHERE f.person_id = p.id AND f.source_face_id IS NOT NULL)"
 )
 _FACE_COLUMNS = (
     "f.id, f.person_id, f.embedding, f.yaw, f.pitch, f.roll, f.image_digest, f.created_at, "
-    "EXISTS (SELECT 1 FROM face_images i WHERE i.face_id = f.id)"
+    "EXISTS (SELECT 1 FROM face_images i WHERE i.face_id = f.id), "
+    "f.source_face_id, f.view_yaw_delta, f.view_pitch_delta"
+)
+_INSERT_SYNTHETIC = (
+    "INSERT INTO faces (id, person_id, embedding, yaw, pitch, roll, image_digest, created_at, "
+    "source_face_id, view_yaw_delta, view_pitch_delta) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"
 )
 
 
@@ -269,15 +283,33 @@ class SqliteStore:
             row = conn.execute("SELECT data FROM face_images WHERE face_id = ?", (face_id,)).fetchone()
         return None if row is None else bytes(row[0])
 
-    def delete_face(self, *, person_id: str, face_id: str) -> None:
+    def add_synthetic_faces(self, *, source_face_id: str, views: Sequence[SyntheticView]) -> list[FaceSample]:
+        with self._write() as conn:
+            ids = _insert_synthetic(conn, self._fetch_face(conn, source_face_id), views)
+            return [self._fetch_face(conn, face_id) for face_id in ids]
+
+    def delete_face(self, *, person_id: str, face_id: str) -> list[str]:
         with self._write() as conn:
             if not _exists(conn, "persons", person_id):
                 raise person_not_found(person_id)
+            # Read before deleting: the cascade removes the synthetic views without reporting them.
+            views = [r[0] for r in conn.execute("SELECT id FROM faces WHERE source_face_id = ?", (face_id,))]
             deleted = conn.execute(
                 "DELETE FROM faces WHERE id = ? AND person_id = ?", (face_id, person_id)
             ).rowcount
             if deleted == 0:
                 raise face_not_found(face_id, person_id=person_id)
+            return [face_id, *views]
+
+    def delete_synthetic_faces(self, *, face_ids: Sequence[str]) -> list[str]:
+        with self._write() as conn:
+            deleted = []
+            for face_id in dict.fromkeys(face_ids):
+                if conn.execute(
+                    "DELETE FROM faces WHERE id = ? AND source_face_id IS NOT NULL", (face_id,)
+                ).rowcount:
+                    deleted.append(face_id)
+            return deleted
 
     def list_faces(self, *, person_id: str) -> list[FaceSample]:
         with self._read(snapshot=True) as conn:
@@ -305,9 +337,10 @@ class SqliteStore:
                 return
             after = rows[-1][0]
 
-    def count_faces(self) -> int:
+    def count_faces(self, *, synthetic: bool | None = None) -> int:
+        where = {None: "", True: " WHERE source_face_id IS NOT NULL", False: " WHERE source_face_id IS NULL"}
         with self._read() as conn:
-            return int(conn.execute("SELECT COUNT(*) FROM faces").fetchone()[0])
+            return int(conn.execute("SELECT COUNT(*) FROM faces" + where[synthetic]).fetchone()[0])
 
     # --- embedder bookkeeping -----------------------------------------------------------------------------
     def get_fingerprint(self) -> str | None:
@@ -320,7 +353,11 @@ class SqliteStore:
             _set_fingerprint(conn, fingerprint)
 
     def replace_embeddings(
-        self, *, embeddings: Mapping[str, npt.NDArray[np.float32]], fingerprint: str
+        self,
+        *,
+        embeddings: Mapping[str, npt.NDArray[np.float32]],
+        fingerprint: str,
+        synthetic: Mapping[str, Sequence[SyntheticView]] | None = None,
     ) -> list[str]:
         blobs = {face_id: _blob(vector) for face_id, vector in embeddings.items()}
         with self._write() as conn:
@@ -330,6 +367,9 @@ class SqliteStore:
             conn.executemany(
                 "UPDATE faces SET embedding = ? WHERE id = ?", ((b, face_id) for face_id, b in blobs.items())
             )
+            for source_id, views in (synthetic or {}).items():
+                if source_id in blobs and _exists(conn, "faces", source_id):
+                    _insert_synthetic(conn, self._fetch_face(conn, source_id), views)
             _set_fingerprint(conn, fingerprint)
             return dropped
 
@@ -457,6 +497,24 @@ def _exists(conn: sqlite3.Connection, table: str, row_id: str) -> bool:
     return conn.execute(f"SELECT 1 FROM {table} WHERE id = ?", (row_id,)).fetchone() is not None
 
 
+def _insert_synthetic(
+    conn: sqlite3.Connection, source: FaceSample, views: Sequence[SyntheticView]
+) -> list[str]:
+    if source.synthetic:
+        raise ValueError(f"face {source.id} is synthetic; views are rendered from real samples only")
+    ids = [new_id() for _ in views]
+    stamp = _iso(utcnow())
+    conn.executemany(
+        _INSERT_SYNTHETIC,
+        (
+            (face_id, source.person_id, _blob(v.embedding), v.pose.yaw, v.pose.pitch, v.pose.roll,
+             source.image_digest, stamp, source.id, float(v.yaw_delta), float(v.pitch_delta))
+            for face_id, v in zip(ids, views, strict=True)
+        ),
+    )  # fmt: skip
+    return ids
+
+
 def _set_fingerprint(conn: sqlite3.Connection, fingerprint: str) -> None:
     conn.execute(
         "INSERT INTO meta (key, value) VALUES (?, ?) ON CONFLICT (key) DO UPDATE SET value = excluded.value",
@@ -474,7 +532,7 @@ def _blob(vector: npt.NDArray[np.float32]) -> bytes:
 
 
 def _person(row: tuple[Any, ...]) -> Person:
-    pid, name, metadata, created_at, updated_at, face_count = row
+    pid, name, metadata, created_at, updated_at, face_count, synthetic_count = row
     return Person(
         id=pid,
         name=name,
@@ -482,11 +540,12 @@ def _person(row: tuple[Any, ...]) -> Person:
         created_at=datetime.fromisoformat(created_at),
         updated_at=datetime.fromisoformat(updated_at),
         face_count=int(face_count),
+        synthetic_face_count=int(synthetic_count),
     )
 
 
 def _face(row: tuple[Any, ...]) -> FaceSample:
-    face_id, person_id, blob, yaw, pitch, roll, digest, created_at, has_image = row
+    face_id, person_id, blob, yaw, pitch, roll, digest, created_at, has_image, source, dyaw, dpitch = row
     return FaceSample(
         id=face_id,
         person_id=person_id,
@@ -495,4 +554,6 @@ def _face(row: tuple[Any, ...]) -> FaceSample:
         image_digest=digest,
         created_at=datetime.fromisoformat(created_at),
         has_image=bool(has_image),
+        source_face_id=source,
+        view_delta=None if source is None else (float(dyaw), float(dpitch)),
     )

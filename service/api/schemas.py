@@ -70,7 +70,10 @@ class PersonPublic(PersonBase):
     id: str
     created_at: datetime
     updated_at: datetime
-    face_count: int
+    face_count: int = Field(description="Enrolled (real) samples.")
+    synthetic_face_count: int = Field(
+        0, description="Synthetic samples: views rendered from the enrolled images at other poses."
+    )
 
 
 class PersonsPublic(BaseModel):
@@ -88,6 +91,14 @@ class FacePublic(BaseModel):
     created_at: datetime
     box: list[float] | None = Field(default=None, description="[x, y, w, h] in the enrolled image.")
     score: float | None = None
+    synthetic: bool = Field(False, description="A view rendered from the sample `source_face_id`.")
+    source_face_id: str | None = None
+    view_delta: list[float] | None = Field(
+        default=None, description="[yaw, pitch] change (degrees) a synthetic sample was rendered at."
+    )
+    synthetic_samples: int | None = Field(
+        default=None, description="On enrollment: how many synthetic samples were rendered from this one."
+    )
 
 
 class FacesPublic(BaseModel):

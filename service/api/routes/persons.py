@@ -38,11 +38,16 @@ def person_public(person: Person) -> PersonPublic:
         created_at=person.created_at,
         updated_at=person.updated_at,
         face_count=person.face_count,
+        synthetic_face_count=person.synthetic_face_count,
     )
 
 
 def face_public(
-    face: FaceSample, *, box: list[float] | None = None, score: float | None = None
+    face: FaceSample,
+    *,
+    box: list[float] | None = None,
+    score: float | None = None,
+    synthetic_samples: int | None = None,
 ) -> FacePublic:
     return FacePublic(
         id=face.id,
@@ -52,6 +57,10 @@ def face_public(
         created_at=face.created_at,
         box=box,
         score=score,
+        synthetic=face.synthetic,
+        source_face_id=face.source_face_id,
+        view_delta=list(face.view_delta) if face.view_delta is not None else None,
+        synthetic_samples=synthetic_samples,
     )
 
 
@@ -93,12 +102,23 @@ async def add_face(person_id: str, request: Request, core: CoreDep) -> FacePubli
     enrolled = await run_in_threadpool(
         enroll_face, core, person_id=person_id, data=frame.data, media_type=frame.media_type
     )
-    return face_public(enrolled.sample, box=list(enrolled.detection.box), score=enrolled.detection.score)
+    return face_public(
+        enrolled.sample,
+        box=list(enrolled.detection.box),
+        score=enrolled.detection.score,
+        synthetic_samples=len(enrolled.synthetic),
+    )
 
 
 @router.get("/{person_id}/faces")
-def list_faces(person_id: str, gallery: GalleryDep) -> FacesPublic:
-    faces = gallery.list_faces(person_id=person_id)
+def list_faces(
+    person_id: str,
+    gallery: GalleryDep,
+    include_synthetic: bool = Query(
+        False, description="Also list the synthetic samples (marked `synthetic`, with their source)."
+    ),
+) -> FacesPublic:
+    faces = [f for f in gallery.list_faces(person_id=person_id) if include_synthetic or not f.synthetic]
     return FacesPublic(items=[face_public(f) for f in faces], total=len(faces))
 
 

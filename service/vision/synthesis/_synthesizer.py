@@ -26,6 +26,10 @@ __all__ = ["SynthesizedView", "ViewSynthesizer"]
 
 logger = logging.getLogger(__name__)
 
+#: Bump whenever a change alters the pixels rendered for the same input: galleries holding synthetic
+#: samples record :attr:`ViewSynthesizer.fingerprint`, and their views must be rendered again.
+RENDERER_VERSION = 1
+
 _FALLBACK_POSE = Pose(yaw=0.0, pitch=0.0, roll=0.0)
 _REGION_MARGIN = 0.08  # of the head's extent, around the union of source and target head outlines
 _PROXY_COARSENING = 4  # the ellipsoid's displacement is smooth: evaluate it on a 4x coarser grid
@@ -117,6 +121,14 @@ class ViewSynthesizer:
     @property
     def name(self) -> str:
         return "mesh-warp-mediapipe468"
+
+    @property
+    def fingerprint(self) -> str:
+        """Identifies what this renderer draws: name, version and the options that change pixels.
+
+        The source-yaw limit is left out: it only decides which faces are refused, not how views look.
+        """
+        return f"{self.name}-r{RENDERER_VERSION}-w{self._work_size}" + ("-sym" if self._symmetry else "")
 
     @property
     def mesh(self) -> FaceMesh:
