@@ -76,7 +76,10 @@ def test_reembed_command_rebuilds_a_gallery_of_another_embedder(
     monkeypatch.setenv("ACTIVEFACE_MODEL_CACHE_DIR", str(settings.models_dir))
     assert main(["reembed"]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert report["reembedded"] == 1 and report["fingerprint"] == pipeline.embedder.fingerprint
+    assert report["reembedded"] == 1 and report["fingerprint"].startswith(pipeline.embedder.fingerprint)
+    # The synthetic samples are rendered again from the re-embedded image (default views: ±15/±30).
+    assert report["synthetic_samples"] == len(settings.enrollment_view_yaws)
     reopened = build_core(settings, pipeline=pipeline)
-    assert isinstance(reopened.gallery, Gallery) and reopened.gallery.count_faces() == 1
+    assert isinstance(reopened.gallery, Gallery) and reopened.gallery.count_faces(synthetic=False) == 1
+    assert reopened.gallery.count_faces(synthetic=True) == report["synthetic_samples"]
     reopened.close()

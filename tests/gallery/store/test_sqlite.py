@@ -25,7 +25,12 @@ def test_connection_settings_hold_on_every_thread(tmp_path: Path) -> None:
         worker.start()
         worker.join()
 
-    expected = {"journal_mode": "wal", "synchronous": 2, "foreign_keys": 1, "schema_version": sqlite_module.SCHEMA_VERSION}
+    expected = {
+        "journal_mode": "wal",
+        "synchronous": 2,
+        "foreign_keys": 1,
+        "schema_version": sqlite_module.SCHEMA_VERSION,
+    }
     assert seen == [expected, expected]  # synchronous 2 == FULL
 
 
