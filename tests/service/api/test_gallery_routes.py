@@ -123,5 +123,5 @@ def test_eight_threads_enrolling_lose_nothing(settings: Settings, pipeline: Visi
         assert all(client.get(f"/v1/persons/{i}").json()["face_count"] == 2 for i in ids)
     core.close()
     reopened = build_core(settings, pipeline=pipeline)
-    assert reopened.gallery.count_faces() == 16
+    assert reopened.gallery.count_faces(synthetic=False) == 16
     reopened.close()
