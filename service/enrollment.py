@@ -16,16 +16,17 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from common.errors import FaceNotFound, NoFace, ServiceError, TooManyFaces
+from common.pose import Pose
 from gallery.models import FaceSample, SyntheticView
 from gallery.service import Gallery
 from gallery.store import open_store
 from service.config import Settings
-from service.errors import FaceNotFound, NoFace, ServiceError, TooManyFaces
 from service.vision.image import decode_image
 from service.vision.pipeline import AnalyzedFace, VisionPipeline
 from service.vision.pose import HeadPoseEstimator
 from service.vision.synthesis import SynthesizedView, ViewSynthesizer
-from service.vision.types import Detection, Pose
+from service.vision.types import Detection
 
 if TYPE_CHECKING:
     from service.core import Core

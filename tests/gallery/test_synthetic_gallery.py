@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from common.errors import EmbedderMismatch
 from gallery.models import Pose, SyntheticView
 from gallery.service import Gallery, gallery_fingerprint, reembed_store
 from gallery.store import GalleryStore
-from service.errors import EmbedderMismatch
 from tests.factories import FakeEmbedder, enroll, near, unit_embedding
 from tests.gallery.conftest import Backend
 

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 import gallery.store.sqlite as sqlite_module
+from common.errors import FaceNotFound
 from gallery.models import Pose, SyntheticView
 from gallery.store import GalleryStore, SqliteStore
-from service.errors import FaceNotFound
 from tests.factories import enroll, unit_embedding
 from tests.gallery.conftest import Backend
 
