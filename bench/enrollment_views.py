@@ -44,11 +44,11 @@ sys.path.insert(0, str(REPO))
 from clients.datasets import DatasetImage, load_dataset  # noqa: E402
 from clients.evaluation.degradations import DEGRADATIONS  # noqa: E402
 from clients.evaluation.protocols import PROTOCOLS, select  # noqa: E402
+from common.recognition import SFACE_L2_THRESHOLD  # noqa: E402
 from gallery.store.sqlite import SqliteStore  # noqa: E402
 from service.config import Settings  # noqa: E402
 from service.core import build_pipeline  # noqa: E402
 from service.enrollment import ViewAugmenter  # noqa: E402
-from service.vision.embedder import SFACE_L2_THRESHOLD  # noqa: E402
 from service.vision.pipeline import VisionPipeline  # noqa: E402
 from service.vision.pose import HeadPoseEstimator  # noqa: E402
 from service.vision.synthesis import ViewSynthesizer  # noqa: E402

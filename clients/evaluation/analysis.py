@@ -18,6 +18,7 @@ import hashlib
 import logging
 import os
 import time
+import zlib
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -29,18 +30,30 @@ import numpy as np
 import numpy.typing as npt
 
 from clients.datasets import DatasetImage
+from clients.evaluation.degradations import DEGRADATIONS
 from common.pose import Pose
-from service.active import delta_key
+from service.active import DetectedFace, delta_key, select_target
+from service.calibration import FaceContext
+from service.recognition import face_side
 from service.vision.pipeline import VisionPipeline
 
-__all__ = ["CACHE_VERSION", "AnalysisCache", "RenderedView", "Synthesizer", "ViewRecord"]
+__all__ = [
+    "CACHE_VERSION",
+    "AnalysisCache",
+    "RenderedView",
+    "Synthesizer",
+    "ViewRecord",
+    "labelled_box",
+    "record_context",
+]
 
 logger = logging.getLogger(__name__)
 
 #: Bump when the file layout or what a record means changes.
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 
 _VISION_DIR = Path(__file__).resolve().parents[2] / "service" / "vision"
+_DEGRADATIONS_FILE = Path(__file__).resolve().parent / "degradations.py"
 
 
 class RenderedView(Protocol):
@@ -68,17 +81,38 @@ class ViewRecord:
 
     ``found`` is False when the real frame shows no face, or the synthesizer refused the view; the other
     fields are then zeros. ``pose`` is the estimated head pose (for a synthesized view: estimated from
-    the rendered landmarks).
+    the rendered landmarks). ``det_score`` and ``face_size`` (box side √(w·h), px) are the detection's;
+    a synthesized view keeps its source face's, as the service scores it.
     """
 
     found: bool
     embedding: npt.NDArray[np.float32]
     pose: Pose
     landmarks: npt.NDArray[np.float32]
+    det_score: float = 0.0
+    face_size: float = 0.0
 
     @property
     def yaw(self) -> float:
         return self.pose.yaw
+
+
+def labelled_box(image: DatasetImage, scale: float = 1.0) -> tuple[int, int, int, int] | None:
+    """The dataset's own face box ``(x, y, w, h)`` of ``image`` at ``scale``, None when not labelled."""
+    try:
+        cx, cy = float(image.extra["face_center_x"]), float(image.extra["face_center_y"])
+        w, h = float(image.extra["face_width"]), float(image.extra["face_height"])
+    except (KeyError, ValueError):
+        return None
+    return (round((cx - w / 2) * scale), round((cy - h / 2) * scale), round(w * scale), round(h * scale))
+
+
+def record_context(record: ViewRecord) -> FaceContext:
+    """What the service's confidence model reads about the face of ``record`` (for a synthesized view
+    this equals :func:`service.recognition.view_context` of its source, which the record copies)."""
+    return FaceContext(
+        yaw=record.pose.yaw, pitch=record.pose.pitch, det_score=record.det_score, face_size=record.face_size
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,6 +158,9 @@ class AnalysisCache:
         scale: images are downscaled by this factor before analysis (protocol (c): a distant robot);
             synthesized views are rendered from the downscaled frame.
         root: dataset folder; keys are paths relative to it (absolute paths otherwise).
+        degradation: a name of :data:`clients.evaluation.degradations.DEGRADATIONS`, applied to every
+            frame after the downscale, with a generator seeded by the image's key (reproducible) and the
+            dataset's labelled face box when it has one (``face_center_x`` … columns).
 
     Thread-safety: :meth:`precompute` runs the models in a thread pool but writes the records from the
     calling thread; the reading methods are meant for one thread.
@@ -137,6 +174,7 @@ class AnalysisCache:
         cache_file: Path | None = None,
         scale: float = 1.0,
         root: Path | None = None,
+        degradation: str = "clean",
     ) -> None:
         if not 0.0 < scale <= 1.0:
             raise ValueError(f"scale must be in (0, 1], got {scale!r}")
@@ -145,6 +183,9 @@ class AnalysisCache:
         self.cache_file = cache_file
         self.scale = float(scale)
         self.root = root
+        if degradation not in DEGRADATIONS:
+            raise ValueError(f"unknown degradation {degradation!r}; known: {', '.join(DEGRADATIONS)}")
+        self.degradation = degradation
         self._real: dict[str, ViewRecord] = {}
         self._synth: dict[str, dict[float, ViewRecord]] = {}  # image key -> Δ -> record
         self._keys: dict[Path, str] = {}
@@ -154,7 +195,14 @@ class AnalysisCache:
             self._load(cache_file)
 
     @staticmethod
-    def cache_name(*, dataset: str, pipeline: VisionPipeline, scale: float, synthesizer: bool = True) -> str:
+    def cache_name(
+        *,
+        dataset: str,
+        pipeline: VisionPipeline,
+        scale: float,
+        synthesizer: bool = True,
+        degradation: str = "clean",
+    ) -> str:
         """File name identifying everything the records depend on."""
         det = pipeline.detector
         parts = (
@@ -164,9 +212,11 @@ class AnalysisCache:
             f"scale={scale}",
             f"synth={synthesizer}",
             vision_code_digest(),
+            f"degradation={degradation}|{_file_digest([_DEGRADATIONS_FILE])}",
         )
         digest = hashlib.sha256("|".join(parts).encode()).hexdigest()[:12]
-        return f"{dataset}-x{scale:g}-{digest}.npz"
+        tag = "" if degradation == "clean" else f"-{degradation}"
+        return f"{dataset}{tag}-x{scale:g}-{digest}.npz"
 
     def key(self, image: DatasetImage) -> str:
         """The record key of ``image``: its path relative to :attr:`root` when under it."""
@@ -201,6 +251,10 @@ class AnalysisCache:
             size = (max(1, round(w * self.scale)), max(1, round(h * self.scale)))
             # INTER_AREA: what a camera further away records, without aliasing.
             pixels = cv2.resize(pixels, size, interpolation=cv2.INTER_AREA)
+        if self.degradation != "clean":
+            seed = zlib.crc32(f"{self.degradation}|{self.key(image)}".encode())
+            box = labelled_box(image, self.scale)
+            pixels = DEGRADATIONS[self.degradation](pixels, np.random.default_rng(seed), box=box)
         return pixels
 
     def _empty(self) -> ViewRecord:
@@ -217,15 +271,18 @@ class AnalysisCache:
         known = self._real.get(self.key(job.image))
         if known is None or job.need_real:
             faces = self.pipeline.analyze(pixels).faces
-            if not faces:
+            # The service's own first-frame rule picks the subject (the largest face).
+            index = select_target([DetectedFace(box=f.detection.box, embedding=f.embedding) for f in faces])
+            if index is None:
                 return self._empty(), {}
-            # Largest face first: a dataset image's subject is its nearest (largest) face.
-            face = faces[0]
+            face = faces[index]
             real = ViewRecord(
                 found=True,
                 embedding=np.asarray(face.embedding, np.float32),
                 pose=face.pose,
                 landmarks=np.asarray(face.detection.landmarks, np.float32),
+                det_score=float(face.detection.score),
+                face_size=face_side(face.detection.box),
             )
         else:
             real = known
@@ -253,6 +310,8 @@ class AnalysisCache:
                         embedding=np.asarray(emb, np.float32),
                         pose=self.pipeline.pose.infer(lms, (w, h)),
                         landmarks=lms,
+                        det_score=real.det_score,
+                        face_size=real.face_size,
                     )
         for d in deltas:
             synth.setdefault(d, self._empty())
@@ -370,6 +429,9 @@ class AnalysisCache:
             arrays[f"{prefix}_pose"] = np.array(
                 [(r.pose.yaw, r.pose.pitch, r.pose.roll) for r in records], np.float64
             ).reshape(-1, 3)
+            arrays[f"{prefix}_det"] = np.array(
+                [(r.det_score, r.face_size) for r in records], np.float64
+            ).reshape(-1, 2)
             arrays[f"{prefix}_lms"] = (
                 np.stack([r.landmarks for r in records]) if records else np.zeros((0, 5, 2), np.float32)
             )
@@ -393,7 +455,7 @@ class AnalysisCache:
                 return
             for prefix in ("real", "synth"):
                 keys, found, emb = data[f"{prefix}_keys"], data[f"{prefix}_found"], data[f"{prefix}_emb"]
-                poses, lms = data[f"{prefix}_pose"], data[f"{prefix}_lms"]
+                poses, lms, det = data[f"{prefix}_pose"], data[f"{prefix}_lms"], data[f"{prefix}_det"]
                 deltas = data["synth_deltas"] if prefix == "synth" else None
                 for i, key in enumerate(keys):
                     record = ViewRecord(
@@ -401,6 +463,8 @@ class AnalysisCache:
                         embedding=emb[i].astype(np.float32),
                         pose=Pose(yaw=float(poses[i, 0]), pitch=float(poses[i, 1]), roll=float(poses[i, 2])),
                         landmarks=lms[i].astype(np.float32),
+                        det_score=float(det[i, 0]),
+                        face_size=float(det[i, 1]),
                     )
                     if deltas is None:
                         self._real[str(key)] = record

@@ -27,13 +27,15 @@ from typing import Any, Protocol
 import numpy as np
 
 from clients.datasets import Dataset, DatasetImage
-from clients.evaluation.analysis import AnalysisCache, ViewRecord
+from clients.evaluation.analysis import AnalysisCache, ViewRecord, record_context
 from clients.evaluation.metrics import (
     MoveSummary,
+    OpenSet,
     Outcome,
     accuracy,
     gap_closure,
     move_summary,
+    open_set,
     oracle_correct,
     percent,
 )
@@ -47,11 +49,18 @@ from service.active import (
     Decision,
     Identity,
     Observation,
+    PolicyConfig,
     ViewScore,
     delta_key,
-    get_policy,
+    policy_from_config,
 )
-from service.next_move import CANDIDATES_PER_VIEW
+from service.calibration import load_model
+from service.config import Settings
+from service.enrollment import ViewAugmenter
+from service.next_move import calibrated_options, session_defaults
+from service.recognition import Recognizer
+from service.vision.pipeline import VisionPipeline
+from service.vision.pose import HeadPoseEstimator
 
 __all__ = [
     "DEFAULT_POLICIES",
@@ -141,11 +150,14 @@ class EvalConfig:
         theta: the policies' step θ (degrees of observed yaw).
         threshold: recognition threshold on the L2 distance (FRC = 1 - d / threshold).
         steps: the N (max moves) values to evaluate.
-        top_k: persons listed per view (None = every enrolled person), which the fusion options
-            compare across views; default: what ``/v1/next-move`` keeps, so both paths fuse alike.
+        settings: the service settings whose session defaults (fusion, stop rule, ``unknown_below``,
+            target FAR, confidence model) the episodes use, exactly as ``/v1/next-move`` would;
+            None = read from the environment like the service.
         threads: worker threads of the precomputation.
         policies: the main table's policies.
         variants: extra configurations (options of ``synthesis``), reported in their own table.
+        tradeoff: ``unknown_below`` values (the settled stop rule's knob) at which every moving policy
+            is also run, for the accuracy-vs-moves curves.
         synth_views: ``static+synthetic``'s k (views at ±θ … ±kθ).
         by_yaw_steps: the N at which accuracy by start yaw is reported per policy.
     """
@@ -153,26 +165,62 @@ class EvalConfig:
     theta: float
     threshold: float = SFACE_L2_THRESHOLD
     steps: tuple[int, ...] = DEFAULT_STEPS
-    top_k: int | None = CANDIDATES_PER_VIEW
+    settings: Settings | None = None
     threads: int = 2
     policies: tuple[PolicySpec, ...] = DEFAULT_POLICIES
     variants: tuple[PolicySpec, ...] = ()
     synth_views: int = 4
     by_yaw_steps: int = 2
+    tradeoff: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.steps or any(n < 1 for n in self.steps):
             raise ValueError(f"steps must be positive move counts, got {self.steps!r}")
-        if self.top_k is not None and self.top_k < 1:
-            raise ValueError(f"top_k must be >= 1 or None, got {self.top_k!r}")
         object.__setattr__(self, "steps", tuple(sorted(set(self.steps))))
 
     @property
     def max_steps(self) -> int:
         return max(self.steps)
 
+    @property
+    def service_settings(self) -> Settings:
+        return self.settings if self.settings is not None else Settings()
+
+    def enrollment_views(self, pipeline: VisionPipeline) -> ViewAugmenter:
+        """The service's pose-augmented enrollment under these settings (``enrollment_view_*``)."""
+        pose = pipeline.pose if isinstance(pipeline.pose, HeadPoseEstimator) else None
+        return ViewAugmenter.from_settings(self.service_settings, pose_estimator=pose)
+
+    def recognizer(self, *, pipeline: VisionPipeline, gallery: Gallery) -> Recognizer:
+        """The service's scorer over ``gallery``, configured as the service would configure it."""
+        settings = self.service_settings
+        return Recognizer(
+            pipeline=pipeline,
+            gallery=gallery,
+            threshold=self.threshold,
+            model=load_model(settings.confidence_model_path),
+            target_far=settings.target_far,
+        )
+
+    def policy_options(self, recognizer: Recognizer, spec: PolicySpec) -> dict[str, Any]:
+        """A session's options as ``/v1/next-move`` builds them, with ``spec``'s overrides."""
+        options = session_defaults(self.service_settings)
+        options.update(spec.option_dict())
+        options.update(calibrated_options(recognizer))
+        options.update(theta=self.theta)
+        return options
+
+    def tradeoff_specs(self) -> tuple[PolicySpec, ...]:
+        """Every moving policy once per ``tradeoff`` value (labelled ``"<label> u=<value>"``)."""
+        return tuple(
+            PolicySpec(f"{spec.label} u={u:g}", spec.name, (*spec.options, ("unknown_below", u)))
+            for spec in self.policies
+            if spec.uses_steps
+            for u in self.tradeoff
+        )
+
     def all_specs(self) -> tuple[PolicySpec, ...]:
-        return self.policies + self.variants
+        return self.policies + self.variants + self.tradeoff_specs()
 
 
 # --- gallery and scorer ---------------------------------------------------------------------------
@@ -191,13 +239,21 @@ class EnrolledGallery:
     def persons(self) -> int:
         return len(self.identity_of)
 
+    @property
+    def enrolled_identities(self) -> frozenset[str]:
+        return frozenset(self.identity_of.values())
+
     def close(self) -> None:
         self.gallery.close()
 
 
-def enroll(images: Sequence[DatasetImage], cache: AnalysisCache) -> EnrolledGallery:
+def enroll(
+    images: Sequence[DatasetImage], cache: AnalysisCache, *, views: ViewAugmenter | None = None
+) -> EnrolledGallery:
     """Enroll ``images`` (their real embeddings) into a fresh in-memory gallery, one person per identity.
 
+    With ``views`` (the service's pose-augmented enrollment, ``ViewAugmenter.from_settings``), each image
+    also gets the synthetic samples ``POST /v1/persons/{id}/faces`` would store, rendered by the same code.
     Images without a detected face are skipped (and listed); a person all of whose images lack a face is
     still created, so its queries count as errors instead of silently disappearing.
     """
@@ -218,13 +274,20 @@ def enroll(images: Sequence[DatasetImage], cache: AnalysisCache) -> EnrolledGall
         if not record.found:
             without.append(img)
             continue
-        gallery.add_face(
+        sample = gallery.add_face(
             person_id=person_of[img.identity],
             embedding=record.embedding,
             pose=record.pose,
             image_digest=_NO_IMAGE_DIGEST,
         )
         faces += 1
+        if views is not None:
+            pixels = cache.read_pixels(img)
+            # The largest face, as the cache's record is (enrollment itself insists on exactly one).
+            face = cache.pipeline.analyze(pixels).faces[0]
+            gallery.add_synthetic_faces(
+                source_face_id=sample.id, views=views.render(cache.pipeline, pixels, face)
+            )
     if without:
         logger.warning("%d gallery images show no face and were not enrolled", len(without))
     return EnrolledGallery(gallery=gallery, identity_of=identity_of, faces=faces, without_face=tuple(without))
@@ -233,30 +296,26 @@ def enroll(images: Sequence[DatasetImage], cache: AnalysisCache) -> EnrolledGall
 class CachedScorer:
     """A :class:`clients.simulator.FrameScorer` over an :class:`AnalysisCache` and an enrolled gallery.
 
-    Each view is searched once (memoised): the top-k persons become a :class:`ViewScore` with FRCs from
-    ``threshold``. A synthesized view the synthesizer refused scores as "no candidate" (FRC 0), so it
-    never looks better than a real frame.
+    Scoring is the service's own (:class:`service.recognition.Recognizer` over the enrolled gallery:
+    same search, FRC, calibrated confidence and operating point); this class only memoises each view's
+    result. A synthesized view the synthesizer refused scores as "no candidate" (FRC 0), so it never
+    looks better than a real frame.
 
     Usage::
 
-        scorer = CachedScorer(cache=cache, enrolled=enrolled, threshold=1.128)
+        scorer = CachedScorer(cache=cache, enrolled=enrolled, recognizer=recognizer)
         episode = run_episode(policy, VirtualRobot(dataset, start=query), scorer)
     """
 
-    def __init__(
-        self, *, cache: AnalysisCache, enrolled: EnrolledGallery, threshold: float, top_k: int | None = None
-    ) -> None:
-        if threshold <= 0:
-            raise ValueError(f"threshold must be positive, got {threshold!r}")
+    def __init__(self, *, cache: AnalysisCache, enrolled: EnrolledGallery, recognizer: Recognizer) -> None:
         self._cache = cache
         self._enrolled = enrolled
-        self._threshold = threshold
-        self._k = max(1, min(top_k or enrolled.persons, enrolled.persons))
+        self.recognizer = recognizer
         self._scores: dict[tuple[str, float | None], ViewScore] = {}
 
     @property
     def threshold(self) -> float:
-        return self._threshold
+        return self.recognizer.threshold
 
     def cache_key(self, image: DatasetImage) -> str:
         return self._cache.key(image)
@@ -265,13 +324,21 @@ class CachedScorer:
         """The dataset identity of a decision's gallery identity."""
         return None if identity is None else self._enrolled.identity_of.get(identity.person_id)
 
-    def _score(self, record: ViewRecord) -> ViewScore:
-        if not record.found or self._enrolled.faces == 0:
-            return ViewScore()
-        matches = self._enrolled.gallery.search_persons(embeddings=record.embedding[np.newaxis], k=self._k)[0]
-        return ViewScore.from_distances(
-            ((m.person_id, m.name, m.distance) for m in matches), threshold=self._threshold
+    def is_enrolled(self, identity: str) -> bool:
+        """Whether the dataset identity has a person in the gallery (False: a stranger)."""
+        return identity in self._enrolled.enrolled_identities
+
+    def _score_batch(self, records: Sequence[ViewRecord]) -> list[ViewScore]:
+        if not records or self._enrolled.faces == 0:
+            return [ViewScore() for _ in records]
+        return self.recognizer.score(
+            np.stack([r.embedding for r in records]), [record_context(r) for r in records]
         )
+
+    def _score(self, record: ViewRecord) -> ViewScore:
+        if not record.found:
+            return ViewScore()
+        return self._score_batch([record])[0]
 
     def prime(self, images: Sequence[DatasetImage]) -> int:
         """Search every view the cache holds for ``images`` in one batch; returns the views searched.
@@ -288,17 +355,13 @@ class CachedScorer:
                     continue
                 if delta is None and not record.found:
                     continue  # real frame without a face: real_score answers None
-                if not record.found or self._enrolled.faces == 0:
+                if not record.found:
                     self._scores[key] = ViewScore()
                 else:
                     pending.append((key, record))
         if pending:
-            batch = np.stack([r.embedding for _, r in pending])
-            results = self._enrolled.gallery.search_persons(embeddings=batch, k=self._k)
-            for (key, _), matches in zip(pending, results, strict=True):
-                self._scores[key] = ViewScore.from_distances(
-                    ((m.person_id, m.name, m.distance) for m in matches), threshold=self._threshold
-                )
+            for (key, _), score in zip(pending, self._score_batch([r for _, r in pending]), strict=True):
+                self._scores[key] = score
         return len(pending)
 
     def real_score(self, image: DatasetImage) -> ViewScore | None:
@@ -329,11 +392,11 @@ class CachedScorer:
         return out
 
     def judge(self, score: ViewScore | None, identity: str) -> tuple[bool, bool]:
-        """(correct within the threshold, correct as nearest identity) for one view's scores."""
+        """(named right at the operating point, correct as nearest identity) for one view's scores."""
         if score is None or score.best is None:
             return False, False
         closed = self._enrolled.identity_of.get(score.best.person_id) == identity
-        return closed and score.frc > 0.0, closed
+        return closed and self.recognizer.named(score) is not None, closed
 
     def judge_decision(self, decision: Decision, identity: str) -> tuple[bool, bool]:
         closed = decision.identity is not None and self.identity_of(decision.identity) == identity
@@ -385,7 +448,12 @@ def _needs(config: EvalConfig) -> tuple[bool, bool, bool]:
 
 
 def prepare(
-    dataset: Dataset, splits: Sequence[Split], caches: Mapping[float, AnalysisCache], config: EvalConfig
+    dataset: Dataset,
+    splits: Sequence[Split],
+    caches: Mapping[float, AnalysisCache],
+    config: EvalConfig,
+    *,
+    gallery_cache: AnalysisCache | None = None,
 ) -> None:
     """Compute every record the splits' episodes will read, in bulk (the run's slow part).
 
@@ -396,9 +464,14 @@ def prepare(
     moving, multi, frontal = _needs(config)
     theta = config.theta
     reach = _reach(dataset, config)
+    if gallery_cache is not None:
+        gallery_cache.precompute([img for s in splits for img in s.gallery], threads=config.threads)
+        gallery_cache.save()
     for scale in sorted({s.protocol.query_scale for s in splits} | {1.0}, reverse=True):
         cache = caches[scale]
-        gallery_images = [img for s in splits for img in s.gallery] if scale == 1.0 else []
+        gallery_images = (
+            [img for s in splits for img in s.gallery] if scale == 1.0 and gallery_cache is None else []
+        )
         scaled = [s for s in splits if s.protocol.query_scale == scale]
         queries = list(dict.fromkeys(q for s in scaled for q in s.queries))
         rows = _reachable_row_images(dataset, queries, reach)
@@ -429,6 +502,7 @@ class PolicyRow:
     reasons: Mapping[str, int]
     by_start_yaw: Mapping[float, float]
     gap_closure: Mapping[int, float | None]
+    open_set: OpenSet
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -446,6 +520,13 @@ class PolicyRow:
             "away_from_frontal_pct": self.moves.away_pct,
             "reasons": dict(self.reasons),
             "accuracy_by_start_yaw": {f"{y:g}": a for y, a in self.by_start_yaw.items()},
+            "open_set": {
+                "enrolled_queries": self.open_set.enrolled,
+                "stranger_queries": self.open_set.strangers,
+                "enrolled_named_right": self.open_set.enrolled_named_right,
+                "strangers_named": self.open_set.strangers_named,
+                "enrolled_named_wrong": self.open_set.enrolled_named_wrong,
+            },
         }
 
 
@@ -528,6 +609,8 @@ class ProtocolResult:
     seconds: float
     notes: tuple[str, ...] = field(default=())
     synth_views: tuple[SynthRow, ...] = field(default=())
+    #: the moving policies at several ``unknown_below`` settings (the stop rule's knob), every N.
+    tradeoff_rows: tuple[PolicyRow, ...] = field(default=())
 
     def row(self, label: str, steps: int | None) -> PolicyRow | None:
         """The row of ``label`` at ``steps`` (an N-independent policy matches any ``steps``)."""
@@ -557,6 +640,7 @@ class ProtocolResult:
             "oracle_closed_set": {str(n): a for n, a in self.oracle_closed_set.items()},
             "policies": [r.to_dict() for r in self.rows],
             "synthesis_variants": [r.to_dict() for r in self.variant_rows],
+            "stop_rule_tradeoff": [r.to_dict() for r in self.tradeoff_rows],
             "static_per_yaw": [r.to_dict() for r in self.per_yaw],
             "synthesized_views": [r.to_dict() for r in self.synth_views],
             "seconds": self.seconds,
@@ -594,11 +678,11 @@ class InProcessBackend:
     """
 
     def __init__(
-        self, *, dataset: Dataset, scorer: CachedScorer, enrolled: EnrolledGallery, theta: float
+        self, *, dataset: Dataset, scorer: CachedScorer, enrolled: EnrolledGallery, config: EvalConfig
     ) -> None:
         self._dataset = dataset
         self._scorer = scorer
-        self._theta = theta
+        self._config = config
         self._key = scorer.cache_key
         self.gallery_persons = enrolled.persons
         self.gallery_faces = enrolled.faces
@@ -611,7 +695,9 @@ class InProcessBackend:
         return None
 
     def run(self, spec: PolicySpec, max_steps: int, query: DatasetImage) -> Outcome:
-        policy = get_policy(spec.name, theta=self._theta, max_steps=max_steps, **spec.option_dict())
+        options = self._config.policy_options(self._scorer.recognizer, spec)
+        options["max_steps"] = max_steps
+        policy = policy_from_config(spec.name, PolicyConfig.from_dict(options))
         robot = VirtualRobot(self._dataset, start=query)
         episode = run_episode(policy, robot, self._scorer, seed=seed_for(self._key(query)))
         correct, closed = self._scorer.judge_decision(episode.final, query.identity)
@@ -623,6 +709,8 @@ class InProcessBackend:
             moves=episode.state.moves,
             path_yaws=tuple(img.yaw_deg for img in robot.history),
             reason=episode.final.reason.value,
+            enrolled=self._scorer.is_enrolled(query.identity),
+            named=episode.final.recognized,
         )
 
 
@@ -652,17 +740,28 @@ def _by_yaw(outcomes: Sequence[Outcome]) -> dict[float, float]:
 
 
 def evaluate_split(
-    dataset: Dataset, split: Split, caches: Mapping[float, AnalysisCache], config: EvalConfig
+    dataset: Dataset,
+    split: Split,
+    caches: Mapping[float, AnalysisCache],
+    config: EvalConfig,
+    *,
+    gallery_cache: AnalysisCache | None = None,
 ) -> ProtocolResult:
-    """Enroll the split's gallery in memory and evaluate it in-process (see :func:`evaluate_backend`)."""
-    enrolled = enroll(split.gallery, caches[1.0])
+    """Enroll the split's gallery in memory and evaluate it in-process (see :func:`evaluate_backend`).
+
+    Queries read ``caches[split.protocol.query_scale]``; the gallery reads ``gallery_cache`` (default
+    ``caches[1.0]``): a degraded run keeps the clean enrolment photos.
+    """
+    gallery_source = gallery_cache or caches[1.0]
+    enrolled = enroll(split.gallery, gallery_source, views=config.enrollment_views(gallery_source.pipeline))
     try:
         cache = caches[split.protocol.query_scale]
-        scorer = CachedScorer(cache=cache, enrolled=enrolled, threshold=config.threshold, top_k=config.top_k)
+        recognizer = config.recognizer(pipeline=cache.pipeline, gallery=enrolled.gallery)
+        scorer = CachedScorer(cache=cache, enrolled=enrolled, recognizer=recognizer)
         scorer.prime(
             [*split.queries, *_reachable_row_images(dataset, split.queries, _reach(dataset, config))]
         )
-        backend = InProcessBackend(dataset=dataset, scorer=scorer, enrolled=enrolled, theta=config.theta)
+        backend = InProcessBackend(dataset=dataset, scorer=scorer, enrolled=enrolled, config=config)
         result = evaluate_backend(dataset, split, backend, config)
         if not _needs(config)[0]:
             return result  # no synthesis policy: its views were not computed, and are not wanted
@@ -711,6 +810,7 @@ def evaluate_backend(
 
     rows = rows_of(config.policies)
     variant_rows = rows_of(config.variants)
+    tradeoff_rows = rows_of(config.tradeoff_specs())
     # The per-yaw table and detection rate come from the static episodes (one frame each).
     static = outcomes.get(("static", None))
     if static is None:
@@ -726,6 +826,7 @@ def evaluate_backend(
         oracle_closed_set=oracle_closed,
         rows=rows,
         variant_rows=variant_rows,
+        tradeoff_rows=tradeoff_rows,
         per_yaw=_per_yaw(static, yaw_oracle, levels),
         seconds=time.perf_counter() - started,
         notes=tuple(notes),
@@ -760,6 +861,7 @@ def _row(
         reasons=dict(sorted(Counter(o.reason for o in outcomes).items())),
         by_start_yaw=_by_yaw(outcomes),
         gap_closure={m: gap_closure(active=acc, static=oracle[0], oracle=oracle[m]) for m in closure_at},
+        open_set=open_set(outcomes),
     )
 
 

@@ -13,6 +13,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 
 __all__ = [
+    "CandidatePublic",
     "ErrorBody",
     "ErrorResponse",
     "FacePublic",
@@ -20,6 +21,7 @@ __all__ = [
     "HealthPublic",
     "IdentityPublic",
     "NextMoveResponse",
+    "OperatingPointPublic",
     "PersonCreate",
     "PersonPublic",
     "PersonUpdate",
@@ -36,6 +38,14 @@ __all__ = [
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="ignore", frozen=True)
+
+
+class CandidatePublic(_Model):
+    person_id: str
+    name: str
+    distance: float = Field(description="L2 distance to this person's nearest enrolled sample.")
+    frc: float = Field(description="The paper's 1 - distance / threshold, clamped to [0, 1].")
+    confidence: float = Field(description="Calibrated probability that this person is the face's identity.")
 
 
 class ErrorBody(_Model):
@@ -59,6 +69,14 @@ class FacePublic(_Model):
     created_at: datetime
     box: list[float] | None = Field(default=None, description="[x, y, w, h] in the enrolled image.")
     score: float | None = None
+    synthetic: bool = Field(default=False, description="A view rendered from the sample `source_face_id`.")
+    source_face_id: str | None = None
+    view_delta: list[float] | None = Field(
+        default=None, description="[yaw, pitch] change (degrees) a synthetic sample was rendered at."
+    )
+    synthetic_samples: int | None = Field(
+        default=None, description="On enrollment: how many synthetic samples were rendered from this one."
+    )
 
 
 class FacesPublic(_Model):
@@ -84,9 +102,17 @@ class NextMoveResponse(_Model):
     )
     done: bool
     identity: IdentityPublic | None = Field(
-        description="Best REAL frame's identity so far (never a synthetic)."
+        description="The person the session names (from REAL frames only); null while, or when, unknown."
     )
-    frc: float
+    frc: float = Field(description="The paper's FRC of the answer's best real view.")
+    confidence: float | None = Field(
+        default=None, description="Calibrated P(best person right), pooled over the session's real views."
+    )
+    candidates: list[CandidatePublic] | None = Field(
+        default=None,
+        description="The session's k most likely persons (pooled confidence), even when identity is null.",
+    )
+    operating_point: OperatingPointPublic | None = None
     distance: float | None
     step: int = Field(description="Moves made so far.")
     reason: str
@@ -100,6 +126,13 @@ class NextMoveResponse(_Model):
     timings_ms: dict[str, float]
 
 
+class OperatingPointPublic(_Model):
+    target_far: float = Field(
+        description="Share of strangers the service accepts to name (ACTIVEFACE_TARGET_FAR)."
+    )
+    min_confidence: float = Field(description="A face is named only when its confidence is at least this.")
+
+
 class PersonCreate(_Model):
     name: str
     metadata: dict[str, Any] | None = None
@@ -111,7 +144,10 @@ class PersonPublic(_Model):
     id: str
     created_at: datetime
     updated_at: datetime
-    face_count: int
+    face_count: int = Field(description="Enrolled (real) samples.")
+    synthetic_face_count: int = Field(
+        default=0, description="Synthetic samples: views rendered from the enrolled images at other poses."
+    )
 
 
 class PersonUpdate(_Model):
@@ -136,6 +172,9 @@ class RecognizeResponse(_Model):
     faces: list[RecognizedFacePublic]
     image_size: list[int] = Field(description="[width, height]")
     threshold: float
+    operating_point: OperatingPointPublic | None = Field(
+        default=None, description="When a face is named (null only from a server older than the calibration)."
+    )
     timings_ms: dict[str, float]
 
 
@@ -144,9 +183,17 @@ class RecognizedFacePublic(_Model):
     landmarks: list[list[float]] = Field(description="5 × [x, y]: eyes, nose tip, mouth corners.")
     score: float = Field(description="Detection score.")
     pose: PosePublic
-    identity: IdentityPublic | None
+    identity: IdentityPublic | None = Field(
+        description="The named person; null when the confidence is below the operating point (unknown)."
+    )
     distance: float | None = Field(description="L2 distance to the nearest enrolled sample (unit vectors).")
-    frc: float = Field(description="1 - distance / threshold, clamped to [0, 1]; 0 when unknown.")
+    frc: float = Field(description="1 - distance / threshold, clamped to [0, 1] (the paper's number).")
+    confidence: float | None = Field(
+        default=None, description="Calibrated P(nearest person right); 0 with an empty gallery."
+    )
+    candidates: list[CandidatePublic] | None = Field(
+        default=None, description="The k nearest persons, nearest first, listed even when identity is null."
+    )
 
 
 class SessionPublic(_Model):
@@ -179,6 +226,9 @@ class SynthesizedViewPublic(_Model):
     identity: IdentityPublic | None = None
     distance: float | None = None
     frc: float | None = Field(default=None, description="Present when recognize=true.")
+    confidence: float | None = Field(
+        default=None, description="Calibrated probability that the nearest person is right (recognize=true)."
+    )
 
 
 class ViewFRCPublic(_Model):
@@ -186,6 +236,7 @@ class ViewFRCPublic(_Model):
     frc: float
 
 
+CandidatePublic.model_rebuild()
 ErrorBody.model_rebuild()
 ErrorResponse.model_rebuild()
 FacePublic.model_rebuild()
@@ -193,6 +244,7 @@ FacesPublic.model_rebuild()
 HealthPublic.model_rebuild()
 IdentityPublic.model_rebuild()
 NextMoveResponse.model_rebuild()
+OperatingPointPublic.model_rebuild()
 PersonCreate.model_rebuild()
 PersonPublic.model_rebuild()
 PersonUpdate.model_rebuild()
