@@ -38,20 +38,17 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from clients.datasets import DatasetImage, load_dataset  # noqa: E402
-from clients.evaluation.degradations import DEGRADATIONS  # noqa: E402
-from clients.evaluation.protocols import PROTOCOLS, select  # noqa: E402
-from common.recognition import SFACE_L2_THRESHOLD  # noqa: E402
-from gallery.store.sqlite import SqliteStore  # noqa: E402
-from service.config import Settings  # noqa: E402
-from service.core import build_pipeline  # noqa: E402
-from service.enrollment import ViewAugmenter  # noqa: E402
-from service.vision.pipeline import VisionPipeline  # noqa: E402
-from service.vision.pose import HeadPoseEstimator  # noqa: E402
-from service.vision.synthesis import ViewSynthesizer  # noqa: E402
+from clients.datasets import DatasetImage, load_dataset
+from clients.evaluation.degradations import DEGRADATIONS
+from clients.evaluation.protocols import PROTOCOLS, select
+from common.recognition import SFACE_L2_THRESHOLD
+from gallery.store.sqlite import SqliteStore
+from service.config import Settings
+from service.core import build_pipeline
+from service.enrollment import ViewAugmenter
+from service.vision.pipeline import VisionPipeline
+from service.vision.pose import HeadPoseEstimator
+from service.vision.synthesis import ViewSynthesizer
 
 ALL_YAWS = (
     -60.0,
@@ -315,6 +312,82 @@ def _wal_size(path: Path) -> int:
     return wal.stat().st_size if wal.exists() else 0
 
 
+# --- report ---------------------------------------------------------------------------------------------
+
+
+def pct(x: object) -> str:
+    return f"{100 * float(x):.1f}"  # type: ignore[arg-type]
+
+
+def print_report(
+    results: list[dict[str, object]],
+    chosen: dict[str, object],
+    baseline: dict[str, object],
+    degradations: list[str],
+    n_choose: int,
+    n_report: int,
+    n_b: int,
+    n_splits: int,
+    n_ids: int,
+) -> None:
+    strangers = n_ids - ENROLLED_PER_SPLIT
+    print(f"\nchoose: series 1 clean, {n_choose} queries; report: series 2, {n_report} queries ((b) = {n_b})")
+    print(f"open set: {n_splits} splits of {ENROLLED_PER_SPLIT} enrolled / {strangers} strangers, "
+          f"τ fit for ≤ {100 * TARGET_FAR:g} % strangers named on series 1")  # fmt: skip
+    print("\n| views | s1 closed | s1 open ENR | penalty | s2 (b) closed | s2 (d) closed "
+          "| s2 (d) ENR / strangers named | degraded (d) closed, min..mean | degraded ENR, min..mean "
+          "| helps everywhere |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|:---:|")
+    degraded = [n for n in degradations if n != "clean"]
+    for row in results:
+        closed = [float(row[f"{n}_closed_d"]) for n in degraded]  # type: ignore[arg-type]
+        enr = [float(row[f"{n}_enr"]) for n in degraded]  # type: ignore[arg-type]
+        spread = (
+            (f"{pct(min(closed))}..{pct(np.mean(closed))}", f"{pct(min(enr))}..{pct(np.mean(enr))}")
+            if degraded
+            else ("–", "–")
+        )
+        mark = "**" if row is chosen else ""
+        cells = [
+            f"{mark}{row['views']}{mark}",
+            pct(row["choose_closed"]),
+            pct(row["choose_open"]),
+            f"{row['penalty']:g}",
+            pct(row["clean_closed_b"]),
+            pct(row["clean_closed_d"]),
+            f"{pct(row['clean_enr'])} / {pct(row['clean_far'])}",
+            *spread,
+            "yes" if row["helps_everywhere"] else "no",
+        ]
+        print("| " + " | ".join(cells) + " |")
+    print("\nper degradation, series 2 (d): closed % / ENR % / strangers named %, frontal only → chosen")
+    print(f"\n| degradation | frontal only | {chosen['views']} |\n|---|---:|---:|")
+    for n in degradations:
+        cells = [
+            f"{pct(r[f'{n}_closed_d'])} / {pct(r[f'{n}_enr'])} / {pct(r[f'{n}_far'])}"
+            for r in (baseline, chosen)
+        ]
+        print(f"| {n} | {cells[0]} | {cells[1]} |")
+
+
+def print_cost(cost: dict[str, float], views: ViewSet, images: int, threads: int) -> None:
+    print(f"\nenrollment cost ({views.label}, {images} images × 3, threads={threads}):")
+    print("\n| | real only | + views | ratio |\n|---|---:|---:|---:|")
+    rows = (
+        ("ms per enrolled image, median", "ms_real_median", "ms_augmented_median", ".1f"),
+        ("ms per enrolled image, mean", "ms_real_mean", "ms_augmented_mean", ".1f"),
+        ("vector bytes per person (index)", "vector_bytes_per_person_real",
+         "vector_bytes_per_person_augmented", ".0f"),
+        ("SQLite bytes per person (no image stored)", "sqlite_bytes_per_person_real",
+         "sqlite_bytes_per_person_augmented", ".0f"),
+    )  # fmt: skip
+    for label, real, augmented, fmt in rows:
+        print(
+            f"| {label} | {cost[real]:{fmt}} | {cost[augmented]:{fmt}} | {cost[augmented] / cost[real]:.2f} |"
+        )
+    print(f"\nviews rendered per image: {cost['views_per_image']:.2f}")
+
+
 # --- main -------------------------------------------------------------------------------------------------
 
 
@@ -325,7 +398,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--splits", type=int, default=20)
     parser.add_argument("--degradations", default=",".join(DEGRADATIONS))
     parser.add_argument("--json", type=Path, default=None)
-    parser.add_argument("--cache", type=Path, default=REPO / "out" / "cache" / "enrollment_views")
+    parser.add_argument("--cache", type=Path, default=Path("out/cache/enrollment_views"))
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
 
@@ -348,8 +421,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.perf_counter()
     enrolled = enroll_all(pipeline, gallery_images)
     ids = np.array([e.identity for e in enrolled])
-    print(f"enrolled {len(enrolled)} identities with every candidate view in {time.perf_counter() - t0:.1f} s",
-          file=sys.stderr)  # fmt: skip
+    elapsed = time.perf_counter() - t0
+    print(
+        f"enrolled {len(enrolled)} identities with every candidate view in {elapsed:.1f} s", file=sys.stderr
+    )
     choose_q = embed_queries(pipeline, choose_images, "clean", args.cache)
     choose_labels = np.array([i.identity for i in choose_images])
     degradations = [d for d in args.degradations.split(",") if d]
@@ -405,49 +480,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     chosen = max(results, key=lambda r: (r["choose_open"], r["choose_closed"]))  # type: ignore[arg-type, return-value]
 
-    pct = lambda x: f"{100 * float(x):.1f}"  # noqa: E731
-    print(f"\nchoose: series 1 clean, {len(choose_images)} queries; report: series 2, {len(report_images)} "
-          f"queries ((b) = {int(b_rows.sum())}); open set: {args.splits} splits of {ENROLLED_PER_SPLIT} enrolled / "
-          f"{len(ids) - ENROLLED_PER_SPLIT} strangers, τ fit for ≤ {100 * TARGET_FAR:g} % strangers named on series 1")  # fmt: skip
-    print("\n| views | s1 closed | s1 open ENR | penalty | s2 (b) closed | s2 (d) closed | s2 (d) ENR / strangers named | "
-          "degraded (d) closed, min..mean | degraded ENR, min..mean | helps everywhere |")  # fmt: skip
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|:---:|")
-    for row in results:
-        degraded = [n for n in degradations if n != "clean"]
-        closed = [float(row[f"{n}_closed_d"]) for n in degraded]  # type: ignore[arg-type]
-        enr = [float(row[f"{n}_enr"]) for n in degraded]  # type: ignore[arg-type]
-        mark = "**" if row is chosen else ""
-        print(f"| {mark}{row['views']}{mark} | {pct(row['choose_closed'])} | {pct(row['choose_open'])} | "
-              f"{row['penalty']:g} | {pct(row['clean_closed_b'])} | {pct(row['clean_closed_d'])} | "
-              f"{pct(row['clean_enr'])} / {pct(row['clean_far'])} | "
-              f"{pct(min(closed)) if closed else '–'}..{pct(np.mean(closed)) if closed else '–'} | "
-              f"{pct(min(enr)) if enr else '–'}..{pct(np.mean(enr)) if enr else '–'} | "
-              f"{'yes' if row['helps_everywhere'] else 'no'} |")  # fmt: skip
-
-    print("\nper degradation, series 2 (d): closed % / ENR % / strangers named %, frontal only → chosen")
-    print("\n| degradation | frontal only | " + chosen["views"] + " |")  # type: ignore[operator]
-    print("|---|---:|---:|")
-    for n in degradations:
-        print(f"| {n} | {pct(baseline[f'{n}_closed_d'])} / {pct(baseline[f'{n}_enr'])} / {pct(baseline[f'{n}_far'])} | "
-              f"{pct(chosen[f'{n}_closed_d'])} / {pct(chosen[f'{n}_enr'])} / {pct(chosen[f'{n}_far'])} |")  # fmt: skip
-
-    chosen_set = ViewSet(yaws=tuple(chosen["yaws"]), pitches=tuple(chosen["pitches"]), symmetry=bool(chosen["symmetry"]))  # type: ignore[arg-type]  # fmt: skip
-    cost = enrollment_cost(pipeline, gallery_images, chosen_set)
-    print(
-        f"\nenrollment cost ({chosen_set.label}, {len(gallery_images)} images × 3, threads={args.threads}):"
+    print_report(results, chosen, baseline, degradations, len(choose_images), len(report_images),
+                 int(b_rows.sum()), args.splits, len(ids))  # fmt: skip
+    chosen_set = ViewSet(
+        yaws=tuple(chosen["yaws"]),  # type: ignore[arg-type]
+        pitches=tuple(chosen["pitches"]),  # type: ignore[arg-type]
+        symmetry=bool(chosen["symmetry"]),
     )
-    print("\n| | real only | + views | ratio |\n|---|---:|---:|---:|")
-    print(f"| ms per enrolled image, median | {cost['ms_real_median']:.1f} | {cost['ms_augmented_median']:.1f} | "
-          f"{cost['ms_augmented_median'] / cost['ms_real_median']:.2f} |")  # fmt: skip
-    print(f"| ms per enrolled image, mean | {cost['ms_real_mean']:.1f} | {cost['ms_augmented_mean']:.1f} | "
-          f"{cost['ms_augmented_mean'] / cost['ms_real_mean']:.2f} |")  # fmt: skip
-    print(f"| vector bytes per person (index) | {cost['vector_bytes_per_person_real']:.0f} | "
-          f"{cost['vector_bytes_per_person_augmented']:.0f} | "
-          f"{cost['vector_bytes_per_person_augmented'] / cost['vector_bytes_per_person_real']:.2f} |")  # fmt: skip
-    print(f"| SQLite bytes per person (no image stored) | {cost['sqlite_bytes_per_person_real']:.0f} | "
-          f"{cost['sqlite_bytes_per_person_augmented']:.0f} | "
-          f"{cost['sqlite_bytes_per_person_augmented'] / cost['sqlite_bytes_per_person_real']:.2f} |")  # fmt: skip
-    print(f"\nviews rendered per image: {cost['views_per_image']:.2f}")
+    cost = enrollment_cost(pipeline, gallery_images, chosen_set)
+    print_cost(cost, chosen_set, len(gallery_images), args.threads)
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"results": results, "chosen": chosen["views"], "cost": cost},

@@ -138,6 +138,7 @@ def build_core(
         threshold=settings.recognition_threshold,
         model=load_model(settings.confidence_model_path),
         target_far=settings.target_far,
+        synthetic_penalty=settings.enrollment_view_penalty,
     )
     logger.info("gallery open: %d faces", gallery.count_faces())  # the URL may hold credentials
     sessions = open_session_store(

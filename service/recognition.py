@@ -121,9 +121,13 @@ class Recognizer:
         threshold: float,
         model: ConfidenceModel,
         target_far: float,
+        synthetic_penalty: float = 0.0,
     ) -> None:
         if threshold <= 0:
             raise ValueError("threshold must be positive")
+        if synthetic_penalty < 0:
+            raise ValueError("synthetic_penalty must be >= 0")
+        self.synthetic_penalty = synthetic_penalty
         self.pipeline = pipeline
         self.gallery = gallery
         self.threshold = threshold
@@ -144,15 +148,19 @@ class Recognizer:
         )
         out = []
         for matches, ctx in zip(rows, contexts, strict=True):
-            distances = [m.distance for m in matches]
-            confidences = self.model.confidences(distances, ctx) if matches else []
-            out.append(
-                ViewScore.from_distances(
-                    ((m.person_id, m.name, m.distance) for m in matches),
-                    threshold=self.threshold,
-                    confidences=confidences,
-                )
+            # A match on a synthetic sample (a rendered view, pose-augmented enrollment) is weaker
+            # evidence: it counts synthetic_penalty further away, for FRC and confidence alike. Each
+            # person's best match is known, not its best real one, so a person whose photo is within the
+            # penalty of its view ranks by the penalised view (slightly pessimistic, never optimistic).
+            scored = sorted(
+                (
+                    (m.person_id, m.name, m.distance + (self.synthetic_penalty if m.synthetic else 0.0))
+                    for m in matches
+                ),
+                key=lambda row: row[2],
             )
+            confidences = self.model.confidences([d for _, _, d in scored], ctx) if scored else []
+            out.append(ViewScore.from_distances(scored, threshold=self.threshold, confidences=confidences))
         return out
 
     def named(self, score: ViewScore) -> Identity | None:

@@ -200,6 +200,7 @@ class EvalConfig:
             threshold=self.threshold,
             model=load_model(settings.confidence_model_path),
             target_far=settings.target_far,
+            synthetic_penalty=settings.enrollment_view_penalty,
         )
 
     def policy_options(self, recognizer: Recognizer, spec: PolicySpec) -> dict[str, Any]:

@@ -118,3 +118,47 @@ def test_reembed_without_renderer_drops_views(store: GalleryStore, rng: np.rando
 
     assert (report.reembedded, report.synthetic, report.without_image) == (1, 0, ())
     assert store.count_faces(synthetic=True) == 0 and store.get_fingerprint() == "fake-v2"
+
+
+def test_recognizer_counts_a_synthetic_match_as_weaker(rng: np.random.Generator) -> None:
+    from gallery.store import MemoryStore
+    from service.calibration import FaceContext, load_model
+    from service.recognition import Recognizer
+
+    gallery = Gallery.open(store=MemoryStore(), embedder_fingerprint=FP, renderer_fingerprint=RENDERER)
+    query = unit_embedding(rng)
+    real = enroll(gallery, rng, faces=1)  # a photo of person A at distance ~0.30 from the query
+    gallery.add_face(person_id=real.person.id, **_kwargs(rng, near(rng, query, noise=0.3)))
+    other = enroll(gallery, rng, faces=1)  # person B only has a rendered view, a bit nearer (~0.25)
+    gallery.add_synthetic_faces(
+        source_face_id=other.faces[0].id, views=[view(near(rng, query, noise=0.25), 30)]
+    )
+    ctx = FaceContext(yaw=30.0, pitch=0.0, det_score=0.9, face_size=100.0)
+
+    def best(penalty: float) -> tuple[str | None, float]:
+        recognizer = Recognizer(
+            pipeline=None,  # type: ignore[arg-type]  # score() needs no model run
+            gallery=gallery,
+            threshold=1.128,
+            model=load_model(None),
+            target_far=0.01,
+            synthetic_penalty=penalty,
+        )
+        [score] = recognizer.score(query[np.newaxis], [ctx])
+        assert score.best is not None
+        return score.best.identity.person_id, score.best.distance
+
+    plain_id, plain_distance = best(0.0)
+    weighed_id, weighed_distance = best(0.2)
+
+    assert plain_id == other.person.id
+    assert weighed_id == real.person.id and weighed_distance == pytest.approx(
+        float(np.linalg.norm(gallery.list_faces(person_id=real.person.id)[1].embedding - query)), abs=1e-5
+    )
+    assert plain_distance < weighed_distance
+
+
+def _kwargs(rng: np.random.Generator, embedding: np.ndarray) -> dict[str, object]:
+    from tests.factories import face_kwargs
+
+    return face_kwargs(rng, embedding=embedding)
