@@ -90,10 +90,11 @@ class Settings(BaseSettings):
 
     # --- pose-augmented enrollment (issue 10) ---------------------------------------------------------
     # Each enrolled image is also rendered at these yaw changes (degrees; and at these pitch changes with
-    # yaw unchanged) and the views' embeddings are stored as synthetic samples of the person. Empty lists
-    # turn it off. Chosen by bench/enrollment_views.py on Pointing'04 series 1
-    # (docs/results/enrollment_views.md).
-    enrollment_view_yaws: list[float] = Field(default_factory=lambda: [-30.0, -15.0, 15.0, 30.0])
+    # yaw unchanged) and the views' embeddings are stored as synthetic samples of the person. Empty = off.
+    # Off by default: with the calibrated confidence at its operating point, no view set raised enrolled-
+    # named-right at the same strangers-named rate on Pointing'04 series 1 (bench/enrollment_views.py and
+    # the eval runs in docs/results/enrollment_views.md). The best set there: yaws ±10/20/30 + pitch ±10.
+    enrollment_view_yaws: list[float] = Field(default_factory=list)
     enrollment_view_pitches: list[float] = Field(default_factory=list)
     # Fill surface the source hid with its mirror image when rendering enrollment views.
     enrollment_view_symmetry: bool = False
@@ -101,7 +102,8 @@ class Settings(BaseSettings):
     enrollment_view_max_source_yaw: float = Field(75.0, gt=0.0, le=90.0)
     # A match on a synthetic sample counts as this much further away (L2) than it measured: more samples
     # per person mean more chances to match a stranger, so a rendered view is weaker evidence than a photo.
-    enrollment_view_penalty: float = Field(0.0, ge=0.0, le=1.0)
+    # 0.03 is the smallest penalty that kept strangers named at the unaugmented rate on series 1.
+    enrollment_view_penalty: float = Field(0.03, ge=0.0, le=1.0)
 
     # glibc malloc arenas for the server process (service.__main__.limit_malloc_arenas); 0 = glibc default.
     malloc_arenas: int = Field(2, ge=0, le=64)

@@ -77,8 +77,8 @@ def test_reembed_command_rebuilds_a_gallery_of_another_embedder(
     assert main(["reembed"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["reembedded"] == 1 and report["fingerprint"].startswith(pipeline.embedder.fingerprint)
-    # The synthetic samples are rendered again from the re-embedded image (default views: ±15/±30).
-    assert report["synthetic_samples"] == len(settings.enrollment_view_yaws)
+    # Synthetic samples are rendered again from the re-embedded image (none: views are off by default).
+    assert report["synthetic_samples"] == len(settings.enrollment_view_yaws) == 0
     reopened = build_core(settings, pipeline=pipeline)
     assert isinstance(reopened.gallery, Gallery) and reopened.gallery.count_faces(synthetic=False) == 1
     assert reopened.gallery.count_faces(synthetic=True) == report["synthetic_samples"]

@@ -20,6 +20,26 @@ from tests.conftest import fixture_image
 from tests.gallery.conftest import postgres_schema, postgres_url  # noqa: F401 (fixtures)
 
 FRONTAL = "person01146+0+0.jpg"
+# The views these tests enroll with (the service's default is off).
+VIEWS = {"enrollment_view_yaws": [-30.0, -15.0, 15.0, 30.0], "enrollment_view_pitches": [10.0]}
+
+
+@pytest.fixture
+def views_settings(settings: Settings) -> Settings:
+    return settings.model_copy(update=VIEWS)
+
+
+@pytest.fixture
+def views_core(views_settings: Settings, pipeline: VisionPipeline) -> Iterator[Core]:
+    built = build_core(views_settings, pipeline=pipeline)
+    yield built
+    built.close()
+
+
+@pytest.fixture
+def views_client(views_settings: Settings, views_core: Core) -> Iterator[TestClient]:
+    with TestClient(create_app(views_settings, core=views_core)) as test_client:
+        yield test_client
 
 
 def _enroll_http(client: TestClient, name: str, image: str) -> tuple[str, dict[str, object]]:
@@ -30,9 +50,11 @@ def _enroll_http(client: TestClient, name: str, image: str) -> tuple[str, dict[s
     return str(pid), response.json()
 
 
-def test_enrollment_adds_marked_synthetic_samples(client: TestClient, core: Core) -> None:
+def test_enrollment_adds_marked_synthetic_samples(views_client: TestClient, views_core: Core) -> None:
+    client, core = views_client, views_core
     pid, face = _enroll_http(client, "alice", FRONTAL)
-    wanted = len(core.settings.enrollment_view_yaws)
+    wanted = len(core.enrollment_views.deltas)
+    assert wanted == 5
 
     assert face["synthetic"] is False and face["synthetic_samples"] == wanted
     person = client.get(f"/v1/persons/{pid}").json()
@@ -43,7 +65,7 @@ def test_enrollment_adds_marked_synthetic_samples(client: TestClient, core: Core
     synthetic = [f for f in listed["items"] if f["synthetic"]]
     assert listed["total"] == 1 + wanted and len(synthetic) == wanted
     assert {f["source_face_id"] for f in synthetic} == {face["id"]}
-    assert sorted(f["view_delta"][0] for f in synthetic) == sorted(core.settings.enrollment_view_yaws)
+    assert sorted(tuple(f["view_delta"]) for f in synthetic) == sorted(core.enrollment_views.deltas)
     assert all(f["image_digest"] == face["image_digest"] for f in synthetic)
     # A view turned +30° has the source's yaw + 30 as its pose.
     turned = next(f for f in synthetic if f["view_delta"] == [30.0, 0.0])
@@ -66,7 +88,11 @@ def test_a_face_the_renderer_refuses_enrolls_with_its_real_sample(
 ) -> None:
     # A 45° face with views limited to sources within ±30°: the renderer refuses every view.
     settings = Settings(
-        data_dir=tmp_path / "d", model_cache_dir=model_cache, threads=1, enrollment_view_max_source_yaw=30.0
+        data_dir=tmp_path / "d",
+        model_cache_dir=model_cache,
+        threads=1,
+        enrollment_view_max_source_yaw=30.0,
+        **VIEWS,  # type: ignore[arg-type]
     )
     core = build_core(settings, pipeline=pipeline)
     try:
@@ -86,7 +112,13 @@ def durable_settings(request: pytest.FixtureRequest, tmp_path: Path, model_cache
     if request.param == "postgres":
         base: str = request.getfixturevalue("postgres_url")
         url = f"{base}?schema={request.getfixturevalue('postgres_schema')}"
-    yield Settings(data_dir=tmp_path / "d", model_cache_dir=model_cache, threads=1, gallery_url=url)
+    yield Settings(
+        data_dir=tmp_path / "d",
+        model_cache_dir=model_cache,
+        threads=1,
+        gallery_url=url,
+        **VIEWS,  # type: ignore[arg-type]
+    )
 
 
 def test_synthetic_samples_survive_a_restart(durable_settings: Settings, pipeline: VisionPipeline) -> None:
@@ -94,7 +126,7 @@ def test_synthetic_samples_survive_a_restart(durable_settings: Settings, pipelin
     person = first.gallery.create_person(name="carol")
     enrolled = enroll_face(first, person_id=person.id, data=fixture_image("person03146+0+0.jpg").read_bytes())
     ids = {f.id for f in enrolled.synthetic}
-    assert len(ids) == len(durable_settings.enrollment_view_yaws)
+    assert len(ids) == len(VIEWS["enrollment_view_yaws"]) + len(VIEWS["enrollment_view_pitches"])
     first.close()
 
     second = build_core(durable_settings, pipeline=pipeline)
@@ -109,7 +141,8 @@ def test_synthetic_samples_survive_a_restart(durable_settings: Settings, pipelin
         second.close()
 
 
-def test_reembed_rebuilds_views_with_the_configured_set(core: Core) -> None:
+def test_reembed_rebuilds_views_with_the_configured_set(views_core: Core) -> None:
+    core = views_core
     person = core.gallery.create_person(name="dave")
     enroll_face(core, person_id=person.id, data=fixture_image(FRONTAL).read_bytes())
     narrower = ViewAugmenter(synthesizer=core.enrollment_views._synthesizer, yaw_deltas=[-20.0, 20.0])
@@ -168,7 +201,7 @@ def test_augment_command_prints_progress_and_a_report(
 ) -> None:
     from clients.cli import main
 
-    core = build_core(settings.model_copy(update={"enrollment_view_yaws": []}), pipeline=pipeline)
+    core = build_core(settings, pipeline=pipeline)  # the default: no views
     person = core.gallery.create_person(name="gina")
     enroll_face(core, person_id=person.id, data=fixture_image(FRONTAL).read_bytes())
     core.close()
@@ -181,3 +214,9 @@ def test_augment_command_prints_progress_and_a_report(
     assert json.loads(out)["added"] == 2 and "augment: 1/1 enrolled samples" in err
     assert main(["augment"]) == 0
     assert json.loads(capsys.readouterr().out)["added"] == 0
+
+
+def test_views_are_off_by_default(client: TestClient) -> None:
+    pid, face = _enroll_http(client, "hana", FRONTAL)
+    assert face["synthetic_samples"] == 0
+    assert client.get(f"/v1/persons/{pid}").json()["synthetic_face_count"] == 0
