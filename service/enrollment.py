@@ -100,6 +100,10 @@ class ViewAugmenter:
         return self._synthesizer.fingerprint
 
     @property
+    def synthesizer(self) -> ViewSynthesizer:
+        return self._synthesizer
+
+    @property
     def deltas(self) -> tuple[tuple[float, float], ...]:
         """Every ``(yaw, pitch)`` change rendered, in order."""
         return tuple((y, 0.0) for y in self._yaws) + tuple((0.0, p) for p in self._pitches)

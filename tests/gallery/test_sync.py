@@ -153,6 +153,26 @@ def test_enrollment_on_a_is_searchable_on_b_and_delete_on_b_leaves_a(
 
 
 @pytest.mark.postgres
+def test_synthetic_samples_follow_their_source_across_replicas(
+    replicas: Callable[..., Replica], rng: np.random.Generator
+) -> None:
+    from gallery.models import Pose, SyntheticView
+
+    a, b = replicas(), replicas()
+    e = enroll(a.gallery, rng, faces=1)
+    turned = unit_embedding(rng)
+    [view] = a.gallery.add_synthetic_faces(
+        source_face_id=e.faces[0].id,
+        views=[SyntheticView(embedding=turned, pose=Pose(yaw=30.0, pitch=0.0, roll=0.0), yaw_delta=30.0)],
+    )
+    assert seconds_until(lambda: finds(b, turned, view.id)) < WITHIN_S
+    assert b.gallery.search(embeddings=turned[None, :])[0][0].synthetic
+
+    b.gallery.delete_face(person_id=e.person.id, face_id=e.faces[0].id)  # the source: its view goes too
+    assert seconds_until(lambda: a.gallery.search(embeddings=turned[None, :], k=5) == [[]]) < WITHIN_S
+
+
+@pytest.mark.postgres
 def test_rename_and_delete_person_propagate(
     replicas: Callable[..., Replica], rng: np.random.Generator
 ) -> None:

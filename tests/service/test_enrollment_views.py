@@ -145,7 +145,7 @@ def test_reembed_rebuilds_views_with_the_configured_set(views_core: Core) -> Non
     core = views_core
     person = core.gallery.create_person(name="dave")
     enroll_face(core, person_id=person.id, data=fixture_image(FRONTAL).read_bytes())
-    narrower = ViewAugmenter(synthesizer=core.enrollment_views._synthesizer, yaw_deltas=[-20.0, 20.0])
+    narrower = ViewAugmenter(synthesizer=core.enrollment_views.synthesizer, yaw_deltas=[-20.0, 20.0])
 
     report = core.gallery.reembed(
         embed=reembedder(core.pipeline, core.settings),
