@@ -15,8 +15,16 @@ Layout: :mod:`gallery.models` (records), :mod:`gallery.store` (durable backends 
 from __future__ import annotations
 
 from gallery.index import FaceIndex, Hit
-from gallery.models import NAME_MAX_LENGTH, PERSON_ID_PATTERN, FaceSample, Match, Person, Pose
-from gallery.service import Gallery, ReembedReport, reembed_store
+from gallery.models import (
+    NAME_MAX_LENGTH,
+    PERSON_ID_PATTERN,
+    FaceSample,
+    Match,
+    Person,
+    Pose,
+    SyntheticView,
+)
+from gallery.service import Gallery, ReembedReport, gallery_fingerprint, reembed_store
 from gallery.store import GalleryStore, MemoryStore, SqliteStore, open_store
 
 __all__ = [
@@ -33,6 +41,8 @@ __all__ = [
     "Pose",
     "ReembedReport",
     "SqliteStore",
+    "SyntheticView",
+    "gallery_fingerprint",
     "open_store",
     "reembed_store",
 ]
