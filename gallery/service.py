@@ -256,23 +256,21 @@ class Gallery:
             logger.info("gallery in %r re-marked %r -> %r (no synthetic samples)", store, stored, expected)
             store.set_fingerprint(fingerprint=expected)
             stored = expected
-        embedder_fingerprint = expected
         if stored is None:
             faces = store.count_faces()
             if faces:
                 raise EmbedderMismatch(
                     f"the gallery in {store!r} holds {faces} faces but records no embedder fingerprint, so "
-                    "nothing says they are comparable with this embedder. "
-                    + _how_to_reembed(embedder_fingerprint),
-                    detail={"stored_fingerprint": None, "expected_fingerprint": embedder_fingerprint},
+                    "nothing says they are comparable with this embedder. " + _how_to_reembed(expected),
+                    detail={"stored_fingerprint": None, "expected_fingerprint": expected},
                 )
-            store.set_fingerprint(fingerprint=embedder_fingerprint)
-        elif stored != embedder_fingerprint:
+            store.set_fingerprint(fingerprint=expected)
+        elif stored != expected:
             raise EmbedderMismatch(
                 f"the gallery in {store!r} was built with embedder {stored!r}, but this service runs "
-                f"{embedder_fingerprint!r}; embeddings from different models are not comparable. "
-                + _how_to_reembed(embedder_fingerprint),
-                detail={"stored_fingerprint": stored, "expected_fingerprint": embedder_fingerprint},
+                f"{expected!r}; embeddings from different models are not comparable. "
+                + _how_to_reembed(expected),
+                detail={"stored_fingerprint": stored, "expected_fingerprint": expected},
             )
         index = FaceIndex(dim=dim)
         try:
@@ -280,8 +278,8 @@ class Gallery:
         except ValueError as exc:
             raise EmbedderMismatch(
                 f"the gallery in {store!r} holds embeddings that are not valid {dim}-d vectors ({exc}). "
-                + _how_to_reembed(embedder_fingerprint),
-                detail={"stored_fingerprint": stored, "expected_fingerprint": embedder_fingerprint},
+                + _how_to_reembed(expected),
+                detail={"stored_fingerprint": stored, "expected_fingerprint": expected},
             ) from exc
         names = {p.id: p.name for p in store.iter_all_persons()}
         logger.info(
@@ -289,10 +287,10 @@ class Gallery:
             store,
             len(names),
             len(index),
-            embedder_fingerprint,
+            expected,
             time.perf_counter() - started,
         )
-        return cls(store=store, index=index, fingerprint=embedder_fingerprint, names=names)
+        return cls(store=store, index=index, fingerprint=expected, names=names)
 
     @property
     def fingerprint(self) -> str:
@@ -619,9 +617,12 @@ def _check_fingerprint(fingerprint: str) -> None:
 
 
 def _how_to_reembed(fingerprint: str) -> str:
+    embedder, _, renderer = fingerprint.partition(_RENDERER_MARK)
+    renderer_arg = f", renderer_fingerprint={renderer!r}, render=..." if renderer else ""
     return (
-        "To keep the enrolled persons, re-embed their stored images with the new embedder: "
-        f"gallery.reembed_store(store=..., embed=..., embedder_fingerprint={fingerprint!r}) "
+        "To keep the enrolled persons, re-embed their stored images with the new embedder "
+        "(`activeface reembed`, or "
+        f"gallery.reembed_store(store=..., embed=..., embedder_fingerprint={embedder!r}{renderer_arg})) "
         "(faces enrolled without a stored image are deleted and must be re-enrolled); "
         "otherwise point the service at a new, empty gallery."
     )
