@@ -106,8 +106,9 @@ class Settings(BaseSettings):
     enrollment_view_max_source_yaw: float = Field(75.0, gt=0.0, le=90.0)
     # A match on a synthetic sample counts as this much further away (L2) than it measured: more samples
     # per person mean more chances to match a stranger, so a rendered view is weaker evidence than a photo.
-    # 0.03 is the smallest penalty that kept strangers named at the unaugmented rate on series 1.
-    enrollment_view_penalty: float = Field(0.03, ge=0.0, le=1.0)
+    # 0.015 is the smallest penalty that kept strangers named at the unaugmented rate on series-1
+    # queries with the current confidence model (docs/results/enrollment_views.md §2b).
+    enrollment_view_penalty: float = Field(0.015, ge=0.0, le=1.0)
 
     # glibc malloc arenas for the server process (service.__main__.limit_malloc_arenas); 0 = glibc default.
     malloc_arenas: int = Field(2, ge=0, le=64)
