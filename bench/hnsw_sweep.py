@@ -12,7 +12,6 @@ used to choose M, efConstruction and efSearch).
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
@@ -20,8 +19,7 @@ import faiss
 import numpy as np
 import numpy.typing as npt
 
-sys.path.insert(0, str(REPO / "bench"))
-
+# A sibling script's helpers: ``python bench/hnsw_sweep.py`` puts bench/ on sys.path already.
 from _p04_embeddings import pointing04_embeddings
 
 REPO = Path(__file__).resolve().parents[1]

@@ -69,7 +69,7 @@ _PERSON_OVERFETCH = 8
 # Faces added to faiss per call while rebuilding from samples: bounds the temporary float32 batch.
 _REBUILD_BATCH = 4096
 # Snapshot layout version; a snapshot of another version is ignored (and rebuilt).
-_SNAPSHOT_FORMAT = 1
+_SNAPSHOT_FORMAT = 2  # 2: synthetic.npy (labels of synthetic samples)
 
 #: Called while a build loads faces: ``(faces loaded so far, faces expected)``.
 LoadProgress = Callable[[int, int], None]
@@ -113,11 +113,14 @@ class IndexConfig:
 
 @dataclass(frozen=True, slots=True)
 class Hit:
-    """One search result: a face, its person, and the Euclidean distance between the unit vectors."""
+    """One search result: a face, its person, and the Euclidean distance between the unit vectors.
+
+    ``synthetic``: the face is a rendered view (:attr:`gallery.models.FaceSample.synthetic`)."""
 
     face_id: str
     person_id: str
     distance: float
+    synthetic: bool = False
 
 
 @dataclass(slots=True)
@@ -143,6 +146,8 @@ class _State:
     persons: dict[str, str] = field(default_factory=dict)
     # HNSW only: each person's live labels, so a search for the next person can exclude the ones found.
     labels_of_person: dict[str, list[int]] = field(default_factory=dict)
+    # Labels of synthetic samples (rendered views): few next to the faces, so a set, not a per-face flag.
+    synthetic: set[int] = field(default_factory=set)
 
 
 def set_search_threads(threads: int) -> None:
@@ -228,7 +233,13 @@ class FaceIndex:
             return
         vectors = unit_rows(np.stack([f.embedding for f in batch]), dim=self._dim)
         with self._lock:
-            self._insert(self._state, [f.id for f in batch], [f.person_id for f in batch], vectors)
+            self._insert(
+                self._state,
+                [f.id for f in batch],
+                [f.person_id for f in batch],
+                vectors,
+                [f.synthetic for f in batch],
+            )
             self._version += 1
 
     def remove(self, *, face_ids: Iterable[str]) -> int:
@@ -252,6 +263,7 @@ class FaceIndex:
                 face_id = state.face_of[label]
                 assert face_id is not None
                 state.face_of[label] = None
+                state.synthetic.discard(label)
                 del state.label_of[face_id]
                 if state.kind == "hnsw":
                     owned = state.labels_of_person[state.person_of[label]]
@@ -270,6 +282,7 @@ class FaceIndex:
                     face_ids=[f.id for f in chunk],
                     person_ids=[f.person_id for f in chunk],
                     vectors=np.stack([f.embedding for f in chunk]),
+                    synthetic=[f.synthetic for f in chunk],
                 )
 
         self.rebuild_batches(batches=batches(), total=total)
@@ -300,7 +313,9 @@ class FaceIndex:
                     continue
                 vectors = unit_rows(batch.vectors, dim=self._dim)
                 # ``state`` is private until the swap, so the slow part runs without the lock.
-                self._insert(state, list(batch.face_ids), list(batch.person_ids), vectors)
+                self._insert(
+                    state, list(batch.face_ids), list(batch.person_ids), vectors, list(batch.synthetic)
+                )
                 loaded += len(batch.face_ids)
                 if progress is not None:
                     progress(loaded, max(total, loaded))
@@ -414,6 +429,7 @@ class FaceIndex:
                 faiss.write_index(state.index, str(work / "index.faiss"))
                 np.save(work / "faces.npy", np.asarray([f or "" for f in state.face_of], dtype=np.str_))
                 np.save(work / "persons.npy", np.asarray(state.person_of, dtype=np.str_))
+                np.save(work / "synthetic.npy", np.asarray(sorted(state.synthetic), dtype=np.int64))
                 meta = {
                     "format": _SNAPSHOT_FORMAT,
                     "kind": state.kind,
@@ -462,6 +478,7 @@ class FaceIndex:
             faces = np.load(path / "faces.npy").tolist()
             # One string per person, not per face (np.unique's inverse maps every face to its person).
             persons, person_index = np.unique(np.load(path / "persons.npy"), return_inverse=True)
+            synthetic = set(np.load(path / "synthetic.npy").tolist())
         except (OSError, ValueError, KeyError, TypeError, RuntimeError) as exc:
             # faiss raises RuntimeError for a truncated file. A bad snapshot only costs a rebuild.
             logger.warning("index snapshot %s unreadable (%s); rebuilding", path, exc)
@@ -487,6 +504,7 @@ class FaceIndex:
         if raw.ntotal != len(state.face_of) and state.kind == "hnsw":
             logger.warning("index snapshot %s is inconsistent; rebuilding", path)
             return None
+        state.synthetic = {label for label in synthetic if label < len(faces) and faces[label]}
         _refresh_filter(state, config)
         index._state = state
         return index
@@ -503,9 +521,15 @@ class FaceIndex:
         return state
 
     def _insert(
-        self, state: _State, face_ids: list[str], person_ids: list[str], vectors: npt.NDArray[np.float32]
+        self,
+        state: _State,
+        face_ids: list[str],
+        person_ids: list[str],
+        vectors: npt.NDArray[np.float32],
+        synthetic: list[bool],
     ) -> None:
-        """Add to ``state`` after checking every id, so a rejected batch changes nothing."""
+        """Add to ``state`` after checking every id, so a rejected batch changes nothing.
+        ``synthetic`` flags each face (empty: all real)."""
         if len(set(face_ids)) != len(face_ids):
             raise ValueError("duplicate face ids in one batch")
         taken = [face_id for face_id in face_ids if face_id in state.label_of]
@@ -522,6 +546,7 @@ class FaceIndex:
             state.person_of.append(state.persons.setdefault(person_id, person_id))
             if state.kind == "hnsw":
                 state.labels_of_person.setdefault(state.person_of[-1], []).append(first + offset)
+        state.synthetic.update(first + i for i, flag in enumerate(synthetic) if flag)
 
     def _faiss_search(
         self, state: _State, q: npt.NDArray[np.float32], k: int
@@ -557,7 +582,10 @@ def _hits(state: _State, distances: npt.NDArray[Any], labels: npt.NDArray[Any]) 
         if face_id is None:  # removed (never returned by faiss; kept as a guard)
             continue
         yield Hit(
-            face_id=face_id, person_id=state.person_of[label], distance=float(np.sqrt(max(squared, 0.0)))
+            face_id=face_id,
+            person_id=state.person_of[label],
+            distance=float(np.sqrt(max(squared, 0.0))),
+            synthetic=label in state.synthetic,
         )
 
 

@@ -116,6 +116,24 @@ class Settings(BaseSettings):
     # of starting to listen only once it is loaded.
     serve_while_loading: bool = False
 
+    # --- pose-augmented enrollment (issue 10) ---------------------------------------------------------
+    # Each enrolled image is also rendered at these yaw changes (degrees; and at these pitch changes with
+    # yaw unchanged) and the views' embeddings are stored as synthetic samples of the person. Empty = off.
+    # Off by default: with the calibrated confidence at its operating point, no view set raised enrolled-
+    # named-right at the same strangers-named rate on Pointing'04 series 1 (bench/enrollment_views.py and
+    # the eval runs in docs/results/enrollment_views.md). The best set there: yaws ±10/20/30 + pitch ±10.
+    enrollment_view_yaws: list[float] = Field(default_factory=list)
+    enrollment_view_pitches: list[float] = Field(default_factory=list)
+    # Fill surface the source hid with its mirror image when rendering enrollment views.
+    enrollment_view_symmetry: bool = False
+    # Enrollment images whose |yaw| is at least this are enrolled without synthetic samples.
+    enrollment_view_max_source_yaw: float = Field(75.0, gt=0.0, le=90.0)
+    # A match on a synthetic sample counts as this much further away (L2) than it measured: more samples
+    # per person mean more chances to match a stranger, so a rendered view is weaker evidence than a photo.
+    # 0.015 is the smallest penalty that kept strangers named at the unaugmented rate on series-1
+    # queries with the current confidence model (docs/results/enrollment_views.md §2b).
+    enrollment_view_penalty: float = Field(0.015, ge=0.0, le=1.0)
+
     # glibc malloc arenas for the server process (service.__main__.limit_malloc_arenas); 0 = glibc default.
     malloc_arenas: int = Field(2, ge=0, le=64)
 
@@ -148,6 +166,15 @@ class Settings(BaseSettings):
     @classmethod
     def _expand(cls, value: Path | None) -> Path | None:
         return value.expanduser() if value is not None else None
+
+    @field_validator("enrollment_view_yaws", "enrollment_view_pitches", mode="after")
+    @classmethod
+    def _check_view_deltas(cls, value: list[float]) -> list[float]:
+        if any(not -90.0 <= d <= 90.0 or d == 0.0 for d in value):
+            raise ValueError("view deltas must be non-zero degrees within [-90, 90]")
+        if len(set(value)) != len(value):
+            raise ValueError("view deltas must not repeat")
+        return value
 
     @model_validator(mode="after")
     def _refuse_unsafe(self) -> Settings:

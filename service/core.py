@@ -17,6 +17,7 @@ from gallery.service import Gallery
 from gallery.store import open_store
 from service.calibration import load_model
 from service.config import Settings
+from service.enrollment import ViewAugmenter
 from service.recognition import Recognizer
 from service.sessions import SessionStore, open_session_store
 from service.vision.detector import YuNetDetector
@@ -45,6 +46,8 @@ class Core:
     recognizer: Recognizer
     synthesizer: ViewSynthesizer
     sessions: SessionStore
+    # Renders each enrolled face at the configured poses (synthetic samples); names the gallery's renderer.
+    enrollment_views: ViewAugmenter
     # Follows the shared gallery's change sequence when it lives in PostgreSQL (several replicas).
     gallery_sync: GallerySync | None = None
     # Decoded pixels held at once by this replica's requests (None: unbounded, e.g. offline tools).
@@ -122,10 +125,11 @@ def build_core(
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     set_search_threads(settings.search_threads)
     pipeline = pipeline or build_pipeline(settings)
+    # Share the pipeline's pose estimator so synthesis and /recognize report the same source pose.
+    pose = pipeline.pose if isinstance(pipeline.pose, HeadPoseEstimator) else None
     if synthesizer is None:
-        # Share the pipeline's pose estimator so synthesis and /recognize report the same source pose.
-        pose = pipeline.pose if isinstance(pipeline.pose, HeadPoseEstimator) else None
         synthesizer = ViewSynthesizer(pose_estimator=pose)
+    enrollment_views = ViewAugmenter.from_settings(settings, pose_estimator=pose)
     url = settings.resolved_gallery_url
     store = open_store(url, timeout_s=settings.gallery_timeout_s)
     since: int | None = None
@@ -144,6 +148,7 @@ def build_core(
         index_config=settings.index_config,
         snapshot=settings.index_snapshot_path,
         progress=loading,
+        renderer_fingerprint=enrollment_views.fingerprint,
     )
     gallery_sync = None
     if since is not None:
@@ -162,6 +167,7 @@ def build_core(
         threshold=settings.recognition_threshold,
         model=load_model(settings.confidence_model_path),
         target_far=settings.target_far,
+        synthetic_penalty=settings.enrollment_view_penalty,
     )
     logger.info("gallery open: %d faces", gallery.count_faces())  # the URL may hold credentials
     sessions = open_session_store(
@@ -177,6 +183,7 @@ def build_core(
         recognizer=recognizer,
         synthesizer=synthesizer,
         sessions=sessions,
+        enrollment_views=enrollment_views,
         gallery_sync=gallery_sync,
         decode_budget=DecodeBudget(
             limit_bytes=settings.decode_memory_budget_mb << 20, wait_s=settings.decode_wait_s

@@ -56,9 +56,11 @@ from service.active import (
 )
 from service.calibration import load_model
 from service.config import Settings
+from service.enrollment import ViewAugmenter
 from service.next_move import calibrated_options, session_defaults
 from service.recognition import Recognizer
 from service.vision.pipeline import VisionPipeline
+from service.vision.pose import HeadPoseEstimator
 
 __all__ = [
     "DEFAULT_POLICIES",
@@ -184,6 +186,11 @@ class EvalConfig:
     def service_settings(self) -> Settings:
         return self.settings if self.settings is not None else Settings()
 
+    def enrollment_views(self, pipeline: VisionPipeline) -> ViewAugmenter:
+        """The service's pose-augmented enrollment under these settings (``enrollment_view_*``)."""
+        pose = pipeline.pose if isinstance(pipeline.pose, HeadPoseEstimator) else None
+        return ViewAugmenter.from_settings(self.service_settings, pose_estimator=pose)
+
     def recognizer(self, *, pipeline: VisionPipeline, gallery: Gallery) -> Recognizer:
         """The service's scorer over ``gallery``, configured as the service would configure it."""
         settings = self.service_settings
@@ -193,6 +200,7 @@ class EvalConfig:
             threshold=self.threshold,
             model=load_model(settings.confidence_model_path),
             target_far=settings.target_far,
+            synthetic_penalty=settings.enrollment_view_penalty,
         )
 
     def policy_options(self, recognizer: Recognizer, spec: PolicySpec) -> dict[str, Any]:
@@ -240,9 +248,13 @@ class EnrolledGallery:
         self.gallery.close()
 
 
-def enroll(images: Sequence[DatasetImage], cache: AnalysisCache) -> EnrolledGallery:
+def enroll(
+    images: Sequence[DatasetImage], cache: AnalysisCache, *, views: ViewAugmenter | None = None
+) -> EnrolledGallery:
     """Enroll ``images`` (their real embeddings) into a fresh in-memory gallery, one person per identity.
 
+    With ``views`` (the service's pose-augmented enrollment, ``ViewAugmenter.from_settings``), each image
+    also gets the synthetic samples ``POST /v1/persons/{id}/faces`` would store, rendered by the same code.
     Images without a detected face are skipped (and listed); a person all of whose images lack a face is
     still created, so its queries count as errors instead of silently disappearing.
     """
@@ -263,13 +275,20 @@ def enroll(images: Sequence[DatasetImage], cache: AnalysisCache) -> EnrolledGall
         if not record.found:
             without.append(img)
             continue
-        gallery.add_face(
+        sample = gallery.add_face(
             person_id=person_of[img.identity],
             embedding=record.embedding,
             pose=record.pose,
             image_digest=_NO_IMAGE_DIGEST,
         )
         faces += 1
+        if views is not None:
+            pixels = cache.read_pixels(img)
+            # The largest face, as the cache's record is (enrollment itself insists on exactly one).
+            face = cache.pipeline.analyze(pixels).faces[0]
+            gallery.add_synthetic_faces(
+                source_face_id=sample.id, views=views.render(cache.pipeline, pixels, face)
+            )
     if without:
         logger.warning("%d gallery images show no face and were not enrolled", len(without))
     return EnrolledGallery(gallery=gallery, identity_of=identity_of, faces=faces, without_face=tuple(without))
@@ -735,7 +754,8 @@ def evaluate_split(
     Queries read ``caches[split.protocol.query_scale]``; the gallery reads ``gallery_cache`` (default
     ``caches[1.0]``): a degraded run keeps the clean enrolment photos.
     """
-    enrolled = enroll(split.gallery, gallery_cache or caches[1.0])
+    gallery_source = gallery_cache or caches[1.0]
+    enrolled = enroll(split.gallery, gallery_source, views=config.enrollment_views(gallery_source.pipeline))
     try:
         cache = caches[split.protocol.query_scale]
         recognizer = config.recognizer(pipeline=cache.pipeline, gallery=enrolled.gallery)

@@ -73,6 +73,14 @@ class FacePublic(_Model):
     created_at: datetime
     box: list[float] | None = Field(default=None, description="[x, y, w, h] in the enrolled image.")
     score: float | None = None
+    synthetic: bool = Field(default=False, description="A view rendered from the sample `source_face_id`.")
+    source_face_id: str | None = None
+    view_delta: list[float] | None = Field(
+        default=None, description="[yaw, pitch] change (degrees) a synthetic sample was rendered at."
+    )
+    synthetic_samples: int | None = Field(
+        default=None, description="On enrollment: how many synthetic samples were rendered from this one."
+    )
 
 
 class FacesPublic(_Model):
@@ -103,8 +111,7 @@ class NextMoveResponse(_Model):
     )
     frc: float = Field(description="The paper's FRC of the answer's best real view.")
     confidence: float | None = Field(
-        default=None,
-        description="Calibrated probability, pooled over the session's real views, that the best person is right (null only from a server older than the calibration).",
+        default=None, description="Calibrated P(best person right), pooled over the session's real views."
     )
     candidates: list[CandidatePublic] | None = Field(
         default=None,
@@ -142,7 +149,10 @@ class PersonPublic(_Model):
     id: str
     created_at: datetime
     updated_at: datetime
-    face_count: int
+    face_count: int = Field(description="Enrolled (real) samples.")
+    synthetic_face_count: int = Field(
+        default=0, description="Synthetic samples: views rendered from the enrolled images at other poses."
+    )
 
 
 class PersonUpdate(_Model):
@@ -184,8 +194,7 @@ class RecognizedFacePublic(_Model):
     distance: float | None = Field(description="L2 distance to the nearest enrolled sample (unit vectors).")
     frc: float = Field(description="1 - distance / threshold, clamped to [0, 1] (the paper's number).")
     confidence: float | None = Field(
-        default=None,
-        description="Calibrated probability that the nearest person is right (0 with an empty gallery; null only from a server older than the calibration).",
+        default=None, description="Calibrated P(nearest person right); 0 with an empty gallery."
     )
     candidates: list[CandidatePublic] | None = Field(
         default=None, description="The k nearest persons, nearest first, listed even when identity is null."

@@ -46,7 +46,13 @@ def check_batch_size(batch_size: int) -> None:
 
 
 def batch_of(rows: Sequence[Sequence[Any]]) -> FaceBatch:
-    """A :class:`FaceBatch` from ``(position, face id, person id, little-endian float32 blob)`` rows."""
+    """A :class:`FaceBatch` from ``(position, face id, person id, little-endian float32 blob, synthetic)``
+    rows."""
     blob = b"".join(bytes(row[3]) for row in rows)
     vectors = np.frombuffer(blob, dtype="<f4").astype(np.float32).reshape(len(rows), -1)
-    return FaceBatch(face_ids=[row[1] for row in rows], person_ids=[row[2] for row in rows], vectors=vectors)
+    return FaceBatch(
+        face_ids=[row[1] for row in rows],
+        person_ids=[row[2] for row in rows],
+        vectors=vectors,
+        synthetic=[bool(row[4]) for row in rows],
+    )

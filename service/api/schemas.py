@@ -66,7 +66,10 @@ class PersonPublic(PersonBase):
     id: str
     created_at: datetime
     updated_at: datetime
-    face_count: int
+    face_count: int = Field(description="Enrolled (real) samples.")
+    synthetic_face_count: int = Field(
+        0, description="Synthetic samples: views rendered from the enrolled images at other poses."
+    )
 
 
 class PersonsPublic(BaseModel):
@@ -84,6 +87,14 @@ class FacePublic(BaseModel):
     created_at: datetime
     box: list[float] | None = Field(default=None, description="[x, y, w, h] in the enrolled image.")
     score: float | None = None
+    synthetic: bool = Field(False, description="A view rendered from the sample `source_face_id`.")
+    source_face_id: str | None = None
+    view_delta: list[float] | None = Field(
+        default=None, description="[yaw, pitch] change (degrees) a synthetic sample was rendered at."
+    )
+    synthetic_samples: int | None = Field(
+        default=None, description="On enrollment: how many synthetic samples were rendered from this one."
+    )
 
 
 class FacesPublic(BaseModel):
@@ -123,8 +134,7 @@ class RecognizedFacePublic(BaseModel):
     frc: float = Field(description="1 - distance / threshold, clamped to [0, 1] (the paper's number).")
     confidence: float | None = Field(
         default=None,
-        description="Calibrated probability that the nearest person is right (0 with an empty gallery; "
-        "null only from a server older than the calibration).",
+        description="Calibrated P(nearest person right); 0 with an empty gallery.",
     )
     candidates: list[CandidatePublic] = Field(
         default_factory=list,
@@ -189,8 +199,8 @@ class NextMoveResponse(BaseModel):
     frc: float = Field(description="The paper's FRC of the answer's best real view.")
     confidence: float | None = Field(
         default=None,
-        description="Calibrated probability, pooled over the session's real views, that the best person "
-        "is right (null only from a server older than the calibration).",
+        # Short: the SDK's generated models copy descriptions onto one line.
+        description="Calibrated P(best person right), pooled over the session's real views.",
     )
     candidates: list[CandidatePublic] = Field(
         default_factory=list,

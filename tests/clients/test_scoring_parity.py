@@ -60,7 +60,8 @@ def test_harness_and_http_agree(
     assert {q.identity for q in split.queries} == {"person01", "person02", "person03"}
     cache = AnalysisCache(pipeline=pipeline, synthesizer=ViewSynthesizer(), root=dataset.root)
     config = EvalConfig(theta=15.0, steps=(2,), settings=settings)
-    enrolled = enroll(split.gallery, cache)
+    # The same synthetic samples HTTP enrollment stores (pose-augmented enrollment).
+    enrolled = enroll(split.gallery, cache, views=config.enrollment_views(pipeline))
     sdk = ActiveFaceClient("http://testserver", http_client=client)
     remote = RemoteBackend(client=sdk, dataset=dataset, split=split, theta=15.0)
     try:
