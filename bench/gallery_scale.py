@@ -48,7 +48,8 @@ import numpy.typing as npt
 from _p04_embeddings import pointing04_embeddings
 
 from common.recognition import SFACE_L2_THRESHOLD
-from gallery.index import IndexConfig, set_search_threads
+from gallery.index import set_search_threads
+from gallery.index_config import IndexConfig
 from gallery.service import Gallery
 from gallery.store import GalleryStore, SqliteStore
 

@@ -1,12 +1,14 @@
 """Nearest-neighbour search over every enrolled face. The only module that imports ``faiss``.
 
-Two kinds of index behind one :class:`FaceIndex` surface, chosen by :class:`IndexConfig`:
+Two kinds of index behind one :class:`FaceIndex` surface, chosen by
+:class:`~gallery.index_config.IndexConfig`:
 
 * ``exact`` (``IndexFlatL2``): brute force, every answer exact. At one thread it takes 0.3 ms per query
   at 10k faces and about 10 ms at 100k, growing linearly (106 ms at one million).
 * ``hnsw`` (``IndexHNSWFlat``): a navigable small-world graph over the same float32 vectors, sub-millisecond
   at a million faces. It can miss the true nearest face; ``docs/results/gallery_scale.md`` measures how
-  often (``bench/gallery_scale.py``), and ``auto`` uses it only past :data:`DEFAULT_APPROXIMATE_FROM` faces,
+  often (``bench/gallery_scale.py``), and ``auto`` uses it only past
+  :data:`~gallery.index_config.DEFAULT_APPROXIMATE_FROM` faces,
   where exact search stops fitting a robot's frame budget.
 
 The kind is chosen when the index is (re)built, from the number of faces loaded; faces added afterwards
@@ -35,33 +37,19 @@ from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import faiss
 import numpy as np
 import numpy.typing as npt
 
 from gallery._checks import unit_rows
+from gallery.index_config import IndexConfig, IndexKind
 from gallery.models import FaceBatch, FaceSample
 
-__all__ = [
-    "DEFAULT_APPROXIMATE_FROM",
-    "FaceIndex",
-    "Hit",
-    "IndexConfig",
-    "IndexKind",
-    "LoadProgress",
-    "set_search_threads",
-]
+__all__ = ["FaceIndex", "Hit", "LoadProgress", "set_search_threads"]
 
 logger = logging.getLogger(__name__)
-
-IndexKind = Literal["exact", "hnsw"]
-
-#: ``auto`` switches to HNSW at this many faces. Measured (docs/results/gallery_scale.md): exact search
-#: at one thread costs ~0.1 ms per 1000 faces, so 50k faces is ~5 ms per query, the point where a robot
-#: frame with several faces starts to spend more time in search than in the SFace embedding (~8 ms).
-DEFAULT_APPROXIMATE_FROM = 50_000
 
 # search_persons first asks faiss for this many faces per wanted person; it widens the search only for
 # queries whose nearest faces are dominated by a few well-enrolled persons.
@@ -73,42 +61,6 @@ _SNAPSHOT_FORMAT = 2  # 2: synthetic.npy (labels of synthetic samples)
 
 #: Called while a build loads faces: ``(faces loaded so far, faces expected)``.
 LoadProgress = Callable[[int, int], None]
-
-
-@dataclass(frozen=True, slots=True)
-class IndexConfig:
-    """Which index to build, and how.
-
-    * ``kind`` — ``"auto"`` (exact below ``approximate_from`` faces, HNSW from there), or force
-      ``"exact"`` / ``"hnsw"`` whatever the size.
-    * ``hnsw_m`` — graph neighbours per node (memory: ``8·m`` bytes per face on top of the vector).
-    * ``ef_construction`` / ``ef_search`` — candidate list lengths while building / searching: larger is
-      slower and finds the true nearest face more often. Chosen on the measurements in
-      docs/results/gallery_scale.md.
-    * ``build_threads`` — OpenMP threads while building a graph (``0`` = faiss's default, every core).
-      Searches keep the process-wide setting of :func:`set_search_threads`.
-    """
-
-    kind: Literal["auto", "exact", "hnsw"] = "auto"
-    approximate_from: int = DEFAULT_APPROXIMATE_FROM
-    hnsw_m: int = 16
-    ef_construction: int = 40
-    ef_search: int = 64
-    build_threads: int = 0
-
-    def __post_init__(self) -> None:
-        if self.kind not in ("auto", "exact", "hnsw"):
-            raise ValueError(f"index kind must be auto, exact or hnsw, got {self.kind!r}")
-        if self.approximate_from < 1 or self.hnsw_m < 2 or self.ef_construction < 1 or self.ef_search < 1:
-            raise ValueError("approximate_from, ef_construction and ef_search must be >= 1, hnsw_m >= 2")
-        if self.build_threads < 0:
-            raise ValueError(f"build_threads must be >= 0, got {self.build_threads}")
-
-    def kind_for(self, faces: int) -> IndexKind:
-        """The kind a build of ``faces`` faces uses."""
-        if self.kind != "auto":
-            return self.kind
-        return "hnsw" if faces >= self.approximate_from else "exact"
 
 
 @dataclass(frozen=True, slots=True)

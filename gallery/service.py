@@ -42,7 +42,8 @@ from gallery._checks import (
     unit_rows,
     unit_vector,
 )
-from gallery.index import FaceIndex, Hit, IndexConfig, LoadProgress
+from gallery.index import FaceIndex, Hit, LoadProgress
+from gallery.index_config import IndexConfig
 from gallery.models import FaceSample, Match, Person, Pose, SyntheticView
 from gallery.store._common import face_not_found
 from gallery.store.base import GalleryStore
@@ -261,7 +262,7 @@ class Gallery:
         fingerprint — its message says how to re-embed — and then leaves ``store`` open for
         :func:`reembed_store`. On success the gallery owns the store and closes it.
 
-        ``index_config`` chooses the index (exact or HNSW, :class:`~gallery.index.IndexConfig`).
+        ``index_config`` chooses the index (exact or HNSW, :class:`~gallery.index_config.IndexConfig`).
         ``snapshot`` is a folder for a saved index: when it holds one made with this fingerprint and
         configuration, it is loaded and reconciled with the store by face id instead of rebuilding (a
         million-face graph takes minutes to build, seconds to load); the index is saved there after a

@@ -16,7 +16,7 @@ from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from common.recognition import SFACE_L2_THRESHOLD
-from gallery.index import DEFAULT_APPROXIMATE_FROM, IndexConfig
+from gallery.index_config import DEFAULT_APPROXIMATE_FROM, IndexConfig
 
 __all__ = ["Settings", "get_settings"]
 

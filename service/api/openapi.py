@@ -82,7 +82,7 @@ ROUTE_ERRORS: Mapping[str, Errors] = {
         *_STARTING,
         *_STORE,
     ),
-    "gallery-list_faces": (*_OPERATOR, IdentityNotFound, *_STARTING, *_STORE),
+    "gallery-list_faces": (*_OPERATOR, RequestInvalid, IdentityNotFound, *_STARTING, *_STORE),
     "gallery-get_face_image": (*_OPERATOR, IdentityNotFound, FaceNotFound, *_STARTING, *_STORE),
     "gallery-delete_face": (*_OPERATOR, IdentityNotFound, FaceNotFound, *_STARTING, *_STORE),
     "recognition-recognize": (*_ROBOT, *_FRAME, *_STARTING),

@@ -22,7 +22,7 @@ import pytest
 
 import gallery.index
 import gallery.service
-from gallery.index import IndexConfig
+from gallery.index_config import IndexConfig
 from gallery.store import GalleryStore, MemoryStore, SqliteStore
 
 BACKENDS = [

@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gallery.index import FaceIndex, IndexConfig
+from gallery.index import FaceIndex
+from gallery.index_config import IndexConfig
 from gallery.models import FaceBatch
 from gallery.service import Gallery
 from tests.factories import enroll, near
@@ -110,3 +111,26 @@ def test_auto_switches_kind_at_the_configured_size(rng: np.random.Generator) -> 
     index.rebuild_batches(batches=[FaceBatch([f"f{i}" for i in range(30)], ["p"] * 30, vectors)])
     assert index.kind == "hnsw"
     assert IndexConfig(kind="exact", approximate_from=1).kind_for(10**6) == "exact"
+
+
+@pytest.mark.parametrize("kind", ["exact", "hnsw"])
+def test_synthetic_flags_survive_removal_and_a_snapshot(
+    kind: str, tmp_path: Path, rng: np.random.Generator
+) -> None:
+    # A match on a rendered view is weaker evidence (the recognizer's penalty), so the flag must come
+    # back from every path: a bulk build, a removal, and a saved snapshot loaded by the next start.
+    vectors = rng.standard_normal((6, 128)).astype(np.float32)
+    config = IndexConfig(kind=kind)  # type: ignore[arg-type]
+    index = FaceIndex(config=config)
+    flags = [False, True, True, False, True, False]
+    index.rebuild_batches(
+        batches=[FaceBatch([f"f{i}" for i in range(6)], ["p"] * 6, vectors, synthetic=flags)], total=6
+    )
+    index.remove(face_ids=["f1"])
+    index.save(tmp_path / "snap", fingerprint=FP)
+    loaded = FaceIndex.load(tmp_path / "snap", dim=128, fingerprint=FP, config=config)
+    assert loaded is not None
+    kept = [i for i in range(6) if i != 1]
+    for restored in (index, loaded):
+        nearest = [row[0] for row in restored.search(queries=vectors[kept], k=1)]
+        assert [(h.face_id, h.synthetic) for h in nearest] == [(f"f{i}", flags[i]) for i in kept]

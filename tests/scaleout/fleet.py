@@ -75,10 +75,12 @@ class RobotSpec:
     yaw_deg: float
     policy: str
     series: str = "1"
-    # A demanding FRC target and 3 moves: most sessions move (several frames each), which is what
-    # exercises frames of one session landing on different replicas.
+    # The paper's stop rule with a demanding FRC target and 3 moves: most sessions move (several frames
+    # each), which is what exercises frames of one session landing on different replicas (the calibrated
+    # "settled" rule would answer most fixture faces on their first frame).
     max_steps: int = 3
     threshold_t: float = 0.9
+    stop: str = "paper"
 
     @property
     def key(self) -> str:
@@ -230,6 +232,7 @@ def _next_move(
                 policy=spec.policy if first_frame else None,
                 max_steps=spec.max_steps if first_frame else None,
                 threshold_t=spec.threshold_t if first_frame else None,
+                stop=spec.stop if first_frame else None,
             )
             return Step.from_response(answer), answer.session_id, index, attempt > 0, False
         except TransportError as exc:

@@ -107,6 +107,7 @@ def _drive(
             policy=spec.policy if first else None,
             max_steps=spec.max_steps if first else None,
             threshold_t=spec.threshold_t if first else None,
+            stop=spec.stop if first else None,
             seq=seq,
         )
         assert answer.model_dump().get("seq") == seq
