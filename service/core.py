@@ -15,7 +15,6 @@ from typing import TYPE_CHECKING
 from gallery.index import set_search_threads
 from gallery.service import Gallery
 from gallery.store import open_store
-from service.calibration import load_model
 from service.config import Settings
 from service.enrollment import ViewAugmenter
 from service.recognition import Recognizer
@@ -161,14 +160,7 @@ def build_core(
             poll_interval_s=settings.gallery_sync_poll_s,
         )
         gallery_sync.start()
-    recognizer = Recognizer(
-        pipeline=pipeline,
-        gallery=gallery,
-        threshold=settings.recognition_threshold,
-        model=load_model(settings.confidence_model_path),
-        target_far=settings.target_far,
-        synthetic_penalty=settings.enrollment_view_penalty,
-    )
+    recognizer = Recognizer.from_settings(settings, pipeline=pipeline, gallery=gallery)
     logger.info("gallery open: %d faces", gallery.count_faces())  # the URL may hold credentials
     sessions = open_session_store(
         settings.sessions_url,

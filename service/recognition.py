@@ -28,7 +28,8 @@ import numpy as np
 from common.pose import Pose
 from gallery.models import Match
 from service.active import Identity, ViewScore
-from service.calibration import ConfidenceModel, FaceContext
+from service.calibration import ConfidenceModel, FaceContext, load_model
+from service.config import Settings
 from service.vision.pipeline import AnalyzedFace, VisionPipeline
 
 __all__ = [
@@ -133,6 +134,26 @@ class Recognizer:
         self.threshold = threshold
         self.model = model
         self.operating_point = OperatingPoint(target_far, model.min_confidence(target_far))
+
+    @classmethod
+    def from_settings(
+        cls,
+        settings: Settings,
+        *,
+        pipeline: VisionPipeline,
+        gallery: Searchable,
+        threshold: float | None = None,
+    ) -> Recognizer:
+        """The recognizer as the service configures it (confidence model, target FAR, synthetic-match
+        penalty); the evaluation builds its own through here too. ``threshold`` overrides the setting."""
+        return cls(
+            pipeline=pipeline,
+            gallery=gallery,
+            threshold=settings.recognition_threshold if threshold is None else threshold,
+            model=load_model(settings.confidence_model_path),
+            target_far=settings.target_far,
+            synthetic_penalty=settings.enrollment_view_penalty,
+        )
 
     def score(
         self, embeddings: np.ndarray, contexts: Sequence[FaceContext], *, k: int = SCORED_PERSONS

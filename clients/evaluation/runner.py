@@ -54,7 +54,6 @@ from service.active import (
     delta_key,
     policy_from_config,
 )
-from service.calibration import load_model
 from service.config import Settings
 from service.enrollment import ViewAugmenter
 from service.next_move import calibrated_options, session_defaults
@@ -193,14 +192,8 @@ class EvalConfig:
 
     def recognizer(self, *, pipeline: VisionPipeline, gallery: Gallery) -> Recognizer:
         """The service's scorer over ``gallery``, configured as the service would configure it."""
-        settings = self.service_settings
-        return Recognizer(
-            pipeline=pipeline,
-            gallery=gallery,
-            threshold=self.threshold,
-            model=load_model(settings.confidence_model_path),
-            target_far=settings.target_far,
-            synthetic_penalty=settings.enrollment_view_penalty,
+        return Recognizer.from_settings(
+            self.service_settings, pipeline=pipeline, gallery=gallery, threshold=self.threshold
         )
 
     def policy_options(self, recognizer: Recognizer, spec: PolicySpec) -> dict[str, Any]:
