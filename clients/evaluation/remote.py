@@ -11,8 +11,8 @@ Differences from the in-process run, stated in the report's notes:
 * ``/v1/next-move`` takes ``policy``, ``theta_deg``, ``max_steps``, ``threshold_t``, ``fusion``,
   ``side``, ``stop`` and ``unknown_below``; configurations needing other options (``early_stop``) are
   skipped. The server's own settings (target FAR, calibration) apply, not this process's.
-* The server answers ``identity: null`` below its operating point, so closed-set accuracy equals
-  accuracy.
+* Closed-set accuracy (the nearest person is right, named or not) reads the answers' ``candidates``,
+  which the server lists even when ``identity`` is null: the same rule as in-process.
 * The server seeds ``random`` sessions itself, so that baseline does not replay.
 * Persons already in the server's gallery stay there and act as distractors.
 
@@ -139,8 +139,10 @@ class RemoteBackend:
                 self.notes.append(f"the server's recognition threshold is {reply.threshold:g}")
             faces = reply.faces
             found = faces[0].identity if faces else None  # largest face first, as in-process
+            nearest = faces[0].candidates[0] if faces and faces[0].candidates else None
             correct = self._is(found.person_id if found else None, identity)
-            self._judged[image.path] = (correct, correct)  # the server hides the nearest unknown
+            closed = self._is(nearest.person_id if nearest else None, identity)
+            self._judged[image.path] = (correct, closed)
         return self._judged[image.path]
 
     def unsupported(self, spec: PolicySpec) -> str | None:
@@ -179,11 +181,13 @@ class RemoteBackend:
         else:
             raise RuntimeError(f"session {reply.session_id} not done after {_MAX_FRAMES} frames")
         correct = self._is(reply.identity.person_id if reply.identity else None, query.identity)
+        # The session's most likely person, named or not (listed first among its candidates).
+        nearest = reply.candidates[0] if reply.candidates else None
         return Outcome(
             start_yaw=query.yaw_deg,
             detected=detected,
             correct=correct,
-            correct_closed=correct,
+            correct_closed=self._is(nearest.person_id if nearest else None, query.identity),
             moves=reply.step,
             path_yaws=tuple(img.yaw_deg for img in robot.history),
             reason=reply.reason,
@@ -220,7 +224,6 @@ def run_remote(
             notes = (
                 *result.notes,
                 *backend.notes,
-                "over HTTP: closed-set accuracy equals accuracy (the server hides unknown identities)",
                 "over HTTP: random sessions are seeded by the server",
             )
             results.append(replace(result, notes=notes))
