@@ -26,6 +26,7 @@ RUN groupadd --system --gid 10001 app \
  && useradd --system --uid 10001 --gid app --home-dir /opt/activeface --shell /usr/sbin/nologin app
 WORKDIR /opt/activeface
 COPY pyproject.toml README.md ./
+COPY common ./common
 COPY service ./service
 COPY gallery ./gallery
 COPY clients ./clients

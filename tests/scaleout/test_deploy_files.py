@@ -154,6 +154,19 @@ def test_dockerfile_installs_the_scale_backends() -> None:
                 assert (REPO / source).exists(), f"COPY {source}: not in the repository"
 
 
+def test_dockerfile_copies_every_package_pyproject_installs() -> None:
+    # `pip install .` inside the image finds only what was copied: a package missing here installs a
+    # wheel that fails at import time (as `common/` once did).
+    import tomllib
+
+    include = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]
+    packages = {pattern.rstrip("*") for pattern in include["include"]}
+    copied = {
+        source.rstrip("/") for ins, args in _dockerfile() if ins == "COPY" for source in args.split()[:-1]
+    }
+    assert packages <= copied, f"not copied into the image: {sorted(packages - copied)}"
+
+
 # --- docker compose ---------------------------------------------------------------------------------------
 
 
