@@ -79,6 +79,7 @@ def _limiter(settings: Settings) -> Limiter:
             rate=settings.rate_limit_per_s,
             burst=settings.rate_limit_burst,
             key_prefix=settings.rate_limit_key_prefix,
+            socket_timeout=settings.sessions_timeout_s,
         )
     return RateLimiter(rate=settings.rate_limit_per_s, burst=settings.rate_limit_burst)
 

@@ -15,13 +15,11 @@ from __future__ import annotations
 import logging
 import math
 import time
-import urllib.parse
 
 import redis
-from redis.backoff import NoBackoff
-from redis.retry import Retry
 
 from common.errors import RateLimited
+from service.sessions.redis import redis_client
 
 __all__ = ["DEFAULT_KEY_PREFIX", "RedisRateLimiter"]
 
@@ -84,27 +82,14 @@ class RedisRateLimiter:
         key_prefix: str = DEFAULT_KEY_PREFIX,
         socket_timeout: float = 0.5,
     ) -> None:
-        parts = urllib.parse.urlsplit(url)
-        if parts.scheme not in ("redis", "rediss"):
-            raise ValueError(f"expected a redis:// or rediss:// URL, got scheme {parts.scheme!r}")
+        # Never retried by the client: a retried script could take two tokens for one request.
+        self._client, self._where = redis_client(url, socket_timeout=socket_timeout)
         self.rate = rate
         self.burst = max(1, burst)
         self._prefix = key_prefix
         # Idle time after which the bucket is full again, so deleting it changes nothing; +1 s of slack.
         self._ttl_ms = math.ceil((self.burst / rate + 1.0) * 1000) if rate > 0 else 1000
-        self._where = f"{parts.scheme}://{parts.hostname or 'localhost'}:{parts.port or 6379}"
         self._last_warning = -math.inf
-        try:
-            self._client: redis.Redis = redis.Redis.from_url(
-                url,
-                decode_responses=True,
-                socket_timeout=socket_timeout,
-                socket_connect_timeout=socket_timeout,
-                # A retried script could take two tokens for one request.
-                retry=Retry(NoBackoff(), 0),
-            )
-        except ValueError as exc:
-            raise ValueError("malformed Redis URL (check host, port, database and options)") from exc
         self._take = self._client.register_script(_TAKE)
 
     def __repr__(self) -> str:

@@ -21,6 +21,38 @@ FIXTURES = REPO / "tests" / "fixtures"
 P04_FIXTURE = FIXTURES / "pointing04"
 
 
+def backend_missing(what: str, reason: str) -> None:
+    """Skip (or, with ACTIVEFACE_TEST_REQUIRE_BACKENDS=1, fail) because ``what`` is not reachable."""
+    message = f"{what} not reachable ({reason}); set the URL with its ACTIVEFACE_TEST_*_URL variable"
+    if os.environ.get("ACTIVEFACE_TEST_REQUIRE_BACKENDS") == "1":
+        pytest.fail(message)
+    pytest.skip(message)
+
+
+@pytest.fixture(scope="session")
+def needs_postgres() -> str:
+    """The test PostgreSQL URL, once it answered (skip or fail otherwise, see :func:`backend_missing`)."""
+    from tests.scaleout.harness import POSTGRES_URL, BackendMissing, check_postgres
+
+    try:
+        check_postgres(POSTGRES_URL)
+    except BackendMissing as exc:
+        backend_missing("PostgreSQL", str(exc))
+    return POSTGRES_URL
+
+
+@pytest.fixture(scope="session")
+def needs_redis() -> str:
+    """The test Redis URL, once it answered (skip or fail otherwise, see :func:`backend_missing`)."""
+    from tests.scaleout.harness import REDIS_URL, BackendMissing, check_redis
+
+    try:
+        check_redis(REDIS_URL)
+    except BackendMissing as exc:
+        backend_missing("Redis", str(exc))
+    return REDIS_URL
+
+
 def datasets_root() -> Path:
     return Path(os.environ.get("ACTIVEFACE_DATASETS", REPO.parent / "shared" / "datasets"))
 

@@ -35,7 +35,7 @@ from redis.retry import Retry
 from common.errors import BackendUnavailable, SessionConflict, SessionNotFound
 from service.sessions.base import SessionRecord
 
-__all__ = ["DEFAULT_KEY_PREFIX", "RedisSessionStore"]
+__all__ = ["DEFAULT_KEY_PREFIX", "RedisSessionStore", "redis_client"]
 
 #: Keys are ``<prefix><session id>``; a prefix per deployment lets several share one Redis database.
 DEFAULT_KEY_PREFIX = "activeface:session:"
@@ -75,6 +75,31 @@ _UNAVAILABLE: tuple[type[Exception], ...] = (
 )
 
 
+def redis_client(url: str, *, socket_timeout: float) -> tuple[redis.Redis, str]:
+    """A client for ``url`` (``redis://`` or ``rediss://``) that gives up after ``socket_timeout`` and
+    never retries a command by itself (a retried write could apply twice), and the server's address
+    for messages (no password). ``ValueError`` for any other URL."""
+    parts = urllib.parse.urlsplit(url)
+    if parts.scheme not in ("redis", "rediss"):
+        raise ValueError(f"expected a redis:// or rediss:// URL, got scheme {parts.scheme!r}")
+    db = parts.path.lstrip("/") or "0"
+    where = f"{parts.scheme}://{parts.hostname or 'localhost'}:{parts.port or 6379}/{db}"
+    try:
+        client: redis.Redis = redis.Redis.from_url(
+            url,
+            decode_responses=True,
+            socket_timeout=socket_timeout,
+            socket_connect_timeout=socket_timeout,
+            # No health_check_interval: the pool already replaces a connection the server closed
+            # (restart, CLIENT KILL, idle timeout) before lending it; tests/service/sessions checks.
+            retry=Retry(NoBackoff(), 0),
+        )
+    except ValueError as exc:
+        # redis-py's message can quote the URL; keep the password out of logs.
+        raise ValueError("malformed Redis URL (check host, port, database and options)") from exc
+    return client, where
+
+
 class RedisSessionStore:
     """A :class:`~service.sessions.base.SessionStore` in Redis: TTL, atomic versioned updates, shared.
 
@@ -109,30 +134,13 @@ class RedisSessionStore:
     ) -> None:
         if ttl_s <= 0:
             raise ValueError("ttl_s must be positive")
-        parts = urllib.parse.urlsplit(url)
-        if parts.scheme not in ("redis", "rediss"):
-            raise ValueError(f"expected a redis:// or rediss:// URL, got scheme {parts.scheme!r}")
+        self._client, self._where = redis_client(url, socket_timeout=socket_timeout)
         self.ttl_s = ttl_s
         self._ttl_ms = max(1, math.ceil(ttl_s * 1000))
         self._prefix = key_prefix
         self._clock = clock
-        self._password = urllib.parse.unquote(parts.password or "")
-        db = parts.path.lstrip("/") or "0"
-        self._where = f"{parts.scheme}://{parts.hostname or 'localhost'}:{parts.port or 6379}/{db}"
+        self._password = urllib.parse.unquote(urllib.parse.urlsplit(url).password or "")
         self._closed = False
-        try:
-            self._client: redis.Redis = redis.Redis.from_url(
-                url,
-                decode_responses=True,
-                socket_timeout=socket_timeout,
-                socket_connect_timeout=socket_timeout,
-                # No health_check_interval: the pool already replaces a connection the server closed
-                # (restart, CLIENT KILL, idle timeout) before lending it; tests/service/sessions checks.
-                retry=Retry(NoBackoff(), 0),
-            )
-        except ValueError as exc:
-            # redis-py's message can quote the URL; keep the password out of logs.
-            raise ValueError("malformed Redis URL (check host, port, database and options)") from exc
         self._create = self._client.register_script(_CREATE)
         self._update = self._client.register_script(_UPDATE)
 

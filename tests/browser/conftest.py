@@ -9,16 +9,12 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
-import threading
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pytest
-import uvicorn
 
 from service.app import create_app
 from service.auth import generate_key, hash_key_line
@@ -26,6 +22,7 @@ from service.config import Settings
 from service.core import build_core
 from service.vision.pipeline import VisionPipeline
 from tests.conftest import REPO
+from tests.live import serving
 
 CHROMIUM = os.environ.get("ACTIVEFACE_CHROMIUM", "/usr/bin/chromium")
 IN_CI = os.environ.get("CI", "").lower() == "true"
@@ -71,21 +68,13 @@ def live(
         console_eval_dir=eval_dir,
     )
     core = build_core(settings, pipeline=pipeline)
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(create_app(settings, core=core), log_level="warning"))
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 10
-    while not server.started:
-        assert time.monotonic() < deadline, "uvicorn did not start"
-        time.sleep(0.02)
-    yield LiveServer(url=f"http://127.0.0.1:{port}", operator_key=keys["operator"], robot_key=keys["robot"])
-    server.should_exit = True
-    thread.join(timeout=10)
-    sock.close()
-    core.close()
+    try:
+        with serving(create_app(settings, core=core)) as port:
+            yield LiveServer(
+                url=f"http://127.0.0.1:{port}", operator_key=keys["operator"], robot_key=keys["robot"]
+            )
+    finally:
+        core.close()
 
 
 @pytest.fixture(scope="module")

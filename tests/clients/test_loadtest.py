@@ -4,14 +4,10 @@ from __future__ import annotations
 
 import asyncio
 import json
-import socket
-import threading
-import time
 from collections.abc import Iterator
 
 import httpx
 import pytest
-import uvicorn
 
 from clients.cli import main
 from clients.loadtest import (
@@ -25,24 +21,13 @@ from clients.loadtest import (
 from service.app import create_app
 from service.config import Settings
 from service.core import Core
+from tests.live import serving
 
 
 @pytest.fixture
 def live_url(settings: Settings, core: Core) -> Iterator[str]:
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(create_app(settings, core=core), log_level="warning"))
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 10
-    while not server.started:
-        assert time.monotonic() < deadline, "uvicorn did not start"
-        time.sleep(0.02)
-    yield f"http://127.0.0.1:{port}"
-    server.should_exit = True
-    thread.join(timeout=10)
-    sock.close()
+    with serving(create_app(settings, core=core)) as port:
+        yield f"http://127.0.0.1:{port}"
 
 
 def test_two_robots_for_a_second(live_url: str, capsys: pytest.CaptureFixture[str]) -> None:

@@ -24,6 +24,7 @@ import gallery.index
 import gallery.service
 from gallery.index_config import IndexConfig
 from gallery.store import GalleryStore, MemoryStore, SqliteStore
+from tests.conftest import backend_missing
 
 BACKENDS = [
     pytest.param("memory", id="memory"),
@@ -43,14 +44,6 @@ def index_kind(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) 
     monkeypatch.setattr(gallery.index, "IndexConfig", forced)
     monkeypatch.setattr(gallery.service, "IndexConfig", forced)
     return str(request.param)
-
-
-def backend_missing(what: str, reason: str) -> None:
-    """Skip (or, with ACTIVEFACE_TEST_REQUIRE_BACKENDS=1, fail) because ``what`` is not reachable."""
-    message = f"{what} not reachable ({reason}); set the URL with its ACTIVEFACE_TEST_*_URL variable"
-    if os.environ.get("ACTIVEFACE_TEST_REQUIRE_BACKENDS") == "1":
-        pytest.fail(message)
-    pytest.skip(message)
 
 
 @pytest.fixture(scope="session")

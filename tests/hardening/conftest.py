@@ -71,7 +71,8 @@ def gallery_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]
     import psycopg
     from psycopg import sql
 
-    from tests.gallery.conftest import POSTGRES_URL, backend_missing
+    from tests.conftest import backend_missing
+    from tests.gallery.conftest import POSTGRES_URL
 
     try:
         psycopg.connect(POSTGRES_URL, connect_timeout=3).close()
@@ -128,7 +129,7 @@ def sessions_url(request: pytest.FixtureRequest) -> Iterator[tuple[str | None, s
     try:
         client.ping()
     except redis.exceptions.RedisError as exc:
-        from tests.gallery.conftest import backend_missing
+        from tests.conftest import backend_missing
 
         backend_missing("Redis", str(exc))
     yield REDIS_URL, prefix

@@ -16,15 +16,11 @@ import base64
 import json
 import logging
 import socket
-import threading
-import time
 from collections.abc import Iterator
-from contextlib import contextmanager
 from typing import Any
 
 import httpx
 import pytest
-import uvicorn
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
@@ -35,6 +31,7 @@ from service.core import Core
 from service.observability import JsonFormatter
 from tests.conftest import fixture_image
 from tests.hardening.conftest import MAX_UPLOAD_BYTES
+from tests.live import serving
 
 KEY = generate_key()
 FACE = fixture_image("person02146+0+0.jpg").read_bytes()
@@ -215,24 +212,6 @@ def test_an_unbounded_request_id_is_replaced_and_a_plain_one_kept(api: TestClien
 # --- a real server ---------------------------------------------------------------------------------------
 
 
-@contextmanager
-def serving(app: FastAPI, *, host: str = "127.0.0.1") -> Iterator[int]:
-    """Run ``app`` under uvicorn (its default logging configuration) in a thread; yields the port."""
-    server = uvicorn.Server(uvicorn.Config(app, host=host, port=0, log_level="info", lifespan="on"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 30
-    while not server.started:
-        if time.monotonic() > deadline or not thread.is_alive():
-            raise RuntimeError("uvicorn did not start")
-        time.sleep(0.05)
-    try:
-        yield int(server.servers[0].sockets[0].getsockname()[1])
-    finally:
-        server.should_exit = True
-        thread.join(timeout=15)
-
-
 class _Records(logging.Handler):
     def __init__(self) -> None:
         super().__init__()
@@ -251,7 +230,10 @@ def test_after_a_500_the_next_request_on_the_connection_succeeds_and_the_log_is_
     records = _Records()
     logging.getLogger().addHandler(records)
     try:
-        with serving(app) as port, httpx.Client(base_url=f"http://127.0.0.1:{port}") as client:
+        with (
+            serving(app, log_level="info") as port,
+            httpx.Client(base_url=f"http://127.0.0.1:{port}") as client,
+        ):
             monkeypatch.setattr(core.gallery, "list_persons", broken)
             outcomes = []
             for _ in range(10):  # a bug, then a good request, on one keep-alive client
@@ -291,7 +273,7 @@ def test_open_mode_refuses_a_connection_accepted_on_a_non_loopback_address(app: 
     if address is None:
         pytest.skip("this host has no non-loopback IPv4 address to connect through")
     # Settings say 127.0.0.1, the server binds 0.0.0.0: the bypass of issue 14 item 10.
-    with serving(app, host="0.0.0.0") as port:
+    with serving(app, host="0.0.0.0", log_level="info") as port:
         assert httpx.get(f"http://127.0.0.1:{port}/healthz").status_code == 200
         refused = httpx.get(f"http://{address}:{port}/healthz")
         assert refused.status_code == 403, refused.text

@@ -7,28 +7,17 @@ answer — unless ``ACTIVEFACE_TEST_REQUIRE_BACKENDS=1`` (CI), which turns the s
 
 from __future__ import annotations
 
-import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from clients.datasets import Dataset
-from tests.scaleout.fleet import load_fixture_dataset
+from tests.scaleout import scenarios as sc
+from tests.scaleout.fleet import RobotSpec, Step, load_fixture_dataset
 from tests.scaleout.harness import (
-    POSTGRES_URL,
-    REDIS_URL,
-    BackendMissing,
-    check_postgres,
-    check_redis,
     prepare_models,
 )
-
-
-def backend_missing(exc: BackendMissing) -> None:
-    message = f"{exc}; set the URL with its ACTIVEFACE_TEST_*_URL variable"
-    if os.environ.get("ACTIVEFACE_TEST_REQUIRE_BACKENDS") == "1":
-        pytest.fail(message)
-    pytest.skip(message)
 
 
 @pytest.fixture(scope="session")
@@ -42,19 +31,38 @@ def fixture_dataset() -> Dataset:
     return load_fixture_dataset()
 
 
-@pytest.fixture(scope="session")
-def needs_postgres() -> str:
-    try:
-        check_postgres(POSTGRES_URL)
-    except BackendMissing as exc:
-        backend_missing(exc)
-    return POSTGRES_URL
+@pytest.fixture(scope="module")
+def expected(
+    tmp_path_factory: pytest.TempPathFactory,
+    scaleout_models: Path,
+    fixture_dataset: Dataset,
+    specs: list[RobotSpec],
+) -> dict[str, tuple[Step, ...]]:
+    """The decisions of one embedded process (SQLite, in-memory sessions) for every spec of the module
+    (each module defines its own ``specs``)."""
+    return sc.baseline(
+        run_dir=tmp_path_factory.mktemp("single"),
+        models_dir=scaleout_models,
+        dataset=fixture_dataset,
+        specs=specs,
+    )
 
 
-@pytest.fixture(scope="session")
-def needs_redis() -> str:
-    try:
-        check_redis(REDIS_URL)
-    except BackendMissing as exc:
-        backend_missing(exc)
-    return REDIS_URL
+@pytest.fixture(scope="module")
+def cluster(
+    tmp_path_factory: pytest.TempPathFactory,
+    scaleout_models: Path,
+    fixture_dataset: Dataset,
+    needs_postgres: str,
+    needs_redis: str,
+) -> Iterator[sc.Cluster]:
+    """Three replicas sharing PostgreSQL and Redis, for the module's tests."""
+    with sc.start_cluster(
+        run_dir=tmp_path_factory.mktemp("cluster"),
+        models_dir=scaleout_models,
+        replicas=3,
+        dataset=fixture_dataset,
+        postgres_url=needs_postgres,
+        redis_url=needs_redis,
+    ) as started:
+        yield started

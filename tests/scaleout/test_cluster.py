@@ -6,9 +6,6 @@ A reduced run of ``bench/scaleout.py`` (6 robots instead of 16); the bench print
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from pathlib import Path
-
 import pytest
 
 from clients.datasets import Dataset
@@ -23,41 +20,6 @@ ROBOTS = 6
 @pytest.fixture(scope="module")
 def specs(fixture_dataset: Dataset) -> list[RobotSpec]:
     return robot_specs(fixture_dataset, 2 * ROBOTS)
-
-
-@pytest.fixture(scope="module")
-def expected(
-    tmp_path_factory: pytest.TempPathFactory,
-    scaleout_models: Path,
-    fixture_dataset: Dataset,
-    specs: list[RobotSpec],
-) -> dict[str, tuple[Step, ...]]:
-    """The decisions of one embedded process (SQLite, in-memory sessions) for every spec."""
-    return sc.baseline(
-        run_dir=tmp_path_factory.mktemp("single"),
-        models_dir=scaleout_models,
-        dataset=fixture_dataset,
-        specs=specs,
-    )
-
-
-@pytest.fixture(scope="module")
-def cluster(
-    tmp_path_factory: pytest.TempPathFactory,
-    scaleout_models: Path,
-    fixture_dataset: Dataset,
-    needs_postgres: str,
-    needs_redis: str,
-) -> Iterator[sc.Cluster]:
-    with sc.start_cluster(
-        run_dir=tmp_path_factory.mktemp("cluster"),
-        models_dir=scaleout_models,
-        replicas=3,
-        dataset=fixture_dataset,
-        postgres_url=needs_postgres,
-        redis_url=needs_redis,
-    ) as started:
-        yield started
 
 
 def test_round_robin_sessions_decide_like_one_process(

@@ -13,8 +13,6 @@ Needs the server side of ``seq`` (the hostile-input work, branch i14); skipped u
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 
@@ -43,40 +41,6 @@ RETRY = RetryPolicy(attempts=6, backoff_s=0.05, max_backoff_s=0.5)
 @pytest.fixture(scope="module")
 def specs(fixture_dataset: Dataset) -> list[RobotSpec]:
     return robot_specs(fixture_dataset, ROBOTS)
-
-
-@pytest.fixture(scope="module")
-def expected(
-    tmp_path_factory: pytest.TempPathFactory,
-    scaleout_models: Path,
-    fixture_dataset: Dataset,
-    specs: list[RobotSpec],
-) -> dict[str, tuple[Step, ...]]:
-    return sc.baseline(
-        run_dir=tmp_path_factory.mktemp("single"),
-        models_dir=scaleout_models,
-        dataset=fixture_dataset,
-        specs=specs,
-    )
-
-
-@pytest.fixture(scope="module")
-def cluster(
-    tmp_path_factory: pytest.TempPathFactory,
-    scaleout_models: Path,
-    fixture_dataset: Dataset,
-    needs_postgres: str,
-    needs_redis: str,
-) -> Iterator[sc.Cluster]:
-    with sc.start_cluster(
-        run_dir=tmp_path_factory.mktemp("sdk_failover"),
-        models_dir=scaleout_models,
-        replicas=3,
-        dataset=fixture_dataset,
-        postgres_url=needs_postgres,
-        redis_url=needs_redis,
-    ) as started:
-        yield started
 
 
 def _drive(

@@ -21,18 +21,6 @@ def prefix(needs_redis: str) -> Iterator[str]:
         yield p.prefix
 
 
-@pytest.fixture(scope="session")
-def needs_redis() -> str:
-    from tests.scaleout.conftest import backend_missing
-    from tests.scaleout.harness import BackendMissing, check_redis
-
-    try:
-        check_redis(REDIS_URL)
-    except BackendMissing as exc:
-        backend_missing(exc)
-    return REDIS_URL
-
-
 def test_burst_then_refill_by_rate(prefix: str) -> None:
     limiter = RedisRateLimiter(REDIS_URL, rate=2.0, burst=3, key_prefix=prefix)
     for _ in range(3):
