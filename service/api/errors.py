@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -15,7 +16,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from common.errors import RateLimited, RequestInvalid, ServiceError
 
-__all__ = ["error_body", "error_response", "install_error_handlers"]
+__all__ = ["error_body", "error_response", "install_error_handlers", "validation_details"]
 
 
 _HTTP_CODES = {401: "unauthorized", 403: "forbidden", 404: "not_found", 405: "method_not_allowed"}
@@ -71,12 +72,26 @@ async def _service_error(request: Request, exc: Exception) -> JSONResponse:
     )
 
 
+def validation_details(errors: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """pydantic's validation errors as the error shape's ``detail``: where, what, which rule. The input
+    itself is left out: it may be megabytes, or not encodable."""
+    details = []
+    for e in errors:
+        msg = str(e.get("msg", ""))
+        # A validator's own ValueError reads "Value error, must not contain NUL…": the prefix says nothing.
+        details.append(
+            {
+                "loc": list(e.get("loc", ())),
+                "msg": msg.removeprefix("Value error, "),
+                "type": str(e.get("type", "")),
+            }
+        )
+    return details
+
+
 async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, RequestValidationError)
-    errors = [
-        {"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))}
-        for e in exc.errors()
-    ]
+    errors = validation_details(exc.errors())
     return error_response(
         request,
         status=RequestInvalid.status_code,

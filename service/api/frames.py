@@ -1,31 +1,56 @@
-"""Read an image (and extra fields) from a request: multipart field ``image`` or JSON ``image_base64``."""
+"""Frame requests: an image (multipart file ``image`` or JSON ``image_base64``) and typed fields.
+
+Each frame route declares its non-image fields once, as a pydantic model (:class:`FrameFields`); a
+:class:`FrameBody` built from that model is both the route's dependency (it reads the body by content
+type and validates the fields through the model) and its OpenAPI ``requestBody`` (generated from the
+model's JSON schema), so what is documented is what is parsed. FastAPI's own ``Form``/``Body``
+parameters cannot serve here: one endpoint takes either content type, and FastAPI binds one.
+
+The field types below keep the input rules every frame field had: form strings and JSON values are
+coerced alike, and booleans for numbers, NaN, infinities, integers beyond 64 bits, NUL, lone
+surrogates and over-long text are refused with 422 ``unprocessable`` (never a 500 further on).
+"""
 
 from __future__ import annotations
 
 import base64
 import binascii
 import json
-import math
-from dataclasses import dataclass
-from typing import Any
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Annotated, Any, Generic, TypeVar, get_args
 
-from fastapi import Request
-from starlette.datastructures import UploadFile
+from fastapi import Depends, Request
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+)
+from pydantic.json_schema import GenerateJsonSchema, JsonSchemaValue
+from pydantic_core import CoreSchema
+from starlette.datastructures import FormData, UploadFile
 
 from common.errors import InvalidImage, Unprocessable, UnsupportedMediaType
+from service.api.deps import get_core
+from service.api.errors import validation_details
+from service.core import Core
 
 __all__ = [
-    "FRAME_OPENAPI",
     "MAX_ANGLE_DEG",
+    "Angle",
     "Frame",
-    "bool_field",
-    "float_field",
-    "float_list_field",
-    "frame_openapi",
-    "int_field",
-    "read_extra_image",
-    "read_frame",
-    "str_field",
+    "FrameBody",
+    "FrameFields",
+    "Integer",
+    "Number",
+    "NumberList",
+    "Text",
+    "Upload",
 ]
 
 
@@ -34,52 +59,173 @@ __all__ = [
 MAX_ANGLE_DEG = 180.0
 
 
+def _plain_text(value: str) -> str:
+    if "\x00" in value:
+        raise ValueError("must not contain NUL characters")
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        raise ValueError("must be valid Unicode (it holds a lone surrogate)") from exc
+    return value
+
+
+def _items(value: Any) -> Any:
+    # A form carries a list as one string, "-15,15" or "[-15, 15]" (JSON may too); a JSON array passes.
+    if isinstance(value, str):
+        text = value.strip().removeprefix("[").removesuffix("]")
+        return [v for v in text.split(",") if v.strip()]
+    return value
+
+
+# Constraints sit in the Annotated types and in each field's Field(); validators that wrap a number would
+# hide its bounds from the JSON schema, which is why booleans are refused by FrameFields instead.
+
+#: A finite number: form string or JSON number; never NaN, ±inf or an integer beyond float range.
+Number = Annotated[float, Field(allow_inf_nan=False)]
+#: An integer (``3``, ``"3"`` or ``3.0``) within ±2**53: a 400-digit seq or max_steps must not reach
+#: storage (SQLite, Redis JSON), and 2**53 is where JSON numbers stop being exact in every client (and in
+#: the OpenAPI document, which FastAPI writes as floats). A field's own bounds narrow these.
+Integer = Annotated[int, Field(ge=-(2**53), le=2**53)]
+#: An observed-yaw angle in degrees, within :data:`MAX_ANGLE_DEG` either way.
+Angle = Annotated[Number, Field(ge=-MAX_ANGLE_DEG, le=MAX_ANGLE_DEG)]
+#: A short text (every text field is an id or a name from a small set): no NUL, no lone surrogate.
+Text = Annotated[str, Field(max_length=256), AfterValidator(_plain_text)]
+#: 1 to 16 angles: a JSON array, or a comma-separated string.
+NumberList = Annotated[list[Angle], BeforeValidator(_items), Field(min_length=1, max_length=16)]
+
+
+class FrameFields(BaseModel):
+    """Base of every frame route's field model. A field that is absent, ``null`` or an empty string
+    (a form's unfilled field) gets its default. Unknown fields are ignored, as before the models."""
+
+    model_config = ConfigDict(extra="ignore", frozen=True)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_booleans(cls, value: Any, info: ValidationInfo) -> Any:
+        # pydantic reads true as 1; a JSON boolean where a number belongs is a client bug, not a 1.
+        name = info.field_name
+        annotation = cls.model_fields[name].annotation if name is not None else None
+        if bool in get_args(annotation) or annotation is bool:
+            return value
+        if isinstance(value, bool) or (isinstance(value, list) and any(isinstance(v, bool) for v in value)):
+            raise ValueError("must be a number, not a boolean")
+        return value
+
+
+F = TypeVar("F", bound=FrameFields)
+
+
 @dataclass(frozen=True, slots=True)
-class Frame:
-    """The uploaded image bytes, the type the client declared, and the other request fields."""
+class Upload:
+    """An image's bytes and the content type its multipart part declared (``None`` from JSON)."""
 
     data: bytes
     media_type: str | None
-    fields: dict[str, Any]
 
 
-def frame_openapi(extra_fields: dict[str, Any] | None = None) -> dict[str, Any]:
-    """OpenAPI ``requestBody`` for routes that take a frame either way."""
-    extra = extra_fields or {}
-    return {
-        "requestBody": {
-            "required": True,
-            "content": {
-                "multipart/form-data": {
-                    "schema": {
-                        "type": "object",
-                        "required": ["image"],
-                        "properties": {"image": {"type": "string", "format": "binary"}, **extra},
-                    }
-                },
-                "application/json": {
-                    "schema": {
-                        "type": "object",
-                        "required": ["image_base64"],
-                        "properties": {"image_base64": {"type": "string"}, **extra},
-                    }
-                },
-            },
-        }
-    }
+@dataclass(frozen=True, slots=True)
+class Frame(Generic[F]):
+    """The uploaded image, the route's validated fields, and the optional further images it takes
+    (only those the request carried). Image bytes are decoded later, under the decode limits."""
+
+    data: bytes
+    media_type: str | None
+    fields: F
+    images: Mapping[str, Upload] = field(default_factory=dict)
 
 
-FRAME_OPENAPI = frame_openapi()
+class _RequestSchema(GenerateJsonSchema):
+    """A frame model's schema as a request body: no titles, and an optional field documented by its type
+    (absent means its default; ``null`` is accepted but a multipart form has no null to send)."""
+
+    def field_title_should_be_set(self, schema: Any) -> bool:
+        return False
+
+    def nullable_schema(self, schema: Any) -> JsonSchemaValue:
+        return self.generate_inner(schema["schema"])
+
+    def default_schema(self, schema: Any) -> JsonSchemaValue:
+        out = super().default_schema(schema)
+        if out.get("default", ...) is None:
+            del out["default"]
+        return out
+
+    def generate(self, schema: CoreSchema, mode: Any = "validation") -> JsonSchemaValue:
+        out = super().generate(schema, mode)
+        if "$defs" in out:  # inlined into openapi_extra, a $ref would point nowhere
+            raise TypeError("frame field models must not need $defs (use Literal, not Enum)")
+        return out
 
 
-async def read_frame(request: Request, *, max_bytes: int) -> Frame:
-    """Parse the request body; raises 4xx service errors for every malformed shape.
+def _media_type(request: Request) -> str:
+    return request.headers.get("content-type", "").split(";")[0].strip().lower()
 
-    The body's size is bounded before this runs, as it arrives (service.api.middleware.RequestGuard:
-    the upload limit plus base64 and multipart overhead); ``max_bytes`` bounds the image itself.
+
+class FrameBody(Generic[F]):
+    """One frame route's body: ``Depends(body)`` reads it, ``openapi_extra=body.openapi`` documents it.
+
+    Usage::
+
+        _BODY = FrameBody(RecognizeFields)
+
+        @router.post("/recognize", openapi_extra=_BODY.openapi)
+        async def recognize(frame: Annotated[Frame[RecognizeFields], Depends(_BODY)]) -> ...:
+            frame.data, frame.fields.k
+
+    ``images`` names further optional images (multipart file ``name`` or JSON ``<name>_base64``) with
+    their descriptions, e.g. ``{"image2": "The reference image."}``.
     """
-    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    if content_type == "multipart/form-data":
+
+    def __init__(self, fields: type[F], *, images: Mapping[str, str] | None = None) -> None:
+        self.fields = fields
+        self.images = dict(images or {})
+        self.openapi = self._openapi()
+
+    def _openapi(self) -> dict[str, Any]:
+        schema = self.fields.model_json_schema(schema_generator=_RequestSchema)
+        properties: dict[str, Any] = schema.get("properties", {})
+        required: list[str] = schema.get("required", [])
+
+        def body(image: str, encoded: dict[str, Any], suffix: str) -> dict[str, Any]:
+            extra = {f"{name}{suffix}": {**encoded, "description": d} for name, d in self.images.items()}
+            return {
+                "schema": {
+                    "type": "object",
+                    "required": [image + suffix, *required],
+                    "properties": {image + suffix: encoded, **extra, **properties},
+                }
+            }
+
+        binary = {"type": "string", "format": "binary"}
+        return {
+            "requestBody": {
+                "required": True,
+                "content": {
+                    "multipart/form-data": body("image", binary, ""),
+                    "application/json": body("image", {"type": "string", "format": "byte"}, "_base64"),
+                },
+            }
+        }
+
+    async def __call__(self, request: Request, core: Annotated[Core, Depends(get_core)]) -> Frame[F]:
+        """Parse the request body; raises 4xx service errors for every malformed shape.
+
+        The body's size is bounded before this runs, as it arrives (service.api.middleware.RequestGuard:
+        the upload limit plus base64 and multipart overhead); the upload limit bounds each image itself.
+        """
+        max_bytes = core.settings.max_upload_bytes
+        content_type = _media_type(request)
+        if content_type == "multipart/form-data":
+            return await self._multipart(request, max_bytes=max_bytes)
+        if content_type in ("application/json", ""):
+            return self._json(await request.body())
+        raise UnsupportedMediaType(
+            f"content type {content_type!r} is not accepted; send multipart/form-data or application/json",
+            detail={"accepted": ["multipart/form-data", "application/json"]},
+        )
+
+    async def _multipart(self, request: Request, *, max_bytes: int) -> Frame[F]:
         try:
             form = await request.form(max_files=4, max_fields=32, max_part_size=max_bytes)
         except Exception as exc:  # starlette raises its own MultiPartException / HTTPException variants
@@ -89,11 +235,22 @@ async def read_frame(request: Request, *, max_bytes: int) -> Frame:
             raise Unprocessable(
                 "multipart field 'image' (a file) is required", detail={"fields": sorted(form.keys())}
             )
-        data = await upload.read(max_bytes + 1)
-        fields = {k: v for k, v in form.items() if k != "image" and isinstance(v, str)}
-        return Frame(data=data, media_type=upload.content_type, fields=fields)
-    if content_type in ("application/json", ""):
-        raw = await request.body()
+        images: dict[str, Upload] = {}
+        for name in self.images:
+            other = form.get(name)
+            if other is None:
+                continue
+            if not isinstance(other, UploadFile):
+                raise Unprocessable(f"multipart field {name!r} must be a file")
+            images[name] = Upload(await other.read(max_bytes + 1), other.content_type)
+        return Frame(
+            data=await upload.read(max_bytes + 1),
+            media_type=upload.content_type,
+            fields=self._validate(_form_fields(form)),
+            images=images,
+        )
+
+    def _json(self, raw: bytes) -> Frame[F]:
         try:
             payload = json.loads(raw)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
@@ -102,159 +259,47 @@ async def read_frame(request: Request, *, max_bytes: int) -> Frame:
             raise Unprocessable("the JSON body is nested too deeply") from exc
         if not isinstance(payload, dict) or not isinstance(payload.get("image_base64"), str):
             raise Unprocessable("JSON body must be an object with a string field 'image_base64'")
-        try:
-            data = base64.b64decode(payload["image_base64"], validate=True)
-        except (binascii.Error, ValueError) as exc:
-            raise InvalidImage("image_base64 is not valid base64") from exc
-        fields = {k: v for k, v in payload.items() if k != "image_base64"}
-        return Frame(data=data, media_type=None, fields=fields)
-    raise UnsupportedMediaType(
-        f"content type {content_type!r} is not accepted; send multipart/form-data or application/json",
-        detail={"accepted": ["multipart/form-data", "application/json"]},
-    )
-
-
-async def read_extra_image(request: Request, frame: Frame, name: str, *, max_bytes: int) -> Frame | None:
-    """A second image of the same request (after :func:`read_frame`): multipart file ``name`` or JSON
-    ``<name>_base64``; ``None`` when absent. Its bytes are decoded later, under the same limits."""
-    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    if content_type == "multipart/form-data":
-        upload = (await request.form()).get(name)  # starlette caches the form read_frame parsed
-        if upload is None:
-            return None
-        if not isinstance(upload, UploadFile):
-            raise Unprocessable(f"multipart field {name!r} must be a file")
-        return Frame(data=await upload.read(max_bytes + 1), media_type=upload.content_type, fields={})
-    encoded = frame.fields.get(f"{name}_base64")
-    if encoded is None:
-        return None
-    if not isinstance(encoded, str) or not encoded:
-        raise Unprocessable(f"field '{name}_base64' must be a non-empty string")
-    try:
-        return Frame(data=base64.b64decode(encoded, validate=True), media_type=None, fields={})
-    except (binascii.Error, ValueError) as exc:
-        raise InvalidImage(f"{name}_base64 is not valid base64") from exc
-
-
-def _number(value: Any, name: str) -> float:
-    # The one numeric parser: form strings and JSON numbers alike, refusing booleans, NaN, infinities
-    # and integers beyond float range (float() raises OverflowError on those, which used to be a 500).
-    if isinstance(value, bool):
-        raise Unprocessable(f"field {name!r} must be a number, got {value!r}")
-    try:
-        number = float(value)
-    except (TypeError, ValueError, OverflowError) as exc:
-        raise Unprocessable(f"field {name!r} must be a finite number, got {_shown(value)}") from exc
-    if not math.isfinite(number):
-        raise Unprocessable(f"field {name!r} must be a finite number, got {_shown(value)}")
-    return number
-
-
-def _shown(value: Any) -> str:
-    # A hostile value can be megabytes (or a 5000-digit integer, which repr refuses): keep it bounded.
-    return repr(value[:40]) if isinstance(value, str) else f"a {type(value).__name__}"
-
-
-def _check_range(number: float, name: str, ge: float | None, le: float | None) -> None:
-    if (ge is not None and number < ge) or (le is not None and number > le):
-        low = "-inf" if ge is None else f"{ge:g}"
-        high = "inf" if le is None else f"{le:g}"
-        raise Unprocessable(
-            f"field {name!r} must be in [{low}, {high}], got {number:g}",
-            detail={"field": name, "min": ge, "max": le},
+        images: dict[str, Upload] = {}
+        for name in self.images:
+            encoded = payload.get(f"{name}_base64")
+            if encoded is None:
+                continue
+            if not isinstance(encoded, str) or not encoded:
+                raise Unprocessable(f"field '{name}_base64' must be a non-empty string")
+            images[name] = Upload(_base64(encoded, f"{name}_base64"), None)
+        return Frame(
+            data=_base64(payload["image_base64"], "image_base64"),
+            media_type=None,
+            fields=self._validate(payload),
+            images=images,
         )
 
-
-def float_field(
-    fields: dict[str, Any],
-    name: str,
-    *,
-    default: float | None = None,
-    ge: float | None = None,
-    le: float | None = None,
-) -> float | None:
-    """A numeric field from a form (string) or JSON (number); 422 when present but not a finite number
-    in ``[ge, le]``."""
-    value = fields.get(name)
-    if value is None or value == "":
-        return default
-    number = _number(value, name)
-    _check_range(number, name, ge, le)
-    return number
+    def _validate(self, values: Mapping[str, Any]) -> F:
+        given = {k: v for k, v in values.items() if v is not None and v != ""}
+        try:
+            return self.fields.model_validate(given)
+        except ValidationError as exc:
+            details = validation_details(exc.errors(include_url=False, include_input=False))
+            # "field 'seq': Input should be greater than or equal to 1"; a rule over several fields has no loc.
+            message = "; ".join(
+                f"field {'.'.join(map(str, d['loc']))!r}: {d['msg']}" if d["loc"] else d["msg"]
+                for d in details[:4]
+            )
+            raise Unprocessable(message, detail={"errors": details}) from exc
 
 
-def int_field(
-    fields: dict[str, Any],
-    name: str,
-    *,
-    default: int | None = None,
-    ge: int | None = None,
-    le: int | None = None,
-) -> int | None:
-    """An integer field (``3`` or ``3.0``); 422 when present but not an integer in ``[ge, le]``."""
-    value = float_field(fields, name, ge=ge, le=le)
-    if value is None:
-        return default
-    if value != int(value):
-        raise Unprocessable(f"field {name!r} must be an integer, got {value:g}")
-    return int(value)
+def _form_fields(form: FormData) -> dict[str, Any]:
+    # A field given twice (a form's array) arrives as a list; files under other names are not fields.
+    out: dict[str, Any] = {}
+    for name in form:
+        values = [v for v in form.getlist(name) if isinstance(v, str)]
+        if values:
+            out[name] = values[0] if len(values) == 1 else values
+    return out
 
 
-def bool_field(fields: dict[str, Any], name: str, *, default: bool = False) -> bool:
-    value = fields.get(name)
-    if value is None or value == "":
-        return default
-    if isinstance(value, bool):
-        return value
-    text = str(value).strip().lower()
-    if text in ("true", "1", "yes"):
-        return True
-    if text in ("false", "0", "no"):
-        return False
-    raise Unprocessable(f"field {name!r} must be true or false, got {value!r}")
-
-
-def str_field(fields: dict[str, Any], name: str, *, max_length: int = 256) -> str | None:
-    """A short text field; 422 for non-strings, NUL, lone surrogates (not UTF-8) or more than
-    ``max_length`` characters (every string field here is an id or a name from a small set)."""
-    value = fields.get(name)
-    if value is None or value == "":
-        return None
-    if not isinstance(value, str):
-        raise Unprocessable(f"field {name!r} must be a string")
-    if len(value) > max_length:
-        raise Unprocessable(f"field {name!r} must be at most {max_length} characters")
-    if "\x00" in value:
-        raise Unprocessable(f"field {name!r} must not contain NUL characters")
+def _base64(encoded: str, name: str) -> bytes:
     try:
-        value.encode("utf-8")
-    except UnicodeEncodeError as exc:
-        raise Unprocessable(f"field {name!r} must be valid Unicode (it holds a lone surrogate)") from exc
-    return value
-
-
-def float_list_field(
-    fields: dict[str, Any],
-    name: str,
-    *,
-    max_items: int = 16,
-    ge: float | None = None,
-    le: float | None = None,
-) -> list[float] | None:
-    """A list of numbers: JSON array, or a form string like ``"-15,15"`` / ``"[-15, 15]"``."""
-    value = fields.get(name)
-    if value is None or value == "":
-        return None
-    if isinstance(value, str):
-        text = value.strip().removeprefix("[").removesuffix("]")
-        items: list[Any] = [v for v in text.split(",") if v.strip()]
-    elif isinstance(value, list):
-        items = value
-    else:
-        raise Unprocessable(f"field {name!r} must be a list of numbers")
-    if not items or len(items) > max_items:
-        raise Unprocessable(f"field {name!r} must hold 1 to {max_items} numbers")
-    numbers = [_number(v, name) for v in items]
-    for number in numbers:
-        _check_range(number, name, ge, le)
-    return numbers
+        return base64.b64decode(encoded, validate=True)
+    except (binascii.Error, ValueError) as exc:
+        raise InvalidImage(f"{name} is not valid base64") from exc

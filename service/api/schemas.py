@@ -3,28 +3,122 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
+
+from service.active import Action, Reason
+from service.api.frames import Angle, FrameFields, Integer, Number, NumberList, Text
+from service.recognition import DEFAULT_CANDIDATES, MAX_CANDIDATES
 
 __all__ = [
     "CandidatePublic",
+    "EnrollFields",
     "ErrorBody",
     "ErrorResponse",
     "FacePublic",
     "FacesPublic",
     "HealthPublic",
     "IdentityPublic",
+    "NextMoveFields",
+    "NextMoveResponse",
     "OperatingPointPublic",
     "PersonCreate",
     "PersonPublic",
     "PersonUpdate",
     "PersonsPublic",
     "PosePublic",
+    "RecognizeFields",
     "RecognizeResponse",
     "RecognizedFacePublic",
+    "SessionPublic",
+    "SessionsPublic",
+    "SynthesizeFields",
+    "SynthesizeResponse",
+    "SynthesizedViewPublic",
+    "VerifyFields",
+    "VerifyReferencePublic",
     "VerifyResponse",
+    "ViewFRCPublic",
 ]
+
+
+# --- frame request fields (the image itself is read by service.api.frames.FrameBody) -------------------
+
+
+class EnrollFields(FrameFields):
+    """``POST /v1/persons/{id}/faces``: the image only."""
+
+
+#: ``k``: how many candidates an answer lists.
+Candidates = Annotated[
+    Integer,
+    Field(ge=0, le=MAX_CANDIDATES, description=f"Candidates listed per face (default {DEFAULT_CANDIDATES})."),
+]
+
+
+class RecognizeFields(FrameFields):
+    k: Candidates = DEFAULT_CANDIDATES
+
+
+class VerifyFields(FrameFields):
+    person_id: Text | None = Field(None, description="Compare with this enrolled person's samples instead.")
+
+
+def _lower(value: Any) -> Any:
+    return value.lower() if isinstance(value, str) else value
+
+
+class SynthesizeFields(FrameFields):
+    yaw_deltas: NumberList | None = Field(
+        None, description="Yaw changes (degrees): a JSON array, or in a form `-15,15`; default [-θ, +θ]."
+    )
+    face_index: Integer = Field(0, ge=0, description="Which face (largest first).")
+    recognize: bool = Field(False, description="Also recognize each synthesized view.")
+    # Case-insensitive, as it always was ("PNG" works).
+    format: Annotated[
+        Literal["png", "jpeg"], BeforeValidator(lambda v: v.lower() if isinstance(v, str) else v)
+    ] = Field("png", description="Encoding of the returned images.")
+
+
+class NextMoveFields(FrameFields):
+    session_id: Text | None = Field(None, description="Omit on the first frame: a session is started.")
+    seq: Integer | None = Field(
+        None,
+        ge=1,
+        le=2**31,
+        description="The n-th frame of a session carries seq=n (first frame 1). A seq already applied "
+        "is answered again from the session (header Idempotent-Replay: true) and applies nothing; "
+        "one beyond the next answers 409 frame_out_of_order. Omitted: the frame is applied.",
+    )
+    moved_deg: Angle | None = Field(
+        None, description="Observed-yaw change actually made since the last frame."
+    )
+    moved: bool = Field(True, description="false when the robot could not make the asked move.")
+    theta_deg: Number | None = Field(None, description="First frame only: step θ in degrees.")
+    max_steps: Integer | None = Field(None, description="First frame only: at most this many moves.")
+    threshold_t: Number | None = Field(None, description="First frame only: FRC that ends the session.")
+    policy: Text | None = Field(None, description="First frame only: policy name (default from settings).")
+    fusion: Text | None = Field(None, description="First frame only: max | mean_distance | sum_similarity.")
+    side: Text | None = Field(None, description="First frame only: synthesis | pose | combined.")
+    stop: Text | None = Field(
+        None, description="First frame only: settled (stop once named or confidently unknown) | paper."
+    )
+    unknown_below: Number | None = Field(
+        None, description="First frame only: stop as unknown once the best confidence is below this (0..1)."
+    )
+    k: Candidates = DEFAULT_CANDIDATES
+
+    @model_validator(mode="after")
+    def _stayed(self) -> NextMoveFields:
+        if not self.moved and self.moved_deg not in (None, 0.0):
+            raise ValueError(
+                "moved=false means the robot stayed where it was; moved_deg must then be 0 or absent"
+            )
+        return self
+
+
+# --- answers ------------------------------------------------------------------------------------------
 
 
 class ErrorBody(BaseModel):
@@ -188,7 +282,7 @@ class ViewFRCPublic(BaseModel):
 class NextMoveResponse(BaseModel):
     session_id: str
     seq: int = Field(description="The number of the frame this answers (1 for a session's first frame).")
-    action: str = Field(description="stay | left | right: the robot's own side while it circles the person.")
+    action: Action = Field(description="The robot's move, on its own side while it circles the person.")
     yaw_change_deg: float = Field(
         description="Signed change of the observed face yaw the move should cause (pose.yaw convention)."
     )
@@ -209,7 +303,7 @@ class NextMoveResponse(BaseModel):
     operating_point: OperatingPointPublic | None = None
     distance: float | None
     step: int = Field(description="Moves made so far.")
-    reason: str
+    reason: Reason = Field(description="Why the policy answered this (stable, machine-readable).")
     policy: str
     real_frc: float | None = Field(description="FRC of this frame's target face (null when no face).")
     synth_frcs: list[ViewFRCPublic] = Field(description="FRCs of the synthesized views behind this decision.")

@@ -2,20 +2,22 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Query, Request, Response, status
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Query, Response, status
 from starlette.concurrency import run_in_threadpool
 
-from gallery.models import FaceSample, Person
 from service.api.deps import CoreDep, GalleryDep
-from service.api.frames import FRAME_OPENAPI, read_frame
+from service.api.frames import Frame, FrameBody
+from service.api.presenters import face_public, faces_public, person_public, persons_public
 from service.api.schemas import (
+    EnrollFields,
     FacePublic,
     FacesPublic,
     PersonCreate,
     PersonPublic,
     PersonsPublic,
     PersonUpdate,
-    PosePublic,
 )
 from service.api.security import require_role
 from service.auth import Role
@@ -28,39 +30,7 @@ router = APIRouter(
     dependencies=[Depends(require_role(Role.operator))],
 )
 
-
-def person_public(person: Person) -> PersonPublic:
-    return PersonPublic(
-        id=person.id,
-        name=person.name,
-        metadata=dict(person.metadata),
-        created_at=person.created_at,
-        updated_at=person.updated_at,
-        face_count=person.face_count,
-        synthetic_face_count=person.synthetic_face_count,
-    )
-
-
-def face_public(
-    face: FaceSample,
-    *,
-    box: list[float] | None = None,
-    score: float | None = None,
-    synthetic_samples: int | None = None,
-) -> FacePublic:
-    return FacePublic(
-        id=face.id,
-        person_id=face.person_id,
-        pose=PosePublic(yaw=face.pose.yaw, pitch=face.pose.pitch, roll=face.pose.roll),
-        image_digest=face.image_digest,
-        created_at=face.created_at,
-        box=box,
-        score=score,
-        synthetic=face.synthetic,
-        source_face_id=face.source_face_id,
-        view_delta=list(face.view_delta) if face.view_delta is not None else None,
-        synthetic_samples=synthetic_samples,
-    )
+_ENROLL = FrameBody(EnrollFields)
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, summary="Create a person")
@@ -79,7 +49,7 @@ def list_persons(
 ) -> PersonsPublic:
     """`items` of one page and the `total`; page with `offset` and `limit` (≤ 500)."""
     items, total = gallery.list_persons(offset=offset, limit=limit)
-    return PersonsPublic(items=[person_public(p) for p in items], total=total, offset=offset, limit=limit)
+    return persons_public(items, total=total, offset=offset, limit=limit)
 
 
 @router.get("/{person_id}", summary="Read a person")
@@ -104,14 +74,15 @@ def delete_person(person_id: str, gallery: GalleryDep) -> Response:
 @router.post(
     "/{person_id}/faces",
     status_code=status.HTTP_201_CREATED,
-    openapi_extra=FRAME_OPENAPI,
+    openapi_extra=_ENROLL.openapi,
     summary="Enrol a photo of a person",
 )
-async def add_face(person_id: str, request: Request, core: CoreDep) -> FacePublic:
+async def add_face(
+    person_id: str, frame: Annotated[Frame[EnrollFields], Depends(_ENROLL)], core: CoreDep
+) -> FacePublic:
     """The image must show exactly one face (else 422 `no_face` / `too_many_faces`, with the count).
     The same image bytes twice for one person are refused: 409 `duplicate_face`, with the existing sample
     in `error.detail.existing_face`."""
-    frame = await read_frame(request, max_bytes=core.settings.max_upload_bytes)
     enrolled = await run_in_threadpool(
         enroll_face, core, person_id=person_id, data=frame.data, media_type=frame.media_type
     )
@@ -134,7 +105,7 @@ def list_faces(
     """Each sample's id, pose at enrolment and image digest; the image itself is `…/faces/{id}/image`.
     Synthetic samples (views rendered from a real one at enrolment) are listed only on request."""
     faces = [f for f in gallery.list_faces(person_id=person_id) if include_synthetic or not f.synthetic]
-    return FacesPublic(items=[face_public(f) for f in faces], total=len(faces))
+    return faces_public(faces)
 
 
 @router.get(

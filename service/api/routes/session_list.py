@@ -10,7 +10,7 @@ from fastapi import APIRouter, Depends, Query
 
 from common.errors import SessionNotFound
 from service.api.deps import CoreDep
-from service.api.routes.next_move import session_public
+from service.api.presenters import session_public
 from service.api.schemas import SessionsPublic
 from service.api.security import require_role
 from service.auth import Role

@@ -2,93 +2,37 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Request
+from typing import Annotated
+
+from fastapi import APIRouter, Depends
 from starlette.concurrency import run_in_threadpool
 
 from common.errors import Unprocessable
-from service.active import Identity, ViewScore
 from service.api.deps import CoreDep
-from service.api.frames import frame_openapi, read_extra_image, read_frame, str_field
-from service.api.routes.recognize import operating_point_public, recognized_public
-from service.api.schemas import VerifyReferencePublic, VerifyResponse
+from service.api.frames import Frame, FrameBody
+from service.api.presenters import verify_public
+from service.api.schemas import VerifyFields, VerifyResponse
 from service.api.security import require_role
 from service.auth import Role
-from service.core import Core
-from service.verification import Verification, verify
+from service.verification import verify
 
 router = APIRouter(prefix="/v1", tags=["recognition"], dependencies=[Depends(require_role(Role.robot))])
 
-_FIELDS = {
-    "image2": {
-        "type": "string",
-        "format": "binary",
-        "description": "The reference image (or give person_id).",
-    },
-    "person_id": {"type": "string", "description": "Compare with this enrolled person's samples instead."},
-}
-_JSON_FIELDS = {
-    "image2_base64": {"type": "string", "description": "The reference image, base64 (or give person_id)."},
-    "person_id": _FIELDS["person_id"],
-}
-
-
-def _openapi() -> dict[str, object]:
-    spec = frame_openapi(_FIELDS)
-    json_schema = frame_openapi(_JSON_FIELDS)["requestBody"]["content"]["application/json"]
-    spec["requestBody"]["content"]["application/json"] = json_schema
-    return spec
-
-
-def _public(result: Verification, core: Core) -> VerifyResponse:
-    identity = (
-        Identity(person_id=result.person_id, name=result.person_name or "")
-        if result.person_id is not None and result.same_person
-        else None
-    )
-    # The probe face against the reference person: one candidate (none for an image reference).
-    score = (
-        ViewScore.from_distances(
-            [(result.person_id, result.person_name or "", result.distance)],
-            threshold=result.threshold,
-            confidences=[result.confidence],
-        )
-        if result.person_id is not None
-        else ViewScore()
-    )
-    if result.reference_face is not None:
-        reference = VerifyReferencePublic(
-            kind="image", box=[float(v) for v in result.reference_face.detection.box]
-        )
-    else:
-        reference = VerifyReferencePublic(
-            kind="person", person_id=result.person_id, name=result.person_name, face_id=result.face_id
-        )
-    return VerifyResponse(
-        same_person=result.same_person,
-        distance=result.distance,
-        frc=result.frc,
-        confidence=result.confidence,
-        operating_point=operating_point_public(core.recognizer.operating_point),
-        threshold=result.threshold,
-        face=recognized_public(result.face, score, identity, k=1),
-        faces_in_image=result.faces_in_image,
-        reference=reference,
-        timings_ms=result.timings_ms,
-    )
+_BODY = FrameBody(VerifyFields, images={"image2": "The reference image (or give person_id)."})
 
 
 @router.post(
-    "/verify", summary="Verify one face against an image or a person (1:1)", openapi_extra=_openapi()
+    "/verify", summary="Verify one face against an image or a person (1:1)", openapi_extra=_BODY.openapi
 )
-async def verify_faces(request: Request, core: CoreDep) -> VerifyResponse:
+async def verify_faces(
+    frame: Annotated[Frame[VerifyFields], Depends(_BODY)], core: CoreDep
+) -> VerifyResponse:
     """Send the probe as `image` and **either** a second image (`image2`, or `image2_base64` in JSON)
     **or** `person_id`. The largest face of each image is used; against a person, the nearest of its
     enrolled samples. `same_person` applies the calibrated confidence at the same operating point as
     `/v1/recognize`, so the two agree."""
-    max_bytes = core.settings.max_upload_bytes
-    frame = await read_frame(request, max_bytes=max_bytes)
-    second = await read_extra_image(request, frame, "image2", max_bytes=max_bytes)
-    person_id = str_field(frame.fields, "person_id")
+    second = frame.images.get("image2")
+    person_id = frame.fields.person_id
     if (second is None) == (person_id is None):
         raise Unprocessable(
             "give exactly one reference: a second image ('image2') or 'person_id'",
@@ -103,4 +47,4 @@ async def verify_faces(request: Request, core: CoreDep) -> VerifyResponse:
         reference_media_type=second.media_type if second else None,
         person_id=person_id,
     )
-    return _public(result, core)
+    return verify_public(result, core.recognizer)
