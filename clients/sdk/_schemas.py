@@ -8,7 +8,7 @@ older SDK keeps working against a newer server that adds fields.
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Any, Literal, TypeAlias
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -27,6 +27,7 @@ __all__ = [
     "PersonUpdate",
     "PersonsPublic",
     "PosePublic",
+    "Reason",
     "RecognizeResponse",
     "RecognizedFacePublic",
     "RootPublic",
@@ -42,6 +43,29 @@ __all__ = [
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="ignore", frozen=True)
+
+
+Reason: TypeAlias = Literal[
+    "synth_better",
+    "random_move",
+    "jump",
+    "pose_step",
+    "try_other_side",
+    "no_face_retry",
+    "real_best",
+    "confident",
+    "settled_unknown",
+    "max_steps",
+    "synth_not_better",
+    "cannot_move",
+    "no_face",
+    "no_pose",
+    "near_frontal",
+    "jumped",
+    "static",
+    "synth_best",
+]
+"""Why the policy answered what it did (stable, machine-readable)."""
 
 
 class CandidatePublic(_Model):
@@ -101,7 +125,9 @@ class IdentityPublic(_Model):
 class NextMoveResponse(_Model):
     session_id: str
     seq: int = Field(description="The number of the frame this answers (1 for a session's first frame).")
-    action: str = Field(description="stay | left | right: the robot's own side while it circles the person.")
+    action: Literal["stay", "left", "right"] = Field(
+        description="The robot's move, on its own side while it circles the person."
+    )
     yaw_change_deg: float = Field(
         description="Signed change of the observed face yaw the move should cause (pose.yaw convention)."
     )
@@ -120,7 +146,7 @@ class NextMoveResponse(_Model):
     operating_point: OperatingPointPublic | None = None
     distance: float | None
     step: int = Field(description="Moves made so far.")
-    reason: str
+    reason: Reason = Field(description="Why the policy answered this (stable, machine-readable).")
     policy: str
     real_frc: float | None = Field(description="FRC of this frame's target face (null when no face).")
     synth_frcs: list[ViewFRCPublic] = Field(description="FRCs of the synthesized views behind this decision.")

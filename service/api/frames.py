@@ -59,13 +59,10 @@ __all__ = [
 MAX_ANGLE_DEG = 180.0
 
 
-def _plain_text(value: str) -> str:
+def _no_nul(value: str) -> str:
+    # No id or name here is meant to hold one, and PostgreSQL text cannot store it.
     if "\x00" in value:
         raise ValueError("must not contain NUL characters")
-    try:
-        value.encode("utf-8")
-    except UnicodeEncodeError as exc:
-        raise ValueError("must be valid Unicode (it holds a lone surrogate)") from exc
     return value
 
 
@@ -88,8 +85,9 @@ Number = Annotated[float, Field(allow_inf_nan=False)]
 Integer = Annotated[int, Field(ge=-(2**53), le=2**53)]
 #: An observed-yaw angle in degrees, within :data:`MAX_ANGLE_DEG` either way.
 Angle = Annotated[Number, Field(ge=-MAX_ANGLE_DEG, le=MAX_ANGLE_DEG)]
-#: A short text (every text field is an id or a name from a small set): no NUL, no lone surrogate.
-Text = Annotated[str, Field(max_length=256), AfterValidator(_plain_text)]
+#: A short text (every text field is an id or a name from a small set): no NUL; pydantic itself refuses
+#: a lone surrogate (not UTF-8) as ``string_unicode``.
+Text = Annotated[str, Field(max_length=256), AfterValidator(_no_nul)]
 #: 1 to 16 angles: a JSON array, or a comma-separated string.
 NumberList = Annotated[list[Angle], BeforeValidator(_items), Field(min_length=1, max_length=16)]
 
@@ -103,13 +101,14 @@ class FrameFields(BaseModel):
     @field_validator("*", mode="before")
     @classmethod
     def _no_booleans(cls, value: Any, info: ValidationInfo) -> Any:
-        # pydantic reads true as 1; a JSON boolean where a number belongs is a client bug, not a 1.
+        # pydantic reads true as 1; a JSON boolean where a number belongs is a client bug, not a 1
+        # (a text or enum field refuses it anyway).
         name = info.field_name
         annotation = cls.model_fields[name].annotation if name is not None else None
         if bool in get_args(annotation) or annotation is bool:
             return value
         if isinstance(value, bool) or (isinstance(value, list) and any(isinstance(v, bool) for v in value)):
-            raise ValueError("must be a number, not a boolean")
+            raise ValueError("must not be a boolean")
         return value
 
 
@@ -280,7 +279,7 @@ class FrameBody(Generic[F]):
             return self.fields.model_validate(given)
         except ValidationError as exc:
             details = validation_details(exc.errors(include_url=False, include_input=False))
-            # "field 'seq': Input should be greater than or equal to 1"; a rule over several fields has no loc.
+            # "field 'seq': Input should be greater than or equal to 1"; a rule over two fields has no loc.
             message = "; ".join(
                 f"field {'.'.join(map(str, d['loc']))!r}: {d['msg']}" if d["loc"] else d["msg"]
                 for d in details[:4]

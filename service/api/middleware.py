@@ -68,7 +68,7 @@ class RouteRule:
             cls(
                 route=route,
                 protected=requires_role(router.dependencies) or requires_role(route.dependencies),
-                # Frame routes read the body themselves (no body model) and declare it in openapi_extra.
+                # Frame routes read the body through a FrameBody (no body model), declared in openapi_extra.
                 frame=route.body_field is None and bool(route.openapi_extra),
             )
             for route in router.routes

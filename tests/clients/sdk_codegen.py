@@ -116,13 +116,20 @@ def _field(name: str, schema: Mapping[str, Any], required: bool) -> str:
     return f"    {attr}: {annotation} = Field({', '.join(args)})"
 
 
+def _docstring(schema: Mapping[str, Any]) -> str | None:
+    """The first line of a schema's description, as a docstring; ``None`` without one."""
+    description = (schema.get("description") or "").strip()
+    if not description:
+        return None
+    first = description.splitlines()[0].replace('"""', "'''")
+    return f'"""{first}"""'
+
+
 def _class(name: str, schema: Mapping[str, Any]) -> str:
     lines = ["", "", f"class {name}(_Model):"]
-    description = (schema.get("description") or "").strip()
-    if description:
-        first = description.splitlines()[0].replace('"""', "'''")
-        lines.append(f'    """{first}"""')
-        lines.append("")
+    docstring = _docstring(schema)
+    if docstring:
+        lines += [f"    {docstring}", ""]
     required = set(schema.get("required", ()))
     props: Mapping[str, Any] = schema.get("properties", {})
     if not props:
@@ -132,17 +139,26 @@ def _class(name: str, schema: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _alias(name: str, schema: Mapping[str, Any]) -> str:
+    """An enum component (a core ``StrEnum``, e.g. ``Reason``) as a ``Literal`` type alias."""
+    docstring = _docstring(schema)
+    return "\n".join(["", "", f"{name}: TypeAlias = {_type(schema)}", *([docstring] if docstring else [])])
+
+
 def render(document: Mapping[str, Any]) -> str:
     schemas: Mapping[str, Any] = document["components"]["schemas"]
     names = sorted(n for n in schemas if not n.startswith(_SKIP_PREFIXES))
-    classes = "".join(_class(name, schemas[name]) for name in names)
-    typing_names = [n for n in ("Any", "Literal") if f"{n}[" in classes or f" {n}" in classes]
+    # Aliases first: a class's annotation may name one (model_rebuild resolves classes, not aliases).
+    aliases = [n for n in names if "enum" in schemas[n]]
+    classes = "".join(_alias(name, schemas[name]) for name in aliases)
+    classes += "".join(_class(name, schemas[name]) for name in names if name not in aliases)
+    typing_names = [n for n in ("Any", "Literal", "TypeAlias") if f"{n}[" in classes or f" {n}" in classes]
     imports = "\n".join(
         (["from datetime import datetime"] if "datetime" in classes else [])
         + ([f"from typing import {', '.join(typing_names)}"] if typing_names else [])
     )
     body = _HEADER.format(names=", ".join(repr(n) for n in names), imports=imports) + classes
-    body += "\n\n\n" + "\n".join(f"{n}.model_rebuild()" for n in names) + "\n"
+    body += "\n\n\n" + "\n".join(f"{n}.model_rebuild()" for n in names if n not in aliases) + "\n"
     return _ruff(body)
 
 

@@ -27,7 +27,7 @@ NEXT_MOVE = {
     "frc": 0.0,
     "distance": None,
     "step": 0,
-    "reason": "r",
+    "reason": "confident",
     "policy": "pose-steps",
     "real_frc": None,
     "synth_frcs": [],
