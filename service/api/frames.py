@@ -20,7 +20,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Generic, TypeVar, get_args
 
-from fastapi import Depends, Request
+from fastapi import Request
 from pydantic import (
     AfterValidator,
     BaseModel,
@@ -36,9 +36,8 @@ from pydantic_core import CoreSchema
 from starlette.datastructures import FormData, UploadFile
 
 from common.errors import InvalidImage, Unprocessable, UnsupportedMediaType
-from service.api.deps import get_core
+from service.api.deps import CoreDep
 from service.api.errors import validation_details
-from service.core import Core
 
 __all__ = [
     "MAX_ANGLE_DEG",
@@ -207,7 +206,7 @@ class FrameBody(Generic[F]):
             }
         }
 
-    async def __call__(self, request: Request, core: Annotated[Core, Depends(get_core)]) -> Frame[F]:
+    async def __call__(self, request: Request, core: CoreDep) -> Frame[F]:
         """Parse the request body; raises 4xx service errors for every malformed shape.
 
         The body's size is bounded before this runs, as it arrives (service.api.middleware.RequestGuard:

@@ -247,10 +247,16 @@ def test_bounds_in_the_document_are_the_models(document: dict[str, Any]) -> None
     assert fields["moved"]["default"] is True
 
 
+def _literal_values(kind: Any) -> list[Any]:
+    # Action is a Literal, or (with more axes) a union of Literals: its values, in order.
+    args = get_args(kind)
+    return [v for a in args for v in _literal_values(a)] if args and get_args(args[0]) else list(args)
+
+
 def test_action_and_reason_enums_are_the_cores(document: dict[str, Any]) -> None:
     schemas = document["components"]["schemas"]
     action = schemas["NextMoveResponse"]["properties"]["action"]
-    assert action["enum"] == list(get_args(Action))
+    assert action["enum"] == _literal_values(Action)
     assert schemas["NextMoveResponse"]["properties"]["reason"]["$ref"].endswith("/Reason")
     assert schemas["Reason"]["enum"] == [r.value for r in Reason]
 
@@ -258,6 +264,8 @@ def test_action_and_reason_enums_are_the_cores(document: dict[str, Any]) -> None
 def test_the_sdk_types_action_and_reason_from_the_document() -> None:
     from clients.sdk import _schemas
 
-    assert get_args(_schemas.NextMoveResponse.model_fields["action"].annotation) == get_args(Action)
+    assert _literal_values(_schemas.NextMoveResponse.model_fields["action"].annotation) == _literal_values(
+        Action
+    )
     assert get_args(_schemas.Reason) == tuple(r.value for r in Reason)
     json.dumps(get_args(_schemas.Reason))  # plain strings, no server type leaked into the SDK
