@@ -7,7 +7,7 @@ model's JSON schema), so what is documented is what is parsed. FastAPI's own ``F
 parameters cannot serve here: one endpoint takes either content type, and FastAPI binds one.
 
 The field types below keep the input rules every frame field had: form strings and JSON values are
-coerced alike, and booleans for numbers, NaN, infinities, integers beyond 64 bits, NUL, lone
+coerced alike, and booleans for numbers, NaN, infinities, integers beyond ±2**53, NUL, lone
 surrogates and over-long text are refused with 422 ``unprocessable`` (never a 500 further on).
 """
 
@@ -185,13 +185,14 @@ class FrameBody(Generic[F]):
         properties: dict[str, Any] = schema.get("properties", {})
         required: list[str] = schema.get("required", [])
 
-        def body(image: str, encoded: dict[str, Any], suffix: str) -> dict[str, Any]:
+        def body(encoded: dict[str, Any], suffix: str) -> dict[str, Any]:
+            # "image" + suffix is the frame; the further images follow, then the model's fields.
             extra = {f"{name}{suffix}": {**encoded, "description": d} for name, d in self.images.items()}
             return {
                 "schema": {
                     "type": "object",
-                    "required": [image + suffix, *required],
-                    "properties": {image + suffix: encoded, **extra, **properties},
+                    "required": [f"image{suffix}", *required],
+                    "properties": {f"image{suffix}": encoded, **extra, **properties},
                 }
             }
 
@@ -200,8 +201,8 @@ class FrameBody(Generic[F]):
             "requestBody": {
                 "required": True,
                 "content": {
-                    "multipart/form-data": body("image", binary, ""),
-                    "application/json": body("image", {"type": "string", "format": "byte"}, "_base64"),
+                    "multipart/form-data": body(binary, ""),
+                    "application/json": body({"type": "string", "format": "byte"}, "_base64"),
                 },
             }
         }
