@@ -105,3 +105,48 @@ def fixture_blank() -> bytes:
 def test_documented_codes_are_the_real_answers(client: TestClient, code: str) -> None:
     response = TRIGGERS[code](client)
     assert (response.status_code, response.json()["error"]["code"]) == (_readme_errors()[code], code)
+
+
+def _layout() -> dict[str, str]:
+    """The README's layout block as {top-level folder: its description}."""
+    block = README.split("## Layout", 1)[1].split("```", 2)[1]
+    sections: dict[str, str] = {}
+    current = ""
+    for line in block.splitlines():
+        head = re.match(r"^([a-z_]+)/\s+(.*)$", line)
+        if head:
+            current = head.group(1)
+            sections[current] = head.group(2)
+        elif current and line.strip():
+            sections[current] += " " + line.strip()
+    return sections
+
+
+def test_readme_layout_matches_the_tree() -> None:
+    import subprocess
+
+    tracked = subprocess.run(
+        ["git", "ls-files"], cwd=REPO, capture_output=True, text=True, check=True
+    ).stdout.splitlines()
+    folders = {path.split("/", 1)[0] for path in tracked if "/" in path and not path.startswith(".")}
+    layout = _layout()
+    assert set(layout) == folders, "the README's layout lists other top-level folders than git tracks"
+    for folder, text in layout.items():
+        below = [path.split("/", 1)[1] for path in tracked if path.startswith(folder + "/")]
+        for token in re.findall(r"[a-z_][a-z0-9_./]*(?:\.py|/[a-z0-9_./]*)", text):
+            token = token.rstrip("./")
+            top = token.split("/", 1)[0]
+            if top in folders:  # a path from the top ("tests/fixtures/face_free") or a sibling folder
+                assert any(p == token or p.startswith(token + "/") for p in tracked), (
+                    f"README layout names {token}, which is not in the tree"
+                )
+                continue
+            assert any(f"/{token}/" in f"/{p}/" for p in below), (
+                f"README layout names {folder}/…/{token}, which is not in the tree"
+            )
+    scripts = {p.split("/", 1)[1][:-3] for p in tracked if re.fullmatch(r"bench/[a-z][a-z0-9_]*\.py", p)}
+    words = set(re.findall(r"[a-z_]+\*?", layout["bench"]))
+    for script in scripts:
+        assert script in words or any(w.endswith("*") and script.startswith(w[:-1]) for w in words), (
+            f"bench/{script}.py is missing from the README's layout"
+        )
