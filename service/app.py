@@ -7,7 +7,7 @@ import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI
+from fastapi import APIRouter, Depends, FastAPI
 from fastapi.routing import APIRoute
 from starlette.concurrency import run_in_threadpool
 
@@ -25,14 +25,14 @@ from service.api.routes import (
     synthesize,
     verify,
 )
-from service.api.security import Security
+from service.api.security import Security, require_key
 from service.api.web import install_web
 from service.auth import KeyRing, Limiter, RateLimiter
 from service.config import Settings, get_settings
 from service.core import Core, GalleryLoading, build_core
 from service.observability import Metrics, configure_logging
 
-__all__ = ["create_app"]
+__all__ = ["create_app", "protected_router"]
 
 app_logger = logging.getLogger("service.app")
 
@@ -59,6 +59,15 @@ _TAGS = [
     {"name": "observability", "description": "Prometheus metrics (admin role)."},
     {"name": "meta", "description": "Links to the console and these docs."},
 ]
+
+
+def protected_router(*routers: APIRouter) -> APIRouter:
+    """One parent that requires a key for every route below it, so a route added later is protected even
+    if its router forgets to name a role (each router still names the role it needs)."""
+    parent = APIRouter(dependencies=[Depends(require_key)])
+    for router in routers:
+        parent.include_router(router)
+    return parent
 
 
 def _operation_id(route: APIRoute) -> str:
@@ -176,12 +185,12 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
         json_bytes=settings.max_json_body_bytes,
         frame_bytes=settings.max_upload_bytes * 4 // 3 + 64 * 1024,
     )
-    modules = (health, persons, recognize, verify, synthesize, next_move, session_list, metrics)
-    rules = [rule for module in modules for rule in RouteRule.of(module.router)]
+    keyed = [m.router for m in (persons, recognize, verify, synthesize, next_move, session_list, metrics)]
+    rules = [*RouteRule.of(health.router), *(rule for r in keyed for rule in RouteRule.of(r, keyed=True))]
     app.add_middleware(
         RequestGuard, rules=rules, security=app.state.security, metrics=app.state.metrics, limits=limits
     )
-    for module in modules:
-        app.include_router(module.router)
+    app.include_router(health.router)
+    app.include_router(protected_router(*keyed))
     install_web(app, eval_dir=settings.console_eval_dir)
     return app

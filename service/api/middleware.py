@@ -62,12 +62,13 @@ class RouteRule:
     frame: bool  # takes an uploaded frame (bounded by the upload limit, not the JSON limit)
 
     @classmethod
-    def of(cls, router: APIRouter) -> list[RouteRule]:
-        """Rules for every route of a module router (before it is included in the app)."""
+    def of(cls, router: APIRouter, *, keyed: bool = False) -> list[RouteRule]:
+        """Rules for every route of a module router (before it is included in the app); ``keyed``: it is
+        included under :func:`service.app.protected_router`, so every route needs a key."""
         return [
             cls(
                 route=route,
-                protected=requires_role(router.dependencies) or requires_role(route.dependencies),
+                protected=keyed or requires_role(router.dependencies) or requires_role(route.dependencies),
                 # Frame routes read the body through a FrameBody (no body model), declared in openapi_extra.
                 frame=route.body_field is None and bool(route.openapi_extra),
             )

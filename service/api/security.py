@@ -1,6 +1,8 @@
 """Authentication and authorisation as FastAPI dependencies, declared on each router.
 
-Every router except health carries a role requirement, so a new route is protected by default. The key
+``create_app`` includes every router except health (and the docs/console pages) under one parent router
+that requires a key (:func:`require_key`), so a new route is protected by default, even one whose router
+forgets its role; each router then names the role it needs (:func:`require_role`). The key
 itself is checked earlier, by :class:`service.api.middleware.RequestGuard`, before any body is read
 (a keyless 1 GB upload must cost nothing); the dependency then checks the role and takes a rate-limit
 token for the principal the guard found.
@@ -21,6 +23,7 @@ __all__ = [
     "Security",
     "caller",
     "presented_key",
+    "require_key",
     "require_role",
     "requires_role",
 ]
@@ -77,6 +80,18 @@ def require_role(role: Role) -> Callable[[Request], Principal]:
     dependency.__name__ = f"require_{role.name}"
     setattr(dependency, _ROLE_ATTRIBUTE, role)
     return dependency
+
+
+def require_key(request: Request) -> Principal:
+    """Dependency of the parent router: a key with at least the lowest role (no rate-limit token: the
+    route's own :func:`require_role` takes it, so a request costs one token, not two)."""
+    security: Security = request.app.state.security
+    principal = _principal(request)
+    security.keyring.require(principal, Role.robot)
+    return principal
+
+
+setattr(require_key, _ROLE_ATTRIBUTE, Role.robot)
 
 
 def caller(request: Request) -> Principal:

@@ -130,3 +130,32 @@ def test_key_lines_never_hold_the_secret() -> None:
     assert ring.authenticate(key).key_id == "k"
     with pytest.raises(ValueError):
         KeyRing.from_lines(["k:superuser:00:00"])
+
+
+def test_a_route_whose_router_names_no_role_is_still_protected() -> None:
+    from fastapi import APIRouter, FastAPI
+
+    from service.api.errors import install_error_handlers
+    from service.api.middleware import RouteRule
+    from service.api.security import Security
+    from service.app import protected_router
+    from service.auth import RateLimiter
+
+    forgetful = APIRouter(prefix="/v1")
+
+    @forgetful.get("/new-thing")
+    def new_thing() -> dict[str, str]:
+        return {"ok": "yes"}
+
+    assert [rule.protected for rule in RouteRule.of(forgetful, keyed=True)] == [True]
+    parent = protected_router(forgetful)
+    app = FastAPI()
+    app.state.security = Security(keyring=KeyRing.from_lines(LINES), limiter=RateLimiter(rate=0, burst=1))
+    install_error_handlers(app)
+    app.include_router(parent)
+    with TestClient(app) as client:
+        refused = client.get("/v1/new-thing")
+        assert refused.status_code == 401 and refused.json()["error"]["code"] == "unauthorized"
+        allowed = client.get("/v1/new-thing", headers={"X-API-Key": KEYS["robot"]})
+        assert allowed.status_code == 200 and allowed.json() == {"ok": "yes"}
+
