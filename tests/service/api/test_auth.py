@@ -158,4 +158,3 @@ def test_a_route_whose_router_names_no_role_is_still_protected() -> None:
         assert refused.status_code == 401 and refused.json()["error"]["code"] == "unauthorized"
         allowed = client.get("/v1/new-thing", headers={"X-API-Key": KEYS["robot"]})
         assert allowed.status_code == 200 and allowed.json() == {"ok": "yes"}
-
