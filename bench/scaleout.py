@@ -1,6 +1,6 @@
 """Scale-out scenarios on this machine: several replicas sharing one PostgreSQL and one Redis.
 
-    python bench/scaleout.py [--robots 16] [--sessions 3] [--trials 20] [--repeat 3] [--only NAME,...]
+    python -m bench.scaleout [--robots 16] [--sessions 3] [--trials 20] [--repeat 3] [--only NAME,...]
 
 Needs PostgreSQL (``ACTIVEFACE_TEST_POSTGRES_URL``, default postgresql://postgres@127.0.0.1:5432/test),
 Redis (``ACTIVEFACE_TEST_REDIS_URL``, default redis://127.0.0.1:6379/0) and the ``redis-server`` binary.
@@ -21,8 +21,10 @@ between the two (the shared servers are never stopped). Scenarios (``--only``):
   every acknowledged write (SQLite, then PostgreSQL).
 * ``throughput`` — the same robots on 1 replica and on 3 (after a warm-up, ``--repeat`` times each).
 
-Prints one markdown table per scenario; exits 1 if any check failed (2 if a backend is missing). Replica
-logs stay in the run directory (printed first) when a check fails or with ``--keep``.
+Run it as a module from the repository root (``-m`` puts the root on ``sys.path``: the scenarios live in
+the ``tests.scaleout`` package, which the suite runs in reduced form). Prints one markdown table per
+scenario; exits 1 if any check failed (2 if a backend is missing). Replica logs stay in the run
+directory (printed first) when a check fails or with ``--keep``.
 """
 
 from __future__ import annotations
@@ -38,13 +40,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from clients.datasets import Dataset  # noqa: E402
-from tests.scaleout import scenarios as sc  # noqa: E402
-from tests.scaleout.fleet import RobotSpec, Step, load_fixture_dataset, robot_specs  # noqa: E402
-from tests.scaleout.harness import (  # noqa: E402
+from clients.datasets import Dataset
+from tests.scaleout import scenarios as sc
+from tests.scaleout.fleet import RobotSpec, Step, load_fixture_dataset, robot_specs
+from tests.scaleout.harness import (
     POSTGRES_URL,
     REDIS_URL,
     BackendMissing,
@@ -107,7 +106,7 @@ class Run:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python bench/scaleout.py", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m bench.scaleout", description=__doc__.split("\n\n")[0])
     parser.add_argument("--robots", type=int, default=16)
     parser.add_argument("--sessions", type=int, default=3, help="sessions per robot (consistency, kill)")
     parser.add_argument("--trials", type=int, default=20, help="durability trials per backend")
