@@ -32,7 +32,7 @@ COPY gallery ./gallery
 COPY clients ./clients
 # A venv, so the same steps work on the slim image and on a distribution Python (Debian's refuses
 # system-wide pip installs, PEP 668).
-# [scale]: psycopg and redis-py, without which ACTIVEFACE_GALLERY_URL=postgresql://... and
+# [scale]: psycopg (and psycopg-pool) and redis-py, without which ACTIVEFACE_GALLERY_URL=postgresql://... and
 # ACTIVEFACE_SESSIONS_URL=redis://... cannot be used (the replicas of deploy/ need both).
 # The converted models are written once here, owned by root, world-readable (0644) and only read at run
 # time by uid 10001, so the root filesystem can be mounted read-only.

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from common.errors import FaceNotFound, IdentityExists, IdentityNotFound
-from gallery.models import FaceBatch
+from gallery.models import FaceBatch, FaceSample
 
 
 def new_id() -> str:
@@ -38,6 +38,13 @@ def face_not_found(face_id: str, *, person_id: str | None = None) -> FaceNotFoun
         f"person {person_id!r} has no face with id {face_id!r}",
         detail={"face_id": face_id, "person_id": person_id},
     )
+
+
+def check_real_source(source: FaceSample) -> FaceSample:
+    """``source``, or ``ValueError`` if it is itself synthetic: views are rendered from real samples only."""
+    if source.synthetic:
+        raise ValueError(f"face {source.id} is synthetic; views are rendered from real samples only")
+    return source
 
 
 def check_batch_size(batch_size: int) -> None:

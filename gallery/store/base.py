@@ -11,24 +11,51 @@ Errors: an unknown person raises ``IdentityNotFound``, an unknown face ``FaceNot
 error chained as ``__cause__``). Using a store after :meth:`close` raises ``RuntimeError``.
 Every method is safe to call from several threads at once. ``repr(store)`` appears in logs and error
 messages, so it must never include credentials (a PostgreSQL store shows host and database only).
+
+:class:`GalleryStore` is an abstract base, not a structural protocol, so that the public keyword-only
+signatures and the input handling every backend shares (text and metadata checks, copies, new ids) are
+written once, here; a backend implements the abstract methods and the ``_``-prefixed hooks they call.
 """
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Iterator, Mapping, Sequence
-from typing import Any, Protocol, runtime_checkable
+from dataclasses import dataclass, field
+from typing import Any, Self, TypeAlias
 
 import numpy as np
 import numpy.typing as npt
 
+from gallery._checks import check_text, copy_metadata, frozen_vector
 from gallery.models import FaceBatch, FaceSample, Person, Pose, SyntheticView
+from gallery.store._common import check_batch_size, new_id
 
-__all__ = ["GalleryStore"]
+__all__ = ["GalleryStore", "NewFace", "Vectors", "Views"]
+
+#: Face id -> its new vector (a private read-only copy), as :meth:`GalleryStore.replace_embeddings` passes on.
+Vectors: TypeAlias = dict[str, npt.NDArray[np.float32]]
+#: Real face id -> the views to render from it.
+Views: TypeAlias = dict[str, list[SyntheticView]]
 
 
-@runtime_checkable
-class GalleryStore(Protocol):
-    """Durable storage of the gallery. Implementations: ``MemoryStore`` (tests), ``SqliteStore`` (default).
+@dataclass(frozen=True, slots=True)
+class NewFace:
+    """A real sample about to be stored: what :meth:`GalleryStore.add_face` hands its backend.
+
+    ``embedding`` is already a private read-only copy; the backend stamps ``created_at``.
+    """
+
+    id: str
+    person_id: str
+    embedding: npt.NDArray[np.float32] = field(compare=False, repr=False)
+    pose: Pose
+    image_digest: str
+    image_bytes: bytes | None = field(default=None, repr=False)
+
+
+class GalleryStore(ABC):
+    """Durable storage of the gallery: ``MemoryStore`` (tests), ``SqliteStore`` (default), ``PostgresStore``.
 
     Usage::
 
@@ -43,35 +70,47 @@ class GalleryStore(Protocol):
     Persons are listed oldest first (``created_at``, then ``id``), so offset paging is stable.
     """
 
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
     # --- persons ------------------------------------------------------------------------------------------
     def create_person(
         self, *, name: str, metadata: Mapping[str, Any], person_id: str | None = None
     ) -> Person:
         """Insert a person under ``person_id`` (``IdentityExists`` if taken), or a new ``uuid4().hex``."""
-        ...
+        check_text(name, "person name")
+        meta = copy_metadata(metadata)
+        return self._create_person(person_id if person_id is not None else new_id(), name, meta)
 
+    @abstractmethod
     def get_person(self, *, person_id: str) -> Person:
         """The person with ``face_count`` filled; ``IdentityNotFound`` if absent."""
-        ...
 
+    @abstractmethod
     def list_persons(self, *, offset: int = 0, limit: int = 50) -> tuple[list[Person], int]:
         """One page of persons (oldest first) and the total number of persons."""
-        ...
 
+    @abstractmethod
     def iter_all_persons(self) -> Iterator[Person]:
         """Every person, oldest first, without holding a transaction open between items."""
-        ...
 
     def update_person(
         self, *, person_id: str, name: str | None = None, metadata: Mapping[str, Any] | None = None
     ) -> Person:
         """Replace the fields that are not ``None`` (``metadata`` is replaced whole, not merged)."""
-        ...
+        if name is not None:
+            check_text(name, "person name")
+        meta = copy_metadata(metadata) if metadata is not None else None
+        return self._update_person(person_id, name, meta)
 
+    @abstractmethod
     def delete_person(self, *, person_id: str) -> list[str]:
         """Delete the person and, atomically, its faces and images; returns the deleted face ids."""
-        ...
 
+    @abstractmethod
     def count_persons(self) -> int: ...
 
     # --- faces --------------------------------------------------------------------------------------------
@@ -88,68 +127,78 @@ class GalleryStore(Protocol):
 
         The embedding is stored as given (the service has already made it unit length).
         """
-        ...
+        face = NewFace(
+            id=new_id(),
+            person_id=person_id,
+            embedding=frozen_vector(embedding),
+            pose=Pose(yaw=pose.yaw, pitch=pose.pitch, roll=pose.roll),
+            image_digest=image_digest,
+            image_bytes=None if image_bytes is None else bytes(image_bytes),
+        )
+        return self._add_face(face)
 
+    @abstractmethod
     def get_face(self, *, face_id: str) -> FaceSample:
         """The sample; ``FaceNotFound`` if absent."""
-        ...
 
+    @abstractmethod
     def get_face_image(self, *, face_id: str) -> bytes | None:
         """The stored image bytes, or ``None`` if stored without them; ``FaceNotFound`` if absent."""
-        ...
 
+    @abstractmethod
     def add_synthetic_faces(self, *, source_face_id: str, views: Sequence[SyntheticView]) -> list[FaceSample]:
         """Store rendered views of a real sample as synthetic samples of its person, in one transaction.
 
         Each gets a new id, ``source_face_id``, the source's person and image digest, and no image.
         ``FaceNotFound`` if the source does not exist; ``ValueError`` if it is itself synthetic.
         """
-        ...
 
+    @abstractmethod
     def delete_face(self, *, person_id: str, face_id: str) -> list[str]:
         """Delete one sample of one person and, atomically, the synthetic samples rendered from it;
         returns every deleted face id (the sample first). ``IdentityNotFound`` if no such person,
         ``FaceNotFound`` if the face does not exist *or belongs to someone else* (one person's URL cannot
         delete another's face)."""
-        ...
 
+    @abstractmethod
     def delete_synthetic_faces(self, *, face_ids: Sequence[str]) -> list[str]:
         """Delete the listed synthetic samples (ids of real or unknown samples are ignored); returns the
         ids deleted. For bringing a gallery's rendered views in line with a new view set."""
-        ...
 
+    @abstractmethod
     def list_faces(self, *, person_id: str) -> list[FaceSample]:
         """The person's samples, oldest first; ``IdentityNotFound`` if no such person."""
-        ...
 
+    @abstractmethod
     def iter_all_faces(self) -> Iterator[FaceSample]:
         """Every sample (for rebuilding the index), in batches, without holding a transaction open while
         the caller works on an item (re-embedding one image can take tens of milliseconds)."""
-        ...
 
     def iter_face_batches(self, *, batch_size: int = 10_000) -> Iterator[FaceBatch]:
         """Every face's id, person and vector, ``batch_size`` at a time (the index's bulk load): no per-face
         objects, each batch one short read, in insertion order."""
-        ...
+        check_batch_size(batch_size)
+        return self._face_batches(batch_size)
 
+    @abstractmethod
     def all_face_ids(self) -> set[str]:
         """The id of every stored face (to reconcile a saved index snapshot with the store)."""
-        ...
 
+    @abstractmethod
     def person_names(self) -> dict[str, str]:
         """Every person's id and name in one read (what search results need), without building
         :class:`Person` objects or counting faces."""
-        ...
 
+    @abstractmethod
     def count_faces(self, *, synthetic: bool | None = None) -> int:
         """Every sample (``None``), only synthetic ones (``True``) or only real ones (``False``)."""
-        ...
 
     # --- embedder bookkeeping -----------------------------------------------------------------------------
+    @abstractmethod
     def get_fingerprint(self) -> str | None:
         """The fingerprint of the embedder that produced the stored vectors; ``None`` for a new store."""
-        ...
 
+    @abstractmethod
     def set_fingerprint(self, *, fingerprint: str) -> None: ...
 
     def replace_embeddings(
@@ -166,9 +215,33 @@ class GalleryStore(Protocol):
         left next to new ones would match nothing or, worse, the wrong person. Listed ids that no longer
         exist are ignored (and so are their views). Returns the deleted face ids.
         """
-        ...
+        # Copied before the backend touches anything, so a bad vector leaves the store unchanged.
+        vectors = {face_id: frozen_vector(vector) for face_id, vector in embeddings.items()}
+        views = {face_id: list(rendered) for face_id, rendered in (synthetic or {}).items()}
+        return self._replace_embeddings(vectors, views, fingerprint)
 
     # --- lifecycle ----------------------------------------------------------------------------------------
+    @abstractmethod
     def close(self) -> None:
         """Release connections. Idempotent."""
-        ...
+
+    # --- what the shared methods above hand to the backend ------------------------------------------------
+    @abstractmethod
+    def _create_person(self, person_id: str, name: str, metadata: dict[str, Any]) -> Person:
+        """Insert a checked person (``metadata`` already a private copy)."""
+
+    @abstractmethod
+    def _update_person(self, person_id: str, name: str | None, metadata: dict[str, Any] | None) -> Person:
+        """Apply a checked update; ``None`` keeps the stored value."""
+
+    @abstractmethod
+    def _add_face(self, face: NewFace) -> FaceSample:
+        """Insert a sample; ``IdentityNotFound`` if its person does not exist."""
+
+    @abstractmethod
+    def _face_batches(self, batch_size: int) -> Iterator[FaceBatch]:
+        """:meth:`iter_face_batches` with a checked ``batch_size``."""
+
+    @abstractmethod
+    def _replace_embeddings(self, vectors: Vectors, views: Views, fingerprint: str) -> list[str]:
+        """:meth:`replace_embeddings` on private copies of its inputs."""

@@ -3,26 +3,29 @@
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, replace
 from datetime import datetime
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
-import numpy.typing as npt
 
-from gallery._checks import check_text, copy_metadata, frozen_vector
+from common.errors import ServiceError
+from gallery._checks import copy_metadata, frozen_vector
 from gallery.models import FaceBatch, FaceSample, Person, Pose, SyntheticView
 from gallery.store._common import (
-    check_batch_size,
+    check_real_source,
     face_not_found,
     new_id,
     person_exists,
     person_not_found,
     utcnow,
 )
+from gallery.store.base import GalleryStore, NewFace, Vectors, Views
 
 __all__ = ["MemoryStore"]
+
+_T = TypeVar("_T")
 
 
 @dataclass(slots=True)
@@ -34,7 +37,7 @@ class _PersonRow:
     updated_at: datetime
 
 
-class MemoryStore:
+class MemoryStore(GalleryStore):
     """A :class:`~gallery.store.base.GalleryStore` kept in dictionaries behind one lock.
 
     Usage::
@@ -55,29 +58,18 @@ class MemoryStore:
         self._fingerprint: str | None = None
         self._closed = False
 
-    def __enter__(self) -> MemoryStore:
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        self.close()
-
     def __repr__(self) -> str:
         return f"MemoryStore(persons={len(self._persons)}, faces={len(self._faces)})"
 
     # --- persons ------------------------------------------------------------------------------------------
-    def create_person(
-        self, *, name: str, metadata: Mapping[str, Any], person_id: str | None = None
-    ) -> Person:
-        check_text(name, "person name")
-        meta = copy_metadata(metadata)
+    def _create_person(self, person_id: str, name: str, metadata: dict[str, Any]) -> Person:
         with self._lock:
             self._check_open()
-            pid = person_id if person_id is not None else new_id()
-            if pid in self._persons:
-                raise person_exists(pid)
+            if person_id in self._persons:
+                raise person_exists(person_id)
             now = utcnow()
-            row = _PersonRow(id=pid, name=name, metadata=meta, created_at=now, updated_at=now)
-            self._persons[pid] = row
+            row = _PersonRow(id=person_id, name=name, metadata=metadata, created_at=now, updated_at=now)
+            self._persons[person_id] = row
             return self._person(row)
 
     def get_person(self, *, person_id: str) -> Person:
@@ -97,18 +89,13 @@ class MemoryStore:
         # Yield outside the lock: the caller may call back into the store between items.
         yield from snapshot
 
-    def update_person(
-        self, *, person_id: str, name: str | None = None, metadata: Mapping[str, Any] | None = None
-    ) -> Person:
-        if name is not None:
-            check_text(name, "person name")
-        meta = copy_metadata(metadata) if metadata is not None else None
+    def _update_person(self, person_id: str, name: str | None, metadata: dict[str, Any] | None) -> Person:
         with self._lock:
             row = self._row(person_id)
             if name is not None:
                 row.name = name
-            if meta is not None:
-                row.metadata = meta
+            if metadata is not None:
+                row.metadata = metadata
             row.updated_at = utcnow()
             return self._person(row)
 
@@ -128,30 +115,22 @@ class MemoryStore:
             return len(self._persons)
 
     # --- faces --------------------------------------------------------------------------------------------
-    def add_face(
-        self,
-        *,
-        person_id: str,
-        embedding: npt.NDArray[np.float32],
-        pose: Pose,
-        image_digest: str,
-        image_bytes: bytes | None = None,
-    ) -> FaceSample:
+    def _add_face(self, face: NewFace) -> FaceSample:
         with self._lock:
-            self._row(person_id)
-            face = FaceSample(
-                id=new_id(),
-                person_id=person_id,
-                embedding=frozen_vector(embedding),
-                pose=Pose(yaw=pose.yaw, pitch=pose.pitch, roll=pose.roll),
-                image_digest=image_digest,
+            self._row(face.person_id)
+            sample = FaceSample(
+                id=face.id,
+                person_id=face.person_id,
+                embedding=face.embedding,
+                pose=face.pose,
+                image_digest=face.image_digest,
                 created_at=utcnow(),
-                has_image=image_bytes is not None,
+                has_image=face.image_bytes is not None,
             )
-            self._faces[face.id] = face
-            if image_bytes is not None:
-                self._images[face.id] = bytes(image_bytes)
-            return face
+            self._faces[sample.id] = sample
+            if face.image_bytes is not None:
+                self._images[sample.id] = face.image_bytes
+            return sample
 
     def get_face(self, *, face_id: str) -> FaceSample:
         with self._lock:
@@ -204,8 +183,7 @@ class MemoryStore:
             snapshot = list(self._faces.values())
         yield from snapshot
 
-    def iter_face_batches(self, *, batch_size: int = 10_000) -> Iterator[FaceBatch]:
-        check_batch_size(batch_size)
+    def _face_batches(self, batch_size: int) -> Iterator[FaceBatch]:
         faces = list(self.iter_all_faces())
         for start in range(0, len(faces), batch_size):
             chunk = faces[start : start + batch_size]
@@ -240,16 +218,7 @@ class MemoryStore:
             self._check_open()
             self._fingerprint = fingerprint
 
-    def replace_embeddings(
-        self,
-        *,
-        embeddings: Mapping[str, npt.NDArray[np.float32]],
-        fingerprint: str,
-        synthetic: Mapping[str, Sequence[SyntheticView]] | None = None,
-    ) -> list[str]:
-        # Copy the vectors before touching any state, so a bad input leaves the store unchanged.
-        vectors = {face_id: frozen_vector(v) for face_id, v in embeddings.items()}
-        views = {face_id: list(v) for face_id, v in (synthetic or {}).items()}
+    def _replace_embeddings(self, vectors: Vectors, views: Views, fingerprint: str) -> list[str]:
         with self._lock:
             self._check_open()
             dropped = [face_id for face_id in self._faces if face_id not in vectors]
@@ -277,18 +246,17 @@ class MemoryStore:
             raise RuntimeError("MemoryStore is closed")
 
     def _row(self, person_id: str) -> _PersonRow:
-        self._check_open()
-        row = self._persons.get(person_id)
-        if row is None:
-            raise person_not_found(person_id)
-        return row
+        return self._get(self._persons, person_id, person_not_found)
 
     def _face(self, face_id: str) -> FaceSample:
+        return self._get(self._faces, face_id, face_not_found)
+
+    def _get(self, table: dict[str, _T], key: str, not_found: Callable[[str], ServiceError]) -> _T:
         self._check_open()
-        face = self._faces.get(face_id)
-        if face is None:
-            raise face_not_found(face_id)
-        return face
+        found = table.get(key)
+        if found is None:
+            raise not_found(key)
+        return found
 
     def _ordered_rows(self) -> list[_PersonRow]:
         return sorted(self._persons.values(), key=lambda r: (r.created_at, r.id))
@@ -313,8 +281,7 @@ class MemoryStore:
 
 def _synthetic(source: FaceSample, view: SyntheticView) -> FaceSample:
     """A synthetic sample of ``source`` (caller holds the lock)."""
-    if source.synthetic:
-        raise ValueError(f"face {source.id} is synthetic; views are rendered from real samples only")
+    check_real_source(source)
     return FaceSample(
         id=new_id(),
         person_id=source.person_id,

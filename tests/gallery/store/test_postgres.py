@@ -19,7 +19,7 @@ import psycopg
 import pytest
 from psycopg import sql
 
-import gallery.store.postgres as postgres_module
+import gallery.store._relational as relational_module
 from common.errors import BackendUnavailable, IdentityNotFound, Unprocessable
 from gallery.store import open_store
 from gallery.store.postgres import CHANNEL, SCHEMA_VERSION, PostgresStore
@@ -331,7 +331,7 @@ def test_nul_characters(store: PostgresStore, rng: np.random.Generator) -> None:
 def test_iteration_pages_through_batches(
     store: PostgresStore, rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(postgres_module, "_BATCH", 2)
+    monkeypatch.setattr(relational_module, "_BATCH", 2)
     enrolled = [enroll(store, rng, faces=1) for _ in range(5)]
 
     assert [p.id for p in store.iter_all_persons()] == [e.person.id for e in enrolled]

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import gallery.store._relational as relational_module
 import gallery.store.sqlite as sqlite_module
 from common.errors import BackendUnavailable
 from gallery.store import SqliteStore
@@ -85,7 +86,7 @@ def test_writes_are_visible_to_another_connection_at_once(tmp_path: Path, rng: n
 def test_iteration_pages_through_batches(
     tmp_path: Path, rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(sqlite_module, "_BATCH", 2)
+    monkeypatch.setattr(relational_module, "_BATCH", 2)
     with SqliteStore(tmp_path / "g.db") as store:
         enrolled = [enroll(store, rng, faces=1) for _ in range(5)]
 

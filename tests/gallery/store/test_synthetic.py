@@ -12,6 +12,7 @@ import gallery.store.sqlite as sqlite_module
 from common.errors import FaceNotFound
 from gallery.models import Pose, SyntheticView
 from gallery.store import GalleryStore, SqliteStore
+from gallery.store._sql import MIGRATIONS
 from tests.factories import enroll, unit_embedding
 from tests.gallery.conftest import Backend
 
@@ -135,8 +136,8 @@ def test_synthetic_samples_survive_a_restart(backend: Backend, rng: np.random.Ge
 def test_a_version_1_sqlite_gallery_migrates(tmp_path: Path, rng: np.random.Generator) -> None:
     path = tmp_path / "v1.db"
     conn = sqlite3.connect(path, isolation_level=None)
-    for statement in sqlite_module._MIGRATIONS[0]:
-        conn.execute(statement)
+    for statement in MIGRATIONS[0]:
+        conn.execute(sqlite_module.SQLITE.render(statement))
     conn.execute("UPDATE schema_version SET version = 1")
     conn.execute("INSERT INTO persons VALUES ('p1', 'Old', '{}', '2026-01-01T00:00:00.000000+00:00', "
                  "'2026-01-01T00:00:00.000000+00:00')")  # fmt: skip
