@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any, Protocol
 
-__all__ = ["MIGRATIONS", "SCHEMA_VERSION", "Connection", "Dialect", "Tx"]
+__all__ = ["MIGRATIONS", "SCHEMA_VERSION", "Connection", "Cursor", "Dialect", "Tx", "placeholders"]
 
 #: The schema this code writes. ``MIGRATIONS[v]`` takes a database from version ``v`` to ``v + 1``;
 #: add a tuple to migrate, never change what a released one renders to.
@@ -84,7 +84,6 @@ class Dialect:
     untyped text for JSON and timestamps.
     """
 
-    name: str
     #: The SQL expression every stored timestamp comes from.
     now: str
     #: The column that orders faces by insertion.
@@ -165,10 +164,6 @@ class Tx:
     def __init__(self, conn: Connection, dialect: Dialect) -> None:
         self._conn = conn
         self._dialect = dialect
-
-    @property
-    def dialect(self) -> Dialect:
-        return self._dialect
 
     def rows(self, template: str, params: Sequence[Any] = ()) -> list[tuple[Any, ...]]:
         return [tuple(row) for row in self._conn.execute(self._dialect.render(template), params).fetchall()]

@@ -118,14 +118,10 @@ class MemoryStore(GalleryStore):
     def _add_face(self, face: NewFace) -> FaceSample:
         with self._lock:
             self._row(face.person_id)
+            has_image = face.image_bytes is not None
+            # Positional, in FaceSample's field order (id, person, vector, pose, digest, created_at, ...).
             sample = FaceSample(
-                id=face.id,
-                person_id=face.person_id,
-                embedding=face.embedding,
-                pose=face.pose,
-                image_digest=face.image_digest,
-                created_at=utcnow(),
-                has_image=face.image_bytes is not None,
+                face.id, face.person_id, face.embedding, face.pose, face.image_digest, utcnow(), has_image
             )
             self._faces[sample.id] = sample
             if face.image_bytes is not None:

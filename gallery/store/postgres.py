@@ -92,7 +92,6 @@ def _as_datetime(value: datetime) -> datetime:
 
 
 POSTGRES = Dialect(
-    name="postgresql",
     timestamp=_as_datetime,
     foreign_key_violation=psycopg.errors.ForeignKeyViolation,
     now="clock_timestamp()",

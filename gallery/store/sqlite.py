@@ -51,7 +51,6 @@ __all__ = ["SCHEMA_VERSION", "SQLITE", "SqliteStore"]
 logger = logging.getLogger(__name__)
 
 SQLITE = Dialect(
-    name="sqlite",
     now="activeface_now()",
     pos="rowid",
     timestamp=datetime.fromisoformat,
