@@ -328,7 +328,8 @@ class RelationalStore(GalleryStore):
                 # No insert or delete of faces by anyone else from here to COMMIT, so "every face not
                 # listed" means the same set throughout.
                 tx.run(self._dialect.lock_faces)
-            dropped = [f for f in tx.column("SELECT id FROM faces ORDER BY {pos}") if f not in blobs]
+            # No ORDER BY: SQLite then reads the ids from the primary key's index, not every row's vector.
+            dropped = [f for f in tx.column("SELECT id FROM faces") if f not in blobs]
             # A dropped real face takes its views with it (cascade); deleting one of those again is a no-op.
             tx.run_many("DELETE FROM faces WHERE id = ?", [(face_id,) for face_id in dropped])
             tx.run_many("UPDATE faces SET embedding = ? WHERE id = ?", [(b, f) for f, b in blobs.items()])

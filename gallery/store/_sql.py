@@ -166,7 +166,9 @@ class Tx:
         self._dialect = dialect
 
     def rows(self, template: str, params: Sequence[Any] = ()) -> list[tuple[Any, ...]]:
-        return [tuple(row) for row in self._conn.execute(self._dialect.render(template), params).fetchall()]
+        # Both drivers return rows as tuples already.
+        rows: list[tuple[Any, ...]] = self._conn.execute(self._dialect.render(template), params).fetchall()
+        return rows
 
     def row(self, template: str, params: Sequence[Any] = ()) -> tuple[Any, ...] | None:
         """The first row, or ``None``."""

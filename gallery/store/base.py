@@ -33,7 +33,8 @@ from gallery.store._common import check_batch_size, new_id
 
 __all__ = ["GalleryStore", "NewFace", "Vectors", "Views"]
 
-#: Face id -> its new vector (a private read-only copy), as :meth:`GalleryStore.replace_embeddings` passes on.
+#: Face id -> its new vector, as :meth:`GalleryStore.replace_embeddings` passes on: the caller's arrays, which
+#: a backend converts (copies or serialises) before it changes anything, so a bad vector changes nothing.
 Vectors: TypeAlias = dict[str, npt.NDArray[np.float32]]
 #: Real face id -> the views to render from it.
 Views: TypeAlias = dict[str, list[SyntheticView]]
@@ -215,10 +216,8 @@ class GalleryStore(ABC):
         left next to new ones would match nothing or, worse, the wrong person. Listed ids that no longer
         exist are ignored (and so are their views). Returns the deleted face ids.
         """
-        # Copied before the backend touches anything, so a bad vector leaves the store unchanged.
-        vectors = {face_id: frozen_vector(vector) for face_id, vector in embeddings.items()}
         views = {face_id: list(rendered) for face_id, rendered in (synthetic or {}).items()}
-        return self._replace_embeddings(vectors, views, fingerprint)
+        return self._replace_embeddings(dict(embeddings), views, fingerprint)
 
     # --- lifecycle ----------------------------------------------------------------------------------------
     @abstractmethod
@@ -244,4 +243,4 @@ class GalleryStore(ABC):
 
     @abstractmethod
     def _replace_embeddings(self, vectors: Vectors, views: Views, fingerprint: str) -> list[str]:
-        """:meth:`replace_embeddings` on private copies of its inputs."""
+        """:meth:`replace_embeddings` on new dicts of its inputs (see :data:`Vectors`)."""

@@ -215,6 +215,8 @@ class MemoryStore(GalleryStore):
             self._fingerprint = fingerprint
 
     def _replace_embeddings(self, vectors: Vectors, views: Views, fingerprint: str) -> list[str]:
+        # Copy the vectors before touching any state, so a bad input leaves the store unchanged.
+        vectors = {face_id: frozen_vector(vector) for face_id, vector in vectors.items()}
         with self._lock:
             self._check_open()
             dropped = [face_id for face_id in self._faces if face_id not in vectors]
