@@ -8,7 +8,7 @@ Usage::
     matches = gallery.search_persons(embeddings=probes, k=2)
     gallery.close()
 
-Layout: :mod:`gallery.models` (records), :mod:`gallery.store` (durable backends behind one protocol),
+Layout: :mod:`gallery.models` (records), :mod:`gallery.store` (durable backends behind one contract),
 :mod:`gallery.index` (in-memory search; the only faiss user), :mod:`gallery.index_config` (which index),
 :mod:`gallery.service` (the two together).
 

@@ -1,4 +1,4 @@
-"""Gallery storage backends behind one :class:`GalleryStore` protocol, chosen by URL.
+"""Gallery storage backends behind one :class:`GalleryStore` contract (an abstract base), chosen by URL.
 
 Usage::
 
