@@ -3,22 +3,32 @@
 No FastAPI, ONNX or I/O here: the caller scores frames (see :mod:`service.active.observation`) and
 feeds the numbers to a policy (see :mod:`service.active.policies` for the driving loop, the
 messy-robot rules and the baselines). :mod:`service.active.direction` maps yaw changes to the
-robot's "left"/"right".
+robot's "left"/"right" and pitch changes to its camera's "up"/"down".
 """
 
 from service.active.config import (
+    AXES,
     DEFAULT_MAX_STEPS,
+    DEFAULT_PITCH_THETA,
     DEFAULT_THETA,
     DEFAULT_THRESHOLD_T,
     FUSIONS,
     SIDES,
     STOPS,
+    Axes,
     Fusion,
     PolicyConfig,
     Side,
     Stop,
 )
-from service.active.direction import Action, action_for, yaw_change_sign
+from service.active.direction import (
+    ACTIONS,
+    Action,
+    action_for,
+    pitch_action_for,
+    pitch_change_sign,
+    yaw_change_sign,
+)
 from service.active.fusion import Fused, fuse
 from service.active.observation import (
     Candidate,
@@ -48,7 +58,10 @@ from service.active.state import RealView, SessionState
 from service.active.target import Box, DetectedFace, box_iou, select_target
 
 __all__ = [
+    "ACTIONS",
+    "AXES",
     "DEFAULT_MAX_STEPS",
+    "DEFAULT_PITCH_THETA",
     "DEFAULT_THETA",
     "DEFAULT_THRESHOLD_T",
     "FUSIONS",
@@ -56,6 +69,7 @@ __all__ = [
     "SIDES",
     "STOPS",
     "Action",
+    "Axes",
     "Box",
     "Candidate",
     "Decision",
@@ -85,6 +99,8 @@ __all__ = [
     "frc_from_distance",
     "fuse",
     "get_policy",
+    "pitch_action_for",
+    "pitch_change_sign",
     "policy_from_config",
     "policy_names",
     "select_target",

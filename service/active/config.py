@@ -8,13 +8,16 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any, Literal, get_args
 
 __all__ = [
+    "AXES",
     "DEFAULT_MAX_STEPS",
+    "DEFAULT_PITCH_THETA",
     "DEFAULT_THETA",
     "DEFAULT_THRESHOLD_T",
     "FUSIONS",
     "MAX_MAX_STEPS",
     "SIDES",
     "STOPS",
+    "Axes",
     "Fusion",
     "PolicyConfig",
     "Side",
@@ -24,6 +27,9 @@ __all__ = [
 Fusion = Literal["max", "mean_distance", "sum_similarity", "evidence"]
 Side = Literal["synthesis", "pose", "combined"]
 Stop = Literal["paper", "settled"]
+# The axes a robot can move: "yaw" (around the person, today's behaviour) or also "pitch" (camera up/down).
+Axes = Literal["yaw", "yaw,pitch"]
+AXES: tuple[str, ...] = get_args(Axes)
 FUSIONS: tuple[str, ...] = get_args(Fusion)
 SIDES: tuple[str, ...] = get_args(Side)
 STOPS: tuple[str, ...] = get_args(Stop)
@@ -33,6 +39,9 @@ DEFAULT_MAX_STEPS = 2
 # Placeholder until the evaluation tunes it on held-out data; FRC is in [0, 1].
 DEFAULT_THRESHOLD_T = 0.5
 MAX_MAX_STEPS = 8
+# Chosen on Pointing'04 series 1 (docs/results/two-axis.md): the estimated pitch is compressed about
+# 2-3x at |tilt| 60, so the pitch dead zone (pitch_theta / 2) must be smaller than the yaw one.
+DEFAULT_PITCH_THETA = 20.0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -66,6 +75,10 @@ class PolicyConfig:
             faces that look like nobody enrolled (fewer moves, and fewer enrolled people found from
             bad first views); 0 never stops for "unknown".
         evidence_weight, prior: the ``evidence`` fusion's α and π (from the calibration model).
+        axes: ``"yaw"`` (the robot only circles the person) or ``"yaw,pitch"`` (its camera can also
+            move up/down). Only ``pose-steps`` uses pitch; the other policies ignore it.
+        pitch_theta: the pitch step θp in degrees of observed pitch, 0 < θp ≤ 90; a face whose
+            |pitch| < θp/2 counts as frontal in pitch.
 
     Usage::
 
@@ -87,6 +100,8 @@ class PolicyConfig:
     unknown_below: float = 0.0
     evidence_weight: float = 0.5
     prior: float = 0.1
+    axes: Axes = "yaw"
+    pitch_theta: float = DEFAULT_PITCH_THETA
 
     def __post_init__(self) -> None:
         # bool is an int subclass; refuse it where a count is meant, it is always a caller mistake.
@@ -124,8 +139,20 @@ class PolicyConfig:
             object.__setattr__(self, name, float(value))
         if self.prior >= 1.0:
             raise ValueError(f"prior must be below 1, got {self.prior!r}")
+        if self.axes not in AXES:
+            raise ValueError(f"axes must be one of {', '.join(AXES)}; got {self.axes!r}")
+        if isinstance(self.pitch_theta, bool) or not isinstance(self.pitch_theta, int | float):
+            raise ValueError(f"pitch_theta must be a number of degrees, got {self.pitch_theta!r}")
+        if not (math.isfinite(self.pitch_theta) and 0 < self.pitch_theta <= 90):
+            raise ValueError(f"pitch_theta must be in (0, 90] degrees, got {self.pitch_theta!r}")
         object.__setattr__(self, "theta", float(self.theta))
+        object.__setattr__(self, "pitch_theta", float(self.pitch_theta))
         object.__setattr__(self, "threshold_t", float(self.threshold_t))
+
+    @property
+    def moves_pitch(self) -> bool:
+        """Whether the robot declared it can move its camera in pitch."""
+        return self.axes == "yaw,pitch"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -208,12 +208,15 @@ class Observation:
     Parameters:
         real: gallery scores of the real frame's target face (empty when ``face_found`` is False).
         yaw: estimated observed yaw of that face in degrees (None when no pose estimate).
+        pitch: estimated observed pitch (``pose.pitch``: > 0 when the face looks up); None when unknown.
         face_found: False when the target face was not found in the frame.
         synth: scores of synthesized views keyed by their yaw change Δ, for exactly the deltas
             :meth:`Policy.views_needed` asked for (extra keys are ignored).
         moved_deg: the observed-yaw change the robot actually made since the last frame;
             None means "as asked". A reported 0 when a move was asked counts as "could not move".
-        could_not_move: the robot could not make the move it was asked for (position unchanged).
+        moved_pitch_deg: the pitch twin of ``moved_deg`` (observed-pitch change actually made).
+        could_not_move: the robot could not make the move it was asked for (position unchanged);
+            one answer moves one axis, so this is about that axis.
 
     Usage::
 
@@ -227,21 +230,41 @@ class Observation:
     synth: Mapping[float, ViewScore] = field(default_factory=dict)
     moved_deg: float | None = None
     could_not_move: bool = False
+    pitch: float | None = None
+    moved_pitch_deg: float | None = None
 
     def __post_init__(self) -> None:
         if not self.face_found and self.real.candidates:
             raise ValueError("face_found is False but the real view has candidates")
         if self.could_not_move and self.moved_deg not in (None, 0.0):
             raise ValueError(f"could_not_move is True but moved_deg is {self.moved_deg!r}")
-        for name, value in (("yaw", self.yaw), ("moved_deg", self.moved_deg)):
+        if self.could_not_move and self.moved_pitch_deg not in (None, 0.0):
+            raise ValueError(f"could_not_move is True but moved_pitch_deg is {self.moved_pitch_deg!r}")
+        for name, value in (
+            ("yaw", self.yaw),
+            ("moved_deg", self.moved_deg),
+            ("pitch", self.pitch),
+            ("moved_pitch_deg", self.moved_pitch_deg),
+        ):
             if value is not None and not math.isfinite(value):
                 raise ValueError(f"{name} must be finite, got {value!r}")
         object.__setattr__(self, "synth", _frozen_synth(self.synth))
 
     @classmethod
-    def no_face(cls, *, moved_deg: float | None = None, could_not_move: bool = False) -> Observation:
+    def no_face(
+        cls,
+        *,
+        moved_deg: float | None = None,
+        could_not_move: bool = False,
+        moved_pitch_deg: float | None = None,
+    ) -> Observation:
         """A frame in which the target face was not found."""
-        return cls(face_found=False, moved_deg=moved_deg, could_not_move=could_not_move)
+        return cls(
+            face_found=False,
+            moved_deg=moved_deg,
+            could_not_move=could_not_move,
+            moved_pitch_deg=moved_pitch_deg,
+        )
 
     def with_synth(self, synth: Mapping[float, ViewScore]) -> Observation:
         """A copy carrying the scores of the synthesized views."""
@@ -256,7 +279,9 @@ class Reason(StrEnum):
     RANDOM_MOVE = "random_move"
     JUMP = "jump"  # frontal-jump's single move
     POSE_STEP = "pose_step"
+    PITCH_STEP = "pitch_step"  # pose-steps with axes="yaw,pitch": a step of θp in pitch towards frontal
     TRY_OTHER_SIDE = "try_other_side"  # the asked move was impossible; the other side is worth a try
+    TRY_OTHER_AXIS = "try_other_axis"  # the asked move was impossible; the other axis is worth a try
     NO_FACE_RETRY = "no_face_retry"  # no target face: stay and send another frame
     # Done.
     REAL_BEST = "real_best"  # the real frame scored at least as well as every synthesized view
@@ -294,6 +319,8 @@ class Decision:
         synth_frc: ``(Δ, FRC)`` of this observation's synthesized views that the decision used.
         best_view: index in ``SessionState.views`` of the real frame the identity comes from.
         total_yaw_change_deg: observed-yaw change made since the first frame (as reported).
+        pitch_change_deg, total_pitch_change_deg: their pitch twins (0 unless the session declared
+            ``axes="yaw,pitch"``). One answer moves one axis: at most one of the two changes is non-zero.
 
     Usage::
 
@@ -320,6 +347,8 @@ class Decision:
     confidence: float = 0.0
     min_confidence: float = 0.0
     candidates: tuple[Candidate, ...] = ()
+    pitch_change_deg: float = 0.0
+    total_pitch_change_deg: float = 0.0
 
     @property
     def recognized(self) -> bool:
@@ -347,4 +376,6 @@ class Decision:
             "min_confidence": self.min_confidence,
             "recognized": self.recognized,
             "candidates": [c.to_dict() for c in self.candidates],
+            "pitch_change_deg": self.pitch_change_deg,
+            "total_pitch_change_deg": self.total_pitch_change_deg,
         }

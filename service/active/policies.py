@@ -43,18 +43,20 @@ from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from types import MappingProxyType
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 from service.active.config import (
     DEFAULT_MAX_STEPS,
+    DEFAULT_PITCH_THETA,
     DEFAULT_THETA,
     DEFAULT_THRESHOLD_T,
+    Axes,
     Fusion,
     PolicyConfig,
     Side,
     Stop,
 )
-from service.active.direction import action_for
+from service.active.direction import action_for, pitch_action_for
 from service.active.fusion import Fused, fuse
 from service.active.observation import Decision, Observation, Reason, ViewScore, delta_key
 from service.active.state import RealView, SessionState
@@ -75,6 +77,7 @@ __all__ = [
 ]
 
 _MASK64 = 2**64 - 1
+_Axis = Literal["yaw", "pitch"]
 # A reported move smaller than this is no move (robots report small float noise when blocked).
 _NO_MOVE_DEG = 1e-6
 
@@ -135,7 +138,7 @@ class Policy(ABC):
         the policy skip renders whose result could not change its answer.
         """
         state, blocked = self._account(state, obs)
-        if blocked or not obs.face_found:
+        if blocked is not None or not obs.face_found:
             return ()
         return tuple(delta_key(d) for d in self._views(state, obs))
 
@@ -146,8 +149,8 @@ class Policy(ABC):
         lacks a view :meth:`views_needed` asked for.
         """
         state, blocked = self._account(state, obs)
-        if blocked:
-            return self._on_blocked(state, obs)
+        if blocked is not None:
+            return self._on_blocked(state, obs, blocked)
         if not obs.face_found:
             return self._on_no_face(state, obs)
         needed = tuple(delta_key(d) for d in self._views(state, obs))
@@ -195,22 +198,37 @@ class Policy(ABC):
             return Reason.SETTLED_UNKNOWN
         return None
 
-    def _account(self, state: SessionState, obs: Observation) -> tuple[SessionState, bool]:
-        """Apply the robot's report to ``state``; also returns whether the asked move was refused."""
+    def _account(self, state: SessionState, obs: Observation) -> tuple[SessionState, _Axis | None]:
+        """Apply the robot's report to ``state``; also returns the axis of the asked move if it was
+        refused (None: not refused, or nothing asked)."""
         if state.policy != self.name:
             raise ValueError(f"state belongs to policy {state.policy!r}, not {self.name!r}")
         if state.done:
             raise ValueError("the session is already done; start a new one")
-        offset, moves, blocked = state.offset_deg, state.moves, False
+        offset, pitch_offset = state.offset_deg, state.pitch_offset_deg
+        moves, pitch_moves = state.moves, state.pitch_moves
+        blocked: _Axis | None = None
+        yaw_report, pitch_report = obs.moved_deg, obs.moved_pitch_deg
         if state.pending_deg is not None:
-            moved = state.pending_deg if obs.moved_deg is None else obs.moved_deg
+            moved = state.pending_deg if yaw_report is None else yaw_report
             if obs.could_not_move or abs(moved) < _NO_MOVE_DEG:
-                blocked = True
+                blocked = "yaw"
             else:
                 offset, moves = offset + moved, moves + 1
-        elif obs.moved_deg is not None:
-            # Unasked motion (the robot was nudged): not a policy move, but track where we are.
-            offset += obs.moved_deg
+            yaw_report = None
+        elif state.pending_pitch_deg is not None:
+            moved = state.pending_pitch_deg if pitch_report is None else pitch_report
+            if obs.could_not_move or abs(moved) < _NO_MOVE_DEG:
+                blocked = "pitch"
+            else:
+                pitch_offset, moves, pitch_moves = pitch_offset + moved, moves + 1, pitch_moves + 1
+            pitch_report = None
+        # Unasked motion (the robot was nudged, or reported the other axis): not a policy move, but
+        # track where we are.
+        if yaw_report is not None:
+            offset += yaw_report
+        if pitch_report is not None:
+            pitch_offset += pitch_report
         return (
             replace(
                 state,
@@ -219,21 +237,39 @@ class Policy(ABC):
                 moves=moves,
                 pending_deg=None,
                 # The fallback belongs to the move just asked; it is only usable if that was refused.
-                fallback_deg=state.fallback_deg if blocked else None,
+                fallback_deg=state.fallback_deg if blocked is not None else None,
+                pitch_offset_deg=pitch_offset,
+                pitch_moves=pitch_moves,
+                pending_pitch_deg=None,
+                fallback_pitch_deg=state.fallback_pitch_deg if blocked is not None else None,
             ),
             blocked,
         )
 
     def _record(self, state: SessionState, obs: Observation) -> SessionState:
-        view = RealView(score=obs.real, yaw=obs.yaw, offset_deg=state.offset_deg)
+        view = RealView(
+            score=obs.real,
+            yaw=obs.yaw,
+            offset_deg=state.offset_deg,
+            pitch=obs.pitch,
+            pitch_offset_deg=state.pitch_offset_deg,
+        )
         return replace(state, views=(*state.views, view), no_face_streak=0)
 
-    def _on_blocked(self, state: SessionState, obs: Observation) -> tuple[SessionState, Decision]:
+    def _on_blocked(
+        self, state: SessionState, obs: Observation, axis: _Axis
+    ) -> tuple[SessionState, Decision]:
         if obs.face_found:
             state = self._record(state, obs)
         if state.fallback_deg is not None:
             other = state.fallback_deg
-            return self._move(replace(state, fallback_deg=None), obs, other, Reason.TRY_OTHER_SIDE)
+            reason = Reason.TRY_OTHER_SIDE if axis == "yaw" else Reason.TRY_OTHER_AXIS
+            return self._move(replace(state, fallback_deg=None), obs, other, reason)
+        if state.fallback_pitch_deg is not None:
+            other = state.fallback_pitch_deg
+            return self._move_pitch(
+                replace(state, fallback_pitch_deg=None), obs, other, Reason.TRY_OTHER_AXIS
+            )
         return self._finish(state, obs, Reason.CANNOT_MOVE)
 
     def _on_no_face(self, state: SessionState, obs: Observation) -> tuple[SessionState, Decision]:
@@ -250,14 +286,30 @@ class Policy(ABC):
         reason: Reason,
         *,
         fallback: float | None = None,
+        fallback_pitch: float | None = None,
     ) -> tuple[SessionState, Decision]:
         state = replace(
             state,
             pending_deg=delta,
             fallback_deg=fallback,
+            fallback_pitch_deg=fallback_pitch,
             direction=1 if delta > 0 else -1,
         )
         return state, self._answer(state, obs, reason, done=False, delta=delta)
+
+    def _move_pitch(
+        self,
+        state: SessionState,
+        obs: Observation,
+        delta: float,
+        reason: Reason,
+        *,
+        fallback: float | None = None,
+    ) -> tuple[SessionState, Decision]:
+        """Ask a pitch move (``fallback``: the yaw move to try if it is refused). ``direction`` is the
+        yaw chain's and stays as it is."""
+        state = replace(state, pending_pitch_deg=delta, fallback_deg=fallback, fallback_pitch_deg=None)
+        return state, self._answer(state, obs, reason, done=False, pitch_delta=delta)
 
     def _finish(
         self,
@@ -267,7 +319,14 @@ class Policy(ABC):
         *,
         evidence: tuple[Fused | None, int | None, bool] | None = None,
     ) -> tuple[SessionState, Decision]:
-        state = replace(state, done=True, pending_deg=None, fallback_deg=None)
+        state = replace(
+            state,
+            done=True,
+            pending_deg=None,
+            fallback_deg=None,
+            pending_pitch_deg=None,
+            fallback_pitch_deg=None,
+        )
         return state, self._answer(state, obs, reason, done=True, evidence=evidence)
 
     def _answer(
@@ -278,6 +337,7 @@ class Policy(ABC):
         *,
         done: bool,
         delta: float = 0.0,
+        pitch_delta: float = 0.0,
         evidence: tuple[Fused | None, int | None, bool] | None = None,
     ) -> Decision:
         if evidence is None:
@@ -285,8 +345,10 @@ class Policy(ABC):
             evidence = (fused, fused.view if fused else None, False)
         fused, best_view, from_synthetic = evidence
         return Decision(
-            action=action_for(delta),
+            action=action_for(delta) if delta else pitch_action_for(pitch_delta),
             yaw_change_deg=delta,
+            pitch_change_deg=pitch_delta,
+            total_pitch_change_deg=state.pitch_offset_deg,
             done=done,
             reason=reason,
             identity=fused.identity if fused else None,
@@ -453,7 +515,14 @@ class PoseStepsPolicy(Policy):
     Stops on the first of: real FRC > t (``confident``), no pose (``no_pose``), |yaw| < θ/2
     (``near_frontal``), N moves (``max_steps``).
 
-    Usage: ``get_policy("pose-steps", theta=15, max_steps=4)``.
+    With ``axes="yaw,pitch"`` it also steps θp in pitch towards frontal (``pitch_step``), one axis per
+    answer: the axis further from frontal in units of its own dead zone (θ/2, θp/2) moves first, yaw
+    on a tie, and the other axis is the fallback if the robot cannot make that move
+    (``try_other_axis``). ``near_frontal`` then needs both axes within their dead zones; a missing
+    pitch estimate just leaves pitch alone. With ``axes="yaw"`` every answer is today's.
+
+    Usage: ``get_policy("pose-steps", theta=15, max_steps=4)``;
+    ``get_policy("pose-steps", axes="yaw,pitch", pitch_theta=20)``.
     """
 
     name = "pose-steps"
@@ -463,11 +532,24 @@ class PoseStepsPolicy(Policy):
         if self._frc_confident(obs):
             return self._finish(state, obs, Reason.CONFIDENT)
         side = _towards_frontal(obs.yaw, cfg.theta)
-        if side is None:
+        pitch_side = _towards_frontal(obs.pitch, cfg.pitch_theta) if cfg.moves_pitch else None
+        if side is None and pitch_side is None:
             return self._finish(state, obs, Reason.NO_POSE if obs.yaw is None else Reason.NEAR_FRONTAL)
         if state.moves >= cfg.max_steps:
             return self._finish(state, obs, Reason.MAX_STEPS)
-        return self._move(state, obs, side * cfg.theta, Reason.POSE_STEP)
+        yaw_move = None if side is None else side * cfg.theta
+        pitch_move = None if pitch_side is None else pitch_side * cfg.pitch_theta
+        if pitch_move is not None and (
+            yaw_move is None or _excess(obs.pitch, cfg.pitch_theta) > _excess(obs.yaw, cfg.theta)
+        ):
+            return self._move_pitch(state, obs, pitch_move, Reason.PITCH_STEP, fallback=yaw_move)
+        assert yaw_move is not None  # side or pitch_side is set, and pitch did not win
+        return self._move(state, obs, yaw_move, Reason.POSE_STEP, fallback_pitch=pitch_move)
+
+
+def _excess(angle: float | None, theta: float) -> float:
+    """How far ``angle`` is from frontal in units of its dead zone θ/2 (0 when unknown)."""
+    return 0.0 if angle is None else abs(angle) / (theta / 2)
 
 
 class _SyntheticAnswer(Policy):
@@ -572,6 +654,8 @@ def get_policy(
     unknown_below: float = 0.0,
     evidence_weight: float = 0.5,
     prior: float = 0.1,
+    axes: Axes = "yaw",
+    pitch_theta: float = DEFAULT_PITCH_THETA,
 ) -> Policy:
     """Look a policy up by name and configure it (options as in :class:`PolicyConfig`).
 
@@ -595,5 +679,7 @@ def get_policy(
         unknown_below=unknown_below,
         evidence_weight=evidence_weight,
         prior=prior,
+        axes=axes,
+        pitch_theta=pitch_theta,
     )
     return policy_from_config(name, config)

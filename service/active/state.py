@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import Any
 
 from service.active.observation import ViewScore
@@ -12,13 +13,16 @@ from service.active.observation import ViewScore
 __all__ = ["STATE_VERSION", "RealView", "SessionState"]
 
 # Bump when the dict layout changes, so a session store never feeds an old layout to new code.
-STATE_VERSION = 1
+# 2 added the pitch axis (issue 15); a version-1 dict (yaw only) still reads, its pitch fields at rest.
+STATE_VERSION = 2
+_READABLE_VERSIONS = (1, STATE_VERSION)
 
 
 @dataclass(frozen=True, slots=True)
 class RealView:
-    """A real frame in which the target face was found: its scores, estimated yaw, and where it was
-    taken (``offset_deg``: observed-yaw change since the session's first frame).
+    """A real frame in which the target face was found: its scores, estimated yaw and pitch, and where
+    it was taken (``offset_deg`` / ``pitch_offset_deg``: observed-yaw / -pitch change since the
+    session's first frame).
 
     Usage: ``state.views[decision.best_view].offset_deg`` is where the answering photo was taken.
     """
@@ -26,6 +30,8 @@ class RealView:
     score: ViewScore
     yaw: float | None
     offset_deg: float
+    pitch: float | None = None
+    pitch_offset_deg: float = 0.0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -38,11 +44,15 @@ class SessionState:
     Attributes:
         policy: name of the policy that owns it (a policy refuses another policy's state).
         views: the real frames with a face seen so far, oldest first.
-        moves: moves the robot has made (reported or assumed), not counting refused ones.
+        moves: moves the robot has made (reported or assumed), not counting refused ones; both axes.
+        pitch_moves: how many of ``moves`` were pitch moves.
         direction: sign of the yaw change of the current chain of moves (-1, +1; 0 before any).
         offset_deg: observed-yaw change made since the first frame (sum of the moves made).
         pending_deg: the yaw change asked in the last answer, awaiting the robot's report.
         fallback_deg: the move to try if ``pending_deg`` turns out impossible (None: give up).
+        pitch_offset_deg, pending_pitch_deg, fallback_pitch_deg: the pitch twins of the three above
+            (at most one of ``pending_deg`` / ``pending_pitch_deg`` is set: one axis per answer; a
+            fallback may be on either axis).
         no_face_streak: consecutive frames without the target face.
         frames: observations consumed.
         rng: ``random`` policy's generator state (splitmix64), so a replay draws the same sides.
@@ -66,12 +76,25 @@ class SessionState:
     frames: int = 0
     rng: int = 0
     done: bool = False
+    pitch_moves: int = 0
+    pitch_offset_deg: float = 0.0
+    pending_pitch_deg: float | None = None
+    fallback_pitch_deg: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "version": STATE_VERSION,
             "policy": self.policy,
-            "views": [{"yaw": v.yaw, "offset_deg": v.offset_deg, **v.score.to_dict()} for v in self.views],
+            "views": [
+                {
+                    "yaw": v.yaw,
+                    "offset_deg": v.offset_deg,
+                    "pitch": v.pitch,
+                    "pitch_offset_deg": v.pitch_offset_deg,
+                    **v.score.to_dict(),
+                }
+                for v in self.views
+            ],
             "moves": self.moves,
             "direction": self.direction,
             "offset_deg": self.offset_deg,
@@ -81,19 +104,31 @@ class SessionState:
             "frames": self.frames,
             "rng": self.rng,
             "done": self.done,
+            "pitch_moves": self.pitch_moves,
+            "pitch_offset_deg": self.pitch_offset_deg,
+            "pending_pitch_deg": self.pending_pitch_deg,
+            "fallback_pitch_deg": self.fallback_pitch_deg,
         }
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> SessionState:
-        """Restore a state; raises ValueError on a foreign version or a malformed dict."""
-        if data.get("version") != STATE_VERSION:
-            raise ValueError(f"session state version {data.get('version')!r} is not {STATE_VERSION}")
+        """Restore a state (this layout or version 1's); raises ValueError on a foreign version or a
+        malformed dict."""
+        version = data.get("version")
+        if version not in _READABLE_VERSIONS:
+            raise ValueError(
+                f"session state version {version!r} is not one of {', '.join(map(str, _READABLE_VERSIONS))}"
+            )
+        # Version 1 had no pitch fields: such a session never moved in pitch.
+        pitch = data if version == STATE_VERSION else _PITCH_AT_REST
         try:
             views = tuple(
                 RealView(
                     score=ViewScore.from_dict(v),
                     yaw=_opt_float(v["yaw"]),
                     offset_deg=float(v["offset_deg"]),
+                    pitch=_opt_float(v["pitch"]) if version == STATE_VERSION else None,
+                    pitch_offset_deg=float(v["pitch_offset_deg"]) if version == STATE_VERSION else 0.0,
                 )
                 for v in data["views"]
             )
@@ -109,12 +144,25 @@ class SessionState:
                 frames=int(data["frames"]),
                 rng=int(data["rng"]),
                 done=_bool(data["done"]),
+                pitch_moves=int(pitch["pitch_moves"]),
+                pitch_offset_deg=float(pitch["pitch_offset_deg"]),
+                pending_pitch_deg=_opt_float(pitch["pending_pitch_deg"]),
+                fallback_pitch_deg=_opt_float(pitch["fallback_pitch_deg"]),
             )
         except (KeyError, TypeError) as exc:
             raise ValueError(f"malformed session state: {exc!r}") from exc
         if state.direction not in (-1, 0, 1) or state.moves < 0 or not math.isfinite(state.offset_deg):
             raise ValueError("malformed session state: direction, moves or offset out of range")
+        if not 0 <= state.pitch_moves <= state.moves or not math.isfinite(state.pitch_offset_deg):
+            raise ValueError("malformed session state: pitch moves or pitch offset out of range")
+        if state.pending_deg is not None and state.pending_pitch_deg is not None:
+            raise ValueError("malformed session state: a move pending on both axes")
         return state
+
+
+_PITCH_AT_REST: Mapping[str, Any] = MappingProxyType(
+    {"pitch_moves": 0, "pitch_offset_deg": 0.0, "pending_pitch_deg": None, "fallback_pitch_deg": None}
+)
 
 
 def _opt_float(value: Any) -> float | None:
