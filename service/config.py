@@ -17,6 +17,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from common.recognition import SFACE_L2_THRESHOLD
 from gallery.index_config import DEFAULT_APPROXIMATE_FROM, IndexConfig
+from service.active.config import DEFAULT_PITCH_THETA
 
 __all__ = ["Settings", "get_settings"]
 
@@ -82,6 +83,8 @@ class Settings(BaseSettings):
     theta_deg: float = Field(15.0, gt=0.0, le=90.0)
     max_steps: int = Field(2, ge=0, le=8)
     threshold_t: float = Field(0.5, ge=0.0, le=1.0)
+    # Pitch step of a session whose robot declares axes=yaw,pitch (chosen on Pointing'04 series 1).
+    pitch_theta_deg: float = Field(DEFAULT_PITCH_THETA, gt=0.0, le=90.0)
     # Measured best on every protocol (README, `activeface eval`); "synthesis" is the paper's policy.
     policy: str = "pose-steps"
     session_ttl_s: float = Field(300.0, gt=0.0)  # a session idle this long expires (404 session_expired)

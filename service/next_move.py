@@ -51,6 +51,7 @@ def session_defaults(settings: Settings) -> dict[str, Any]:
     """The policy options a session gets unless its first frame says otherwise."""
     return {
         "theta": settings.theta_deg,
+        "pitch_theta": settings.pitch_theta_deg,
         "max_steps": settings.max_steps,
         "threshold_t": settings.threshold_t,
         "fusion": settings.fusion,
@@ -78,13 +79,14 @@ class NextMoveRequest:
     media_type: str | None = None
     session_id: str | None = None
     moved_deg: float | None = None
+    moved_pitch_deg: float | None = None
     could_not_move: bool = False
     # The n-th frame of a session carries seq=n (first frame 1): a retried frame is answered again
     # instead of applied twice. None: no replay protection (the frame is applied).
     seq: int | None = None
     # Key id of the caller: a new session belongs to it, an existing one must.
     owner: str = "anonymous"
-    # First frame only: policy and its options (theta, max_steps, threshold_t, fusion, side, ...).
+    # First frame only: policy and its options (theta, max_steps, threshold_t, fusion, side, axes, ...).
     policy: str | None = None
     options: dict[str, Any] = dataclasses.field(default_factory=dict)
 
@@ -218,14 +220,18 @@ class NextMoveService:
         t1 = time.perf_counter()
         if face is None:
             observation = Observation.no_face(
-                moved_deg=request.moved_deg, could_not_move=request.could_not_move
+                moved_deg=request.moved_deg,
+                could_not_move=request.could_not_move,
+                moved_pitch_deg=request.moved_pitch_deg,
             )
         else:
             observation = Observation(
                 real=self.core.recognizer.score_faces([face])[0],
                 yaw=face.pose.yaw,
+                pitch=face.pose.pitch,
                 moved_deg=request.moved_deg,
                 could_not_move=request.could_not_move,
+                moved_pitch_deg=request.moved_pitch_deg,
             )
         timings["search"] = (time.perf_counter() - t1) * 1e3
         synth_reasons: dict[float, str] = {}

@@ -277,6 +277,9 @@ class _Endpoints:
         stop: str | None = None,
         unknown_below: float | None = None,
         k: int | None = None,
+        moved_pitch_deg: float | None = None,
+        axes: str | None = None,
+        pitch_theta_deg: float | None = None,
     ) -> _Call[NextMoveResponse]:
         if seq is not None and seq < 1:
             raise ValueError(f"seq is the frame's number in its session (1 for the first), got {seq}")
@@ -296,6 +299,9 @@ class _Endpoints:
                 "stop": stop,
                 "unknown_below": unknown_below,
                 "k": k,
+                "moved_pitch_deg": moved_pitch_deg,
+                "axes": axes,
+                "pitch_theta_deg": pitch_theta_deg,
             }
         )
         # Each frame advances the session's state machine, so a frame is replayed only when it carries
@@ -709,6 +715,9 @@ class ActiveFaceClient(_BaseClient):
         stop: str | None = None,
         unknown_below: float | None = None,
         k: int | None = None,
+        moved_pitch_deg: float | None = None,
+        axes: str | None = None,
+        pitch_theta_deg: float | None = None,
     ) -> NextMoveResponse:
         """``POST /v1/next-move``: one robot frame; omit ``session_id`` on the first.
 
@@ -720,7 +729,9 @@ class ActiveFaceClient(_BaseClient):
         ``moved_deg`` reports the observed-yaw change actually made since the last frame, ``moved=False``
         that the asked move was impossible. ``policy``/``theta_deg``/``max_steps``/``threshold_t``/
         ``fusion``/``side``/``stop``/``unknown_below`` are first-frame options (``None``: the server's
-        default); ``k`` is how many candidates the answer lists.
+        default); ``k`` is how many candidates the answer lists. A robot whose camera can also move
+        up/down passes ``axes="yaw,pitch"`` (and optionally ``pitch_theta_deg``) on the first frame and
+        reports pitch moves (answers with ``pitch_change_deg``, action up/down) as ``moved_pitch_deg``.
         """
         return self._send(
             _Endpoints.next_move(
@@ -738,6 +749,9 @@ class ActiveFaceClient(_BaseClient):
                 stop=stop,
                 unknown_below=unknown_below,
                 k=k,
+                moved_pitch_deg=moved_pitch_deg,
+                axes=axes,
+                pitch_theta_deg=pitch_theta_deg,
             )
         )
 
@@ -901,6 +915,9 @@ class AsyncActiveFaceClient(_BaseClient):
         stop: str | None = None,
         unknown_below: float | None = None,
         k: int | None = None,
+        moved_pitch_deg: float | None = None,
+        axes: str | None = None,
+        pitch_theta_deg: float | None = None,
     ) -> NextMoveResponse:
         return await self._send(
             _Endpoints.next_move(
@@ -918,6 +935,9 @@ class AsyncActiveFaceClient(_BaseClient):
                 stop=stop,
                 unknown_below=unknown_below,
                 k=k,
+                moved_pitch_deg=moved_pitch_deg,
+                axes=axes,
+                pitch_theta_deg=pitch_theta_deg,
             )
         )
 

@@ -101,9 +101,15 @@ class IdentityPublic(_Model):
 class NextMoveResponse(_Model):
     session_id: str
     seq: int = Field(description="The number of the frame this answers (1 for a session's first frame).")
-    action: str = Field(description="stay | left | right: the robot's own side while it circles the person.")
+    action: str = Field(
+        description="stay | left | right (the robot's own side while it circles the person) | up | down (its camera, axes=yaw,pitch)."
+    )
     yaw_change_deg: float = Field(
         description="Signed change of the observed face yaw the move should cause (pose.yaw convention)."
+    )
+    pitch_change_deg: float = Field(
+        default=0.0,
+        description="Signed observed-pitch change the move should cause (pose.pitch sign; up < 0 < down).",
     )
     done: bool
     identity: IdentityPublic | None = Field(
@@ -128,6 +134,7 @@ class NextMoveResponse(_Model):
     face: RecognizedFacePublic | None = Field(description="The session's target face in this frame.")
     faces_in_frame: int
     total_yaw_change_deg: float
+    total_pitch_change_deg: float = 0.0
     timings_ms: dict[str, float]
 
 

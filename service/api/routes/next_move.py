@@ -47,7 +47,11 @@ _FIELDS = {
         "one beyond the next answers 409 frame_out_of_order. Omitted: the frame is applied.",
     },
     "moved_deg": {"type": "number", "description": "Observed-yaw change actually made since the last frame."},
-    "moved": {"type": "boolean", "description": "false when the robot could not make the asked move."},
+    "moved": {
+        "type": "boolean",
+        "description": "false when the robot could not make the asked move (one axis per answer: "
+        "the yaw or the pitch move asked).",
+    },
     "theta_deg": {"type": "number", "description": "First frame only: step θ in degrees."},
     "max_steps": {"type": "integer", "description": "First frame only: at most this many moves."},
     "threshold_t": {"type": "number", "description": "First frame only: FRC that ends the session."},
@@ -65,6 +69,39 @@ _FIELDS = {
     **K_FIELD,
 }
 
+# Issue 15's pitch axis, kept together so a typed request model can take them over in one piece.
+_PITCH_FIELDS = {
+    "axes": {
+        "type": "string",
+        "description": "First frame only: the axes the robot can move: yaw (default: it circles the "
+        "person) | yaw,pitch (its camera can also go up/down).",
+    },
+    "pitch_theta_deg": {
+        "type": "number",
+        "description": "First frame only: pitch step θp in degrees (axes=yaw,pitch).",
+    },
+    "moved_pitch_deg": {
+        "type": "number",
+        "description": "Observed-pitch change actually made since the last frame (pose.pitch sign).",
+    },
+}
+
+
+def _pitch_request(fields: dict[str, object], *, moved: bool) -> tuple[float | None, dict[str, object]]:
+    """``moved_pitch_deg`` and the first-frame pitch options (``axes`` in canonical order)."""
+    moved_pitch_deg = float_field(fields, "moved_pitch_deg", ge=-MAX_ANGLE_DEG, le=MAX_ANGLE_DEG)
+    if not moved and moved_pitch_deg not in (None, 0.0):
+        raise Unprocessable(
+            "moved=false means the robot stayed where it was; moved_pitch_deg must then be 0 or absent",
+            detail={"moved": False, "moved_pitch_deg": moved_pitch_deg},
+        )
+    axes = str_field(fields, "axes")
+    if axes is not None:
+        names = {a.strip() for a in axes.split(",") if a.strip()}
+        # "pitch,yaw" and "yaw, pitch" mean the same; anything else is left for the policy config to refuse.
+        axes = "yaw,pitch" if names == {"yaw", "pitch"} else ",".join(sorted(names)) or axes
+    return moved_pitch_deg, {"axes": axes, "pitch_theta": float_field(fields, "pitch_theta_deg")}
+
 
 def _request(
     frame_fields: dict[str, object], data: bytes, media_type: str | None, *, owner: str
@@ -77,7 +114,9 @@ def _request(
             "moved=false means the robot stayed where it was; moved_deg must then be 0 or absent",
             detail={"moved": False, "moved_deg": moved_deg},
         )
+    moved_pitch_deg, pitch_options = _pitch_request(fields, moved=moved)
     options = {
+        **pitch_options,
         "theta": float_field(fields, "theta_deg"),
         "max_steps": int_field(fields, "max_steps"),
         "threshold_t": float_field(fields, "threshold_t"),
@@ -91,6 +130,7 @@ def _request(
         media_type=media_type,
         session_id=str_field(fields, "session_id"),
         moved_deg=moved_deg,
+        moved_pitch_deg=moved_pitch_deg,
         could_not_move=not moved,
         seq=int_field(fields, "seq", ge=1, le=2**31),
         owner=owner,
@@ -113,6 +153,7 @@ def _response(result: NextMoveResult, core: Core, metrics: Metrics, *, k: int) -
         seq=result.seq,
         action=d.action,
         yaw_change_deg=d.yaw_change_deg,
+        pitch_change_deg=d.pitch_change_deg,
         done=d.done,
         identity=identity_public(d.identity if d.recognized else None),
         frc=d.frc,
@@ -129,13 +170,14 @@ def _response(result: NextMoveResult, core: Core, metrics: Metrics, *, k: int) -
         face=face,
         faces_in_frame=result.faces_in_frame,
         total_yaw_change_deg=d.total_yaw_change_deg,
+        total_pitch_change_deg=d.total_pitch_change_deg,
         timings_ms=result.timings_ms,
     )
 
 
 @router.post(
     "/next-move",
-    openapi_extra=frame_openapi(_FIELDS),
+    openapi_extra=frame_openapi({**_FIELDS, **_PITCH_FIELDS}),
     response_model=NextMoveResponse,
     responses={200: {"headers": {"Idempotent-Replay": {"schema": {"type": "string", "enum": ["true"]}}}}},
     summary="One robot frame in, the next move out",
@@ -144,8 +186,11 @@ async def next_move(request: Request, core: CoreDep, metrics: MetricsDep, princi
     """The first frame (no `session_id`) starts a session; send each next frame with that `session_id`,
     its `seq` and `moved_deg` (the observed-yaw change actually made) or `moved=false` if the robot could
     not move. Turn `yaw_change_deg` into a move on a circle around the person (README, robot
-    integration); stop when `done` is true: `identity` is then the session's answer from the evidence of
-    all its real frames (`null` = unknown at the operating point), with its `confidence` and `candidates`."""
+    integration). A robot whose camera can also go up/down declares `axes=yaw,pitch` on the first frame;
+    an answer then moves one axis: `pitch_change_deg` (action `up` / `down`, reported back as
+    `moved_pitch_deg`) or `yaw_change_deg`. Stop when `done` is true: `identity` is then the session's
+    answer from the evidence of all its real frames (`null` = unknown at the operating point), with its
+    `confidence` and `candidates`."""
     frame = await read_frame(request, max_bytes=core.settings.max_upload_bytes)
     move = _request(frame.fields, frame.data, frame.media_type, owner=principal.key_id)
     k = candidates_field(frame.fields)

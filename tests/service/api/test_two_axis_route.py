@@ -1,0 +1,64 @@
+"""/v1/next-move with the pitch axis (issue 15): the robot declares axes=yaw,pitch on its first frame."""
+
+from __future__ import annotations
+
+from fastapi.testclient import TestClient
+
+from tests.conftest import fixture_image
+
+
+def _upload(name: str) -> dict[str, tuple[str, bytes, str]]:
+    path = fixture_image(name)
+    return {"image": (path.name, path.read_bytes(), "image/jpeg")}
+
+
+def test_two_axis_session_moves_pitch_and_reports_it(client: TestClient) -> None:
+    # A frontal face: yaw within its dead zone; a 1° pitch step leaves a 0.5° pitch dead zone, which the
+    # estimated pitch of a real photo exceeds, so the pose-steps answer is a pitch move.
+    first = client.post(
+        "/v1/next-move",
+        files=_upload("person02146+0+0.jpg"),
+        data={"axes": "pitch, yaw", "pitch_theta_deg": "1", "max_steps": "2", "stop": "paper"},
+    )
+    assert first.status_code == 200, first.text
+    body = first.json()
+    assert body["face"] is not None
+    pitch = body["face"]["pose"]["pitch"]
+    assert abs(pitch) > 0.5 and not body["done"]
+    assert body["action"] == ("up" if pitch > 0 else "down") and body["reason"] == "pitch_step"
+    assert body["pitch_change_deg"] == (-1.0 if pitch > 0 else 1.0) and body["yaw_change_deg"] == 0.0
+    session = client.get(f"/v1/sessions/{body['session_id']}").json()
+    assert session["config"]["axes"] == "yaw,pitch" and session["config"]["pitch_theta"] == 1.0
+    # The robot reports the pitch change it really made.
+    second = client.post(
+        "/v1/next-move",
+        files=_upload("person02146+0+0.jpg"),
+        data={"session_id": body["session_id"], "moved_pitch_deg": str(-15.0 if pitch > 0 else 15.0)},
+    ).json()
+    assert second["total_pitch_change_deg"] == (-15.0 if pitch > 0 else 15.0)
+    assert second["step"] == 1 and second["total_yaw_change_deg"] == 0.0
+
+
+def test_yaw_only_session_answers_no_pitch(client: TestClient) -> None:
+    body = client.post("/v1/next-move", files=_upload("person02143+0-45.jpg"), data={"stop": "paper"}).json()
+    assert body["action"] in ("left", "right") and body["pitch_change_deg"] == 0.0
+    assert body["total_pitch_change_deg"] == 0.0
+    assert client.get(f"/v1/sessions/{body['session_id']}").json()["config"]["axes"] == "yaw"
+
+
+def test_two_axis_bad_input(client: TestClient) -> None:
+    ok = _upload("person01146+0+0.jpg")
+    first = client.post("/v1/next-move", files=ok, data={"policy": "random", "stop": "paper"}).json()
+    cases = [
+        {"axes": "pitch"},
+        {"axes": "yaw,roll"},
+        {"pitch_theta_deg": "abc"},
+        {"pitch_theta_deg": "0"},
+        {"moved_pitch_deg": "nan"},
+        {"moved": "false", "moved_pitch_deg": "5"},
+        {"session_id": first["session_id"], "axes": "yaw,pitch"},  # options on a later frame
+    ]
+    for data in cases:
+        response = client.post("/v1/next-move", files=ok, data=data)
+        assert response.status_code == 422, (data, response.text)
+        assert response.json()["error"]["code"] == "unprocessable"
