@@ -22,6 +22,7 @@ Usage::
     ds = load_dataset("pointing04")
     img = ds.lookup("person01", "1", tilt_deg=0, yaw_deg=30)      # nose 30° to the image's right
     ds.neighbour(img, -15).yaw_deg                                 # 15.0
+    ds.tilt_neighbour(img, +20).tilt_deg                           # 30.0: the next recorded tilt up
 """
 
 from __future__ import annotations
@@ -200,6 +201,27 @@ class Dataset:
             yaw_deg=image.yaw_deg + delta_deg,
             tolerance_deg=tolerance_deg,
         )
+
+    def tilt_neighbour(self, image: DatasetImage, delta_deg: float) -> DatasetImage | None:
+        """The image of the same identity/series/yaw at the recorded tilt nearest ``image.tilt_deg +
+        delta_deg`` among those strictly on that side of ``image`` (None when there is none, or
+        ``delta_deg`` is 0). Tilt grids are irregular (Pointing'04: 0, ±15, ±30, ±60, and ±90 only
+        at pan 0), so there is no tolerance: any move goes to the next recorded view that way at
+        least; equidistant tilts resolve to the smaller move.
+        """
+        if delta_deg == 0:
+            return None
+        here, target, sign = _key(image.tilt_deg), image.tilt_deg + delta_deg, 1 if delta_deg > 0 else -1
+        yaw = _key(image.yaw_deg)
+        options = [
+            tilt
+            for (ident, ser, tilt), row in self._grid.items()
+            if ident == image.identity and ser == image.series and yaw in row and (tilt - here) * sign > 0
+        ]
+        if not options:
+            return None
+        tilt = min(options, key=lambda t: (abs(t - target), abs(t - here)))
+        return self._grid[(image.identity, image.series, tilt)][yaw]
 
 
 def dataset_root(env: Mapping[str, str] | None = None) -> Path:

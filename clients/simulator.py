@@ -6,6 +6,11 @@ snapped to the dataset's yaw grid; with no image there it reports "could not mov
 Snapping is how a real robot's inexact moves show up: ask +8° on a 15° grid and it moves +15°,
 reported as ``moved_deg``.
 
+In two axes (issue 15) a pitch move of Δp (``pitch_change_deg``, the sign of ``pose.pitch``) brings it
+to the nearest recorded tilt that way at the same yaw (:meth:`Dataset.tilt_neighbour`; Pointing'04's
+tilts are irregular), reported as ``moved_pitch_deg``; with no recorded view that way it says so
+(:attr:`MoveResult.note`) and reports "could not move".
+
 Images are never opened here: the caller's :class:`FrameScorer` turns an image into scores.
 
 Usage::
@@ -13,6 +18,7 @@ Usage::
     ds = load_dataset("pointing04")
     robot = VirtualRobot(ds, start=ds.lookup("person01", "1", tilt_deg=0, yaw_deg=45))
     robot.move(-15.0)        # MoveResult(image=<yaw 30>, moved_deg=-15.0, could_not_move=False, ...)
+    robot.move_pitch(-20.0)  # from tilt 0 to the next recorded tilt down the pitch: -15
 
     episode = run_episode(get_policy("synthesis"), robot, scorer, seed=7)
     episode.final.identity, episode.final.step
@@ -22,26 +28,41 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
-from typing import Protocol
+from typing import Literal, Protocol
 
 from clients.datasets import Dataset, DatasetImage
 from service.active import Decision, Observation, Policy, SessionState, ViewScore
 
-__all__ = ["Episode", "FrameScorer", "MoveResult", "VirtualRobot", "run_episode"]
+__all__ = ["NO_VIEW_THAT_WAY", "Episode", "FrameScorer", "MoveResult", "VirtualRobot", "run_episode"]
+
+#: :attr:`MoveResult.note` of a refused move: the dataset has no view in the asked direction.
+NO_VIEW_THAT_WAY = "no recorded view that way"
 
 
 @dataclass(frozen=True, slots=True)
 class MoveResult:
-    """Outcome of one move: where the robot is now and the observed-yaw change it really made.
+    """Outcome of one move: where the robot is now and the observed-yaw (``axis="yaw"``) or
+    observed-pitch (``axis="pitch"``) change it really made.
 
-    Usage: ``Observation(..., moved_deg=None if r.could_not_move else r.moved_deg,
-    could_not_move=r.could_not_move)`` is what a robot would report.
+    Usage: ``obs = r.reported(obs)`` is what a robot would report.
     """
 
     image: DatasetImage
     requested_deg: float
     moved_deg: float
     could_not_move: bool
+    axis: Literal["yaw", "pitch"] = "yaw"
+    note: str | None = None
+
+    def reported(self, obs: Observation) -> Observation:
+        """``obs`` with what a robot sends after this move (odometry, not the request)."""
+        moved = None if self.could_not_move else self.moved_deg
+        return replace(
+            obs,
+            moved_deg=moved if self.axis == "yaw" else None,
+            moved_pitch_deg=moved if self.axis == "pitch" else None,
+            could_not_move=self.could_not_move,
+        )
 
 
 class VirtualRobot:
@@ -92,6 +113,11 @@ class VirtualRobot:
         return self._current.yaw_deg - self._start.yaw_deg
 
     @property
+    def pitch_offset_deg(self) -> float:
+        """Observed-pitch (tilt) change made since the start."""
+        return self._current.tilt_deg - self._start.tilt_deg
+
+    @property
     def history(self) -> tuple[DatasetImage, ...]:
         """Every position visited, starting image first (a refused move adds nothing)."""
         return tuple(self._history)
@@ -100,11 +126,32 @@ class VirtualRobot:
         """Change the observed yaw by ``yaw_change_deg`` (snapped); refused moves leave it in place."""
         target = self._dataset.neighbour(self._current, yaw_change_deg, tolerance_deg=self._tolerance)
         if target is None or target == self._current:
-            return MoveResult(self._current, yaw_change_deg, 0.0, could_not_move=True)
+            return MoveResult(self._current, yaw_change_deg, 0.0, could_not_move=True, note=NO_VIEW_THAT_WAY)
         moved = target.yaw_deg - self._current.yaw_deg
         self._current = target
         self._history.append(target)
         return MoveResult(target, yaw_change_deg, moved, could_not_move=False)
+
+    def move_pitch(self, pitch_change_deg: float) -> MoveResult:
+        """Change the observed pitch by ``pitch_change_deg``: to the nearest recorded tilt that way."""
+        target = self._dataset.tilt_neighbour(self._current, pitch_change_deg)
+        if target is None:
+            return MoveResult(
+                self._current, pitch_change_deg, 0.0, could_not_move=True, axis="pitch", note=NO_VIEW_THAT_WAY
+            )
+        moved = target.tilt_deg - self._current.tilt_deg
+        self._current = target
+        self._history.append(target)
+        return MoveResult(target, pitch_change_deg, moved, could_not_move=False, axis="pitch")
+
+    def act(self, *, yaw_change_deg: float, pitch_change_deg: float) -> MoveResult | None:
+        """Make the move an answer asks (one axis per answer: yaw if both are set); None when it asks
+        none."""
+        if yaw_change_deg != 0:
+            return self.move(yaw_change_deg)
+        if pitch_change_deg != 0:
+            return self.move_pitch(pitch_change_deg)
+        return None
 
 
 class FrameScorer(Protocol):
@@ -159,13 +206,14 @@ def run_episode(
     """
     state = policy.start(seed=seed)
     image = robot.current
-    moved: float | None = None
-    could_not_move = False
+    last: MoveResult | None = None
     images: list[DatasetImage] = []
     view_images: list[DatasetImage] = []
     decisions: list[Decision] = []
     for _ in range(max_frames):
-        obs = replace(scorer.observe(image), moved_deg=moved, could_not_move=could_not_move)
+        obs = scorer.observe(image)
+        if last is not None:
+            obs = last.reported(obs)
         deltas = policy.views_needed(state, obs)
         if deltas:
             obs = obs.with_synth(scorer.synthesize(image, deltas))
@@ -176,11 +224,8 @@ def run_episode(
         decisions.append(decision)
         if decision.done:
             return Episode(tuple(images), tuple(decisions), state, tuple(view_images))
-        moved, could_not_move = None, False
-        if decision.yaw_change_deg != 0:
-            result = robot.move(decision.yaw_change_deg)
-            image = result.image
-            could_not_move = result.could_not_move
-            # Report the snapped angle, as a real robot reports its odometry.
-            moved = None if result.could_not_move else result.moved_deg
+        # The robot reports the snapped angle, as a real robot reports its odometry.
+        last = robot.act(yaw_change_deg=decision.yaw_change_deg, pitch_change_deg=decision.pitch_change_deg)
+        if last is not None:
+            image = last.image
     raise RuntimeError(f"policy {policy.name!r} not done after {max_frames} frames")

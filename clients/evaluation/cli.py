@@ -3,7 +3,7 @@
     activeface eval [--dataset pointing04 | --manifest PATH] [--protocol a --protocol b ...]
                     [--out out/eval] [--cache-dir out/cache] [--theta 15] [--steps 1,2,4]
                     [--threshold 1.128] [--threads 2] [--limit Q] [--policies a,b]
-                    [--no-variants] [--url URL --api-key KEY] [--quiet]
+                    [--no-variants] [--two-axis] [--url URL --api-key KEY] [--quiet]
 
 The markdown report is printed to stdout; ``report.json``, ``report.md`` and the PNG plots go to
 ``--out``. Per-image vision results are cached under ``--cache-dir`` (keyed by models, settings and
@@ -92,6 +92,12 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-variants", action="store_true", help="skip the synthesis option sweep")
     parser.add_argument(
+        "--two-axis",
+        action="store_true",
+        help="also run every moving policy as a robot that moves in pitch too (axes=yaw,pitch; labelled "
+        "'<policy> +pitch'); the pitch step is ACTIVEFACE_PITCH_THETA_DEG",
+    )
+    parser.add_argument(
         "--tradeoff",
         default=None,
         help="comma-separated unknown_below values at which every moving policy is also run "
@@ -121,7 +127,13 @@ def run_eval(args: argparse.Namespace) -> int:
     # other ``activeface`` commands start fast.
     from clients.evaluation.remote import RemoteUnavailableError, check_url, run_remote
     from clients.evaluation.report import Evaluation, to_markdown, write_outputs
-    from clients.evaluation.runner import DEFAULT_POLICIES, EvalConfig, limit_queries, synthesis_variants
+    from clients.evaluation.runner import (
+        DEFAULT_POLICIES,
+        EvalConfig,
+        limit_queries,
+        synthesis_variants,
+        two_axis_twins,
+    )
 
     if not args.quiet:
         logging.getLogger("clients.evaluation").setLevel(logging.INFO)
@@ -151,6 +163,8 @@ def run_eval(args: argparse.Namespace) -> int:
         if args.policies is None
         else tuple(s for s in DEFAULT_POLICIES if s.name in args.policies)
     )
+    if args.two_axis:
+        specs = two_axis_twins(specs)
     try:
         config = EvalConfig(
             theta=theta,
@@ -162,8 +176,7 @@ def run_eval(args: argparse.Namespace) -> int:
             policies=specs,
             variants=() if args.no_variants else synthesis_variants(),
         )
-        keys = args.protocol or sorted(PROTOCOLS)
-        splits = [limit_queries(select(PROTOCOLS[k], dataset), args.limit) for k in dict.fromkeys(keys)]
+        splits = [limit_queries(split, args.limit) for split in _splits(dataset, args.protocol)]
     except ValueError as exc:
         print(f"activeface eval: {exc}", file=sys.stderr)
         return 2
@@ -194,6 +207,23 @@ def run_eval(args: argparse.Namespace) -> int:
     print(to_markdown(evaluation))
     print("wrote " + ", ".join(str(p) for p in paths), file=sys.stderr)
     return 0
+
+
+def _splits(dataset: Dataset, asked: list[str] | None) -> list[Split]:
+    """The protocols asked for, or by default every protocol this dataset has queries for (e.g. a
+    manifest without tilted views has none for (g)/(h), which are then skipped and said so).
+    ValueError when an asked protocol, or every protocol, selects nothing."""
+    if asked:
+        return [select(PROTOCOLS[k], dataset) for k in dict.fromkeys(asked)]
+    splits = []
+    for key in sorted(PROTOCOLS):
+        try:
+            splits.append(select(PROTOCOLS[key], dataset))
+        except ValueError as exc:
+            logger.warning("skipping protocol %s: %s", key, exc)
+    if not splits:
+        raise ValueError(f"no protocol selects a gallery and queries in dataset {dataset.name!r}")
+    return splits
 
 
 def _degradation_names(values: list[str] | None) -> tuple[str, ...] | None:

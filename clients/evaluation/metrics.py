@@ -16,11 +16,13 @@ Definitions (the report repeats them):
 * **gap closure**: ``(active - static) / (oracle - static)`` at the same N; None when the oracle does
   not beat static (nothing to close). 1 = as good as the oracle, 0 = no better than not moving,
   negative = worse than not moving.
-* **towards / away from frontal**: per move made, whether the labelled |yaw| decreased / increased.
+* **towards / away from frontal**: per move made, whether the labelled |yaw| — or, for a pitch move,
+  the labelled |tilt| — decreased / increased (the share of moves that made the view more frontal).
 """
 
 from __future__ import annotations
 
+import itertools
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -53,6 +55,7 @@ class Outcome:
         reason: the final decision's reason.
         enrolled: the query's identity is in the gallery (False: a stranger).
         named: the final decision names someone (right or wrong).
+        path_tilts: labelled tilts of the positions visited, start first (empty: the tilt never changed).
     """
 
     start_yaw: float
@@ -64,16 +67,31 @@ class Outcome:
     reason: str
     enrolled: bool = True
     named: bool = False
+    path_tilts: tuple[float, ...] = ()
+
+    @property
+    def pitch_moves(self) -> int:
+        """How many of the moves were pitch moves (one axis per move: those that changed the tilt)."""
+        return sum(a != b for a, b in itertools.pairwise(self.path_tilts))
+
+    def _steps(self) -> list[tuple[float, float]]:
+        """(|angle| before, |angle| after) of each move, on the axis it moved (one axis per move)."""
+        tilts = self.path_tilts or (0.0,) * len(self.path_yaws)
+        points = list(zip(self.path_yaws, tilts, strict=True))
+        return [
+            (abs(ya), abs(yb)) if ya != yb else (abs(ta), abs(tb))
+            for (ya, ta), (yb, tb) in itertools.pairwise(points)
+        ]
 
     @property
     def towards(self) -> int:
-        """Moves after which the labelled |yaw| was smaller."""
-        return sum(abs(b) < abs(a) for a, b in zip(self.path_yaws, self.path_yaws[1:], strict=False))
+        """Moves after which the labelled |yaw| (|tilt| for a pitch move) was smaller."""
+        return sum(after < before for before, after in self._steps())
 
     @property
     def away(self) -> int:
-        """Moves after which the labelled |yaw| was larger."""
-        return sum(abs(b) > abs(a) for a, b in zip(self.path_yaws, self.path_yaws[1:], strict=False))
+        """Moves after which the labelled |yaw| (|tilt| for a pitch move) was larger."""
+        return sum(after > before for before, after in self._steps())
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,6 +105,7 @@ class OpenSet:
     strangers_named: float
     enrolled_named_wrong: float
     accuracy: float  # queries answered right: enrolled named right, strangers answered "unknown"
+    enrolled_closed_set: float = 0.0  # enrolled queries whose nearest person is right, named or not
 
 
 def open_set(outcomes: Sequence[Outcome]) -> OpenSet:
@@ -108,6 +127,7 @@ def open_set(outcomes: Sequence[Outcome]) -> OpenSet:
         accuracy=percent(
             sum(o.correct for o in enrolled) + sum(not o.named for o in strangers), len(outcomes)
         ),
+        enrolled_closed_set=percent(sum(o.correct_closed for o in enrolled), len(enrolled)),
     )
 
 
@@ -164,13 +184,19 @@ def gap_closure(*, active: float, static: float, oracle: float, eps: float = 1e-
 @dataclass(frozen=True, slots=True)
 class MoveSummary:
     """Moves made over a set of episodes: histogram (moves → episodes), mean, and the share of all
-    moves that went towards / away from the frontal view (percent of moves; the rest kept |yaw|)."""
+    moves that went towards / away from the frontal view (percent of moves; the rest kept |yaw|);
+    ``mean_pitch`` of the moves per episode were pitch moves (the rest, ``mean_yaw``, yaw moves)."""
 
     histogram: Mapping[int, int]
     mean: float
     total: int
     towards_pct: float
     away_pct: float
+    mean_pitch: float = 0.0
+
+    @property
+    def mean_yaw(self) -> float:
+        return self.mean - self.mean_pitch
 
 
 def move_summary(outcomes: Iterable[Outcome], *, max_moves: int) -> MoveSummary:
@@ -193,6 +219,7 @@ def move_summary(outcomes: Iterable[Outcome], *, max_moves: int) -> MoveSummary:
         total=total,
         towards_pct=percent(towards, total),
         away_pct=percent(away, total),
+        mean_pitch=sum(o.pitch_moves for o in items) / len(items) if items else 0.0,
     )
 
 

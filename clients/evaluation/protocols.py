@@ -18,6 +18,10 @@ sign — so the same protocol runs unchanged on a held-out dataset. Ranges are c
   [-30, +30], so about half of the queries are strangers, who must be answered "unknown".
 * **(f) open set, one image**: (e) with one enrolment image per person (the most frontal image of its
   first series) — on Pointing'04, series 1 pan 0 tilt 0: the setting of issue 9's table.
+* **(g) open set, tilted queries** (issue 15, for moves in pitch): (e)'s gallery; queries from every
+  identity's other series at |tilt| = 60 (looking well up or down) and yaw ∈ [-90, +90], both sides.
+  A pan-only robot can fix the yaw but never the tilt; a two-axis one can move its camera towards it.
+* **(h) open set, tilted queries, one image**: (g) with one enrolment image per person, as (f).
 
 An identity recorded in a single series has no "other series": for (b)-(d) its queries come from that
 series (a same-session query, easier), and the split says so in :attr:`Split.notes`.
@@ -169,6 +173,27 @@ PROTOCOLS: Mapping[str, EvalProtocol] = MappingProxyType(
                 gallery="first_series_frontal",
                 query_series="other",
                 query_yaw=DegreeRange(30, 90),
+                enrol="alternate",
+            ),
+            EvalProtocol(
+                key="g",
+                title="open set, queries at tilt ±60 and yaw -90..+90 (moves in two axes)",
+                gallery="range",
+                gallery_yaw=DegreeRange(-15, 15),
+                gallery_tilt=DegreeRange(-15, 15),
+                gallery_series="first",
+                query_series="other",
+                query_yaw=DegreeRange(-90, 90),
+                query_tilt=DegreeRange(60, 60, both_sides=True),
+                enrol="alternate",
+            ),
+            EvalProtocol(
+                key="h",
+                title="(g) with one enrolment image per person",
+                gallery="first_series_frontal",
+                query_series="other",
+                query_yaw=DegreeRange(-90, 90),
+                query_tilt=DegreeRange(60, 60, both_sides=True),
                 enrol="alternate",
             ),
         )

@@ -9,8 +9,9 @@ ones, so the two paths are directly comparable.
 Differences from the in-process run, stated in the report's notes:
 
 * ``/v1/next-move`` takes ``policy``, ``theta_deg``, ``max_steps``, ``threshold_t``, ``fusion``,
-  ``side``, ``stop`` and ``unknown_below``; configurations needing other options (``early_stop``) are
-  skipped. The server's own settings (target FAR, calibration) apply, not this process's.
+  ``side``, ``stop``, ``unknown_below`` and ``axes``; configurations needing other options
+  (``early_stop``) are skipped. The server's own settings (target FAR, calibration, the pitch step
+  ``ACTIVEFACE_PITCH_THETA_DEG``) apply, not this process's.
 * Closed-set accuracy (the nearest person is right, named or not) reads the answers' ``candidates``,
   which the server lists even when ``identity`` is null: the same rule as in-process.
 * The server seeds ``random`` sessions itself, so that baseline does not replay.
@@ -37,13 +38,14 @@ from clients.evaluation.protocols import Split
 from clients.evaluation.runner import EvalConfig, PolicySpec, ProtocolResult, evaluate_backend
 from clients.sdk import ActiveFaceClient, APIError, InvalidInput
 from clients.simulator import VirtualRobot
+from service.active import Observation
 
 __all__ = ["REMOTE_OPTIONS", "RemoteBackend", "RemoteUnavailableError", "check_url", "run_remote"]
 
 logger = logging.getLogger(__name__)
 
 #: Policy options ``/v1/next-move`` accepts on a session's first frame.
-REMOTE_OPTIONS = frozenset({"threshold_t", "fusion", "side", "stop", "unknown_below"})
+REMOTE_OPTIONS = frozenset({"threshold_t", "fusion", "side", "stop", "unknown_below", "axes"})
 _MAX_FRAMES = 64
 
 
@@ -163,20 +165,23 @@ class RemoteBackend:
             side=options.get("side"),
             stop=options.get("stop"),
             unknown_below=options.get("unknown_below"),
+            axes=options.get("axes"),
         )
         detected = reply.real_frc is not None
         for _ in range(_MAX_FRAMES):
             if reply.done:
                 break
-            moved_deg: float | None = None
-            moved = True
-            if reply.yaw_change_deg != 0:
-                result = robot.move(reply.yaw_change_deg)
+            report = Observation()  # only its move fields are sent; the server sees the frame itself
+            result = robot.act(yaw_change_deg=reply.yaw_change_deg, pitch_change_deg=reply.pitch_change_deg)
+            if result is not None:
                 image = result.image
-                moved = not result.could_not_move
-                moved_deg = result.moved_deg if moved else None
+                report = result.reported(report)
             reply = self._client.next_move(
-                self._frame(image), session_id=reply.session_id, moved_deg=moved_deg, moved=moved
+                self._frame(image),
+                session_id=reply.session_id,
+                moved_deg=report.moved_deg,
+                moved_pitch_deg=report.moved_pitch_deg,
+                moved=not report.could_not_move,
             )
         else:
             raise RuntimeError(f"session {reply.session_id} not done after {_MAX_FRAMES} frames")
@@ -193,6 +198,7 @@ class RemoteBackend:
             reason=reply.reason,
             enrolled=query.identity in self._enrolled_identities,
             named=reply.identity is not None,
+            path_tilts=tuple(img.tilt_deg for img in robot.history),
         )
 
 

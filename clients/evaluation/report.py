@@ -218,12 +218,23 @@ def _moves_table(result: ProtocolResult, rows: Sequence[PolicyRow]) -> list[str]
                 r.spec.label,
                 str(r.steps),
                 _f(r.moves.mean, 2),
+                _f(r.moves.mean_yaw, 2),
+                _f(r.moves.mean_pitch, 2),
                 *hist,
                 _f(r.moves.towards_pct),
                 _f(r.moves.away_pct),
             ]
         )
-    header = ["policy", "N", "mean moves", *(f"{m} mv" for m in range(top + 1)), "towards %", "away %"]
+    header = [
+        "policy",
+        "N",
+        "mean moves",
+        "yaw",
+        "pitch",
+        *(f"{m} mv" for m in range(top + 1)),
+        "towards %",
+        "away %",
+    ]
     return _table(header, body)
 
 
@@ -363,11 +374,26 @@ def _open_set_table(rows: Sequence[PolicyRow]) -> list[str]:
             _f(r.open_set.enrolled_named_right),
             _f(r.open_set.strangers_named),
             _f(r.open_set.enrolled_named_wrong),
+            _f(r.open_set.enrolled_closed_set),
             _f(r.moves.mean, 2),
+            _f(r.moves.mean_yaw, 2),
+            _f(r.moves.mean_pitch, 2),
+            _f(r.moves.towards_pct),
         ]
         for r in rows
     ]
-    header = ["policy", "N", "enrolled named right", "strangers named", "enrolled named wrong", "mean moves"]
+    header = [
+        "policy",
+        "N",
+        "enrolled named right",
+        "strangers named",
+        "enrolled named wrong",
+        "enrolled nearest right (closed set)",
+        "mean moves",
+        "yaw",
+        "pitch",
+        "more frontal %",
+    ]
     return _table(header, body)
 
 

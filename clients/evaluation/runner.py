@@ -81,6 +81,7 @@ __all__ = [
     "prepare",
     "seed_for",
     "synthesis_variants",
+    "two_axis_twins",
 ]
 
 logger = logging.getLogger(__name__)
@@ -139,6 +140,26 @@ def synthesis_variants(thresholds: Sequence[float] = (0.3, 0.5, 0.7)) -> tuple[P
             )
         )
     return tuple(specs)
+
+
+#: The label suffix of a policy configuration run by a robot that also moves in pitch.
+TWO_AXIS_SUFFIX = " +pitch"
+
+
+def two_axis_twins(specs: Sequence[PolicySpec]) -> tuple[PolicySpec, ...]:
+    """``specs`` followed by each moving one again with ``axes="yaw,pitch"`` (labelled ``"<label>
+    +pitch"``): the pan-only vs two-axis comparison of issue 15 in one run. Policies that cannot use
+    pitch ignore it, so their twins repeat their numbers (which the report shows)."""
+    twins = tuple(
+        PolicySpec(spec.label + TWO_AXIS_SUFFIX, spec.name, (*spec.options, ("axes", "yaw,pitch")))
+        for spec in specs
+        if spec.uses_steps
+    )
+    return (*specs, *twins)
+
+
+def _moves_pitch(spec: PolicySpec) -> bool:
+    return spec.option_dict().get("axes") == "yaw,pitch"
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -372,7 +393,8 @@ class CachedScorer:
         score = self.real_score(image)
         if score is None:
             return Observation.no_face()
-        return Observation(real=score, yaw=self._cache.real(image).yaw)
+        pose = self._cache.real(image).pose
+        return Observation(real=score, yaw=pose.yaw, pitch=pose.pitch)
 
     def synthesize(self, image: DatasetImage, deltas: tuple[float, ...]) -> Mapping[float, ViewScore]:
         out: dict[float, ViewScore] = {}
@@ -427,6 +449,24 @@ def _reachable_row_images(
     return out
 
 
+def _other_tilt_images(dataset: Dataset, rows: Sequence[DatasetImage]) -> list[DatasetImage]:
+    """The images a pitch move can reach from ``rows``: same identity, series and yaw, any other tilt."""
+    poses = {(img.identity, img.series, img.yaw_deg) for img in rows}
+    taken = set(rows)
+    return [
+        img for img in dataset.images if (img.identity, img.series, img.yaw_deg) in poses and img not in taken
+    ]
+
+
+def _reachable(dataset: Dataset, queries: Sequence[DatasetImage], config: EvalConfig) -> list[DatasetImage]:
+    """Every image an episode can visit: the queries' rows within reach, and with a policy moving in
+    pitch also those positions at the other recorded tilts (moves in pitch and yaw interleave)."""
+    rows = _reachable_row_images(dataset, queries, _reach(dataset, config))
+    if any(_moves_pitch(s) for s in config.all_specs()):
+        rows += _other_tilt_images(dataset, rows)
+    return rows
+
+
 def _reach(dataset: Dataset, config: EvalConfig) -> float:
     """How far (degrees of yaw) the robot can get from its start within ``max(steps)`` moves."""
     step = dataset.yaw_step or config.theta
@@ -471,6 +511,9 @@ def prepare(
         rows = _reachable_row_images(dataset, queries, reach)
         cache.precompute(gallery_images, threads=config.threads)
         cache.precompute(rows, deltas=(-theta, theta) if moving else (), threads=config.threads)
+        if any(_moves_pitch(s) for s in config.all_specs()):
+            # Only pose-steps moves in pitch, and it renders nothing: real frames suffice there.
+            cache.precompute(_other_tilt_images(dataset, rows), threads=config.threads)
         start_deltas = (
             tuple(sign * k * theta for k in range(1, config.synth_views + 1) for sign in (-1, 1))
             if multi
@@ -508,6 +551,8 @@ class PolicyRow:
             "closed_set_accuracy": self.closed_set_accuracy,
             "gap_closure": {str(n): g for n, g in self.gap_closure.items()},
             "mean_moves": self.moves.mean,
+            "mean_yaw_moves": self.moves.mean_yaw,
+            "mean_pitch_moves": self.moves.mean_pitch,
             "moves_histogram": {str(m): c for m, c in self.moves.histogram.items()},
             "moves_total": self.moves.total,
             "towards_frontal_pct": self.moves.towards_pct,
@@ -521,6 +566,7 @@ class PolicyRow:
                 "strangers_named": self.open_set.strangers_named,
                 "enrolled_named_wrong": self.open_set.enrolled_named_wrong,
                 "accuracy": self.open_set.accuracy,
+                "enrolled_closed_set": self.open_set.enrolled_closed_set,
             },
         }
 
@@ -706,6 +752,7 @@ class InProcessBackend:
             reason=episode.final.reason.value,
             enrolled=self._scorer.is_enrolled(query.identity),
             named=episode.final.recognized,
+            path_tilts=tuple(img.tilt_deg for img in robot.history),
         )
 
 
@@ -753,9 +800,7 @@ def evaluate_split(
         cache = caches[split.protocol.query_scale]
         recognizer = config.recognizer(pipeline=cache.pipeline, gallery=enrolled.gallery)
         scorer = CachedScorer(cache=cache, enrolled=enrolled, recognizer=recognizer)
-        scorer.prime(
-            [*split.queries, *_reachable_row_images(dataset, split.queries, _reach(dataset, config))]
-        )
+        scorer.prime([*split.queries, *_reachable(dataset, split.queries, config)])
         backend = InProcessBackend(dataset=dataset, scorer=scorer, enrolled=enrolled, config=config)
         result = evaluate_backend(dataset, split, backend, config)
         if not _needs(config)[0]:

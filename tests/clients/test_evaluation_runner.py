@@ -67,7 +67,8 @@ def config() -> EvalConfig:
 def results(
     fixture_dataset: Dataset, caches: dict[float, AnalysisCache], config: EvalConfig
 ) -> dict[str, ProtocolResult]:
-    splits = [select(p, fixture_dataset) for p in PROTOCOLS.values()]
+    # (g) and (h) query tilt ±60, which the fixture (tilt 0 only) does not have: tested in test_two_axis_eval.
+    splits = [select(p, fixture_dataset) for p in PROTOCOLS.values() if p.key in "abcdef"]
     prepare(fixture_dataset, splits, caches, config)
     return {s.protocol.key: evaluate_split(fixture_dataset, s, caches, config) for s in splits}
 
