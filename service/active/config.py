@@ -39,9 +39,11 @@ DEFAULT_MAX_STEPS = 2
 # Placeholder until the evaluation tunes it on held-out data; FRC is in [0, 1].
 DEFAULT_THRESHOLD_T = 0.5
 MAX_MAX_STEPS = 8
-# Chosen on Pointing'04 series 1 (docs/results/two-axis.md): the estimated pitch is compressed about
-# 2-3x at |tilt| 60, so the pitch dead zone (pitch_theta / 2) must be smaller than the yaw one.
-DEFAULT_PITCH_THETA = 20.0
+# Chosen on Pointing'04 series 1 (docs/results/two-axis.md §1): the estimated pitch is compressed (at
+# tilt +60 it reads +11 on average, at -60 -35), so the pitch dead zone θp/2 must be much smaller than
+# yaw's; θp = 5 gained most on (g)/(h) but started moving tilt-±30 queries of (e) in pitch and named a
+# stranger more there, θp = 10 gave most of the gain and left (e)/(f) unchanged.
+DEFAULT_PITCH_THETA = 10.0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -62,3 +62,14 @@ def test_two_axis_bad_input(client: TestClient) -> None:
         response = client.post("/v1/next-move", files=ok, data=data)
         assert response.status_code == 422, (data, response.text)
         assert response.json()["error"]["code"] == "unprocessable"
+
+
+def test_sdk_sends_the_pitch_fields(client: TestClient) -> None:
+    from clients.sdk import ActiveFaceClient
+
+    image = fixture_image("person02146+0+0.jpg")
+    with ActiveFaceClient("http://testserver", http_client=client) as sdk:
+        first = sdk.next_move(image, axes="yaw,pitch", pitch_theta_deg=1, max_steps=2, stop="paper")
+        assert first.action in ("up", "down") and first.pitch_change_deg != 0.0
+        second = sdk.next_move(image, session_id=first.session_id, moved_pitch_deg=first.pitch_change_deg)
+        assert second.total_pitch_change_deg == first.pitch_change_deg and second.step == 1
