@@ -23,6 +23,28 @@ def text(
     cv2.putText(img, s, xy, FONT, scale, color, thick, cv2.LINE_AA)
 
 
+def arcs(
+    img: np.ndarray, centre: tuple[int, int], r: int, spans: tuple[tuple[int, int, tuple[int, int, int]], ...]
+) -> None:
+    """Arrows along the circle (just outside it) from ``start`` to ``end`` degrees, one per span."""
+    cx, cy = centre
+    for start, end, color in spans:
+        pts = [
+            (int(cx + (r + 26) * math.cos(math.radians(t))), int(cy + (r + 26) * math.sin(math.radians(t))))
+            for t in np.linspace(start, end, 12)
+        ]
+        cv2.polylines(img, [np.array(pts, np.int32)], False, color, 2, cv2.LINE_AA)
+        cv2.arrowedLine(img, pts[-2], pts[-1], color, 2, cv2.LINE_AA, tipLength=1.0)
+
+
+def legend(img: np.ndarray, title: str, lines: list[tuple[str, tuple[int, int, int]]]) -> None:
+    """The text column on the right."""
+    x0 = 560
+    text(img, title, (x0, 60), 0.8, INK, 2)
+    for i, (s, color) in enumerate(lines):
+        text(img, s, (x0, 100 + 26 * i), 0.5, color)
+
+
 def yaw_figure() -> Path:
     img = np.full((H, W, 3), 255, np.uint8)
     cx, cy, r = 300, 250, 190
@@ -52,33 +74,27 @@ def yaw_figure() -> Path:
     robot(60, "after 'right'", BLUE)
     robot(120, "after 'left'", RED)
     # Arc arrows along the circle.
-    for start, end, color in ((86, 64, BLUE), (94, 116, RED)):
-        pts = [
-            (int(cx + (r + 26) * math.cos(math.radians(t))), int(cy + (r + 26) * math.sin(math.radians(t))))
-            for t in np.linspace(start, end, 12)
-        ]
-        cv2.polylines(img, [np.array(pts, np.int32)], False, color, 2, cv2.LINE_AA)
-        cv2.arrowedLine(img, pts[-2], pts[-1], color, 2, cv2.LINE_AA, tipLength=1.0)
+    arcs(img, (cx, cy), r, ((86, 64, BLUE), (94, 116, RED)))
 
-    x0 = 560
-    text(img, "Convention", (x0, 60), 0.8, INK, 2)
-    lines = [
-        ("pose.yaw > 0: nose towards the IMAGE's right", INK),
-        ("(the robot's right when its camera faces the person)", INK),
-        ("", INK),
-        ("action 'right' = the robot's own right:", BLUE),
-        ("  it walks to where the nose points,", BLUE),
-        ("  the view becomes more frontal,", BLUE),
-        ("  yaw_change_deg < 0 (+30 -> +15)", BLUE),
-        ("", INK),
-        ("action 'left': yaw_change_deg > 0,", RED),
-        ("  the view turns towards profile", RED),
-        ("", INK),
-        ("Datasets' pan signs differ: loaders use", INK),
-        ("the manifest column nose_points_to.", INK),
-    ]
-    for i, (s, color) in enumerate(lines):
-        text(img, s, (x0, 100 + 26 * i), 0.5, color)
+    legend(
+        img,
+        "Convention",
+        [
+            ("pose.yaw > 0: nose towards the IMAGE's right", INK),
+            ("(the robot's right when its camera faces the person)", INK),
+            ("", INK),
+            ("action 'right' = the robot's own right:", BLUE),
+            ("  it walks to where the nose points,", BLUE),
+            ("  the view becomes more frontal,", BLUE),
+            ("  yaw_change_deg < 0 (+30 -> +15)", BLUE),
+            ("", INK),
+            ("action 'left': yaw_change_deg > 0,", RED),
+            ("  the view turns towards profile", RED),
+            ("", INK),
+            ("Datasets' pan signs differ: loaders use", INK),
+            ("the manifest column nose_points_to.", INK),
+        ],
+    )
     out = Path(__file__).with_name("direction.png")
     cv2.imwrite(str(out), img)
     return out
@@ -108,33 +124,27 @@ def pitch_figure() -> Path:
     camera(0, "camera (at head height)", INK, -215, 45)
     camera(-30, "after 'up'", BLUE, 20, -10)
     camera(30, "after 'down'", RED, 20, 20)
-    for start, end, color in ((-4, -26, BLUE), (4, 26, RED)):
-        pts = [
-            (int(cx + (r + 26) * math.cos(math.radians(t))), int(cy + (r + 26) * math.sin(math.radians(t))))
-            for t in np.linspace(start, end, 12)
-        ]
-        cv2.polylines(img, [np.array(pts, np.int32)], False, color, 2, cv2.LINE_AA)
-        cv2.arrowedLine(img, pts[-2], pts[-1], color, 2, cv2.LINE_AA, tipLength=1.0)
+    arcs(img, (cx, cy), r, ((-4, -26, BLUE), (4, 26, RED)))
 
-    x0 = 560
-    text(img, "Pitch convention", (x0, 60), 0.8, INK, 2)
-    lines = [
-        ("pose.pitch > 0: the face looks UP", INK),
-        ("(Pointing'04's tilt label has the same sign)", INK),
-        ("", INK),
-        ("action 'up' = the camera rises on a circle", BLUE),
-        ("  around the head, towards where the face", BLUE),
-        ("  looks: the view becomes more frontal,", BLUE),
-        ("  pitch_change_deg < 0 (+30 -> +15)", BLUE),
-        ("", INK),
-        ("action 'down': pitch_change_deg > 0", RED),
-        ("", INK),
-        ("Only robots that declare axes=yaw,pitch", INK),
-        ("get up/down; one axis per answer,", INK),
-        ("reported back as moved_pitch_deg.", INK),
-    ]
-    for i, (s, color) in enumerate(lines):
-        text(img, s, (x0, 100 + 26 * i), 0.5, color)
+    legend(
+        img,
+        "Pitch convention",
+        [
+            ("pose.pitch > 0: the face looks UP", INK),
+            ("(Pointing'04's tilt label has the same sign)", INK),
+            ("", INK),
+            ("action 'up' = the camera rises on a circle", BLUE),
+            ("  around the head, towards where the face", BLUE),
+            ("  looks: the view becomes more frontal,", BLUE),
+            ("  pitch_change_deg < 0 (+30 -> +15)", BLUE),
+            ("", INK),
+            ("action 'down': pitch_change_deg > 0", RED),
+            ("", INK),
+            ("Only robots that declare axes=yaw,pitch", INK),
+            ("get up/down; one axis per answer,", INK),
+            ("reported back as moved_pitch_deg.", INK),
+        ],
+    )
     out = Path(__file__).with_name("direction_pitch.png")
     cv2.imwrite(str(out), img)
     return out

@@ -261,15 +261,12 @@ class Policy(ABC):
     ) -> tuple[SessionState, Decision]:
         if obs.face_found:
             state = self._record(state, obs)
+        # The fallback move is asked without a fallback of its own (_move clears both).
         if state.fallback_deg is not None:
-            other = state.fallback_deg
             reason = Reason.TRY_OTHER_SIDE if axis == "yaw" else Reason.TRY_OTHER_AXIS
-            return self._move(replace(state, fallback_deg=None), obs, other, reason)
+            return self._move(state, obs, state.fallback_deg, reason)
         if state.fallback_pitch_deg is not None:
-            other = state.fallback_pitch_deg
-            return self._move_pitch(
-                replace(state, fallback_pitch_deg=None), obs, other, Reason.TRY_OTHER_AXIS
-            )
+            return self._move(state, obs, state.fallback_pitch_deg, Reason.TRY_OTHER_AXIS, axis="pitch")
         return self._finish(state, obs, Reason.CANNOT_MOVE)
 
     def _on_no_face(self, state: SessionState, obs: Observation) -> tuple[SessionState, Decision]:
@@ -285,31 +282,18 @@ class Policy(ABC):
         delta: float,
         reason: Reason,
         *,
+        axis: _Axis = "yaw",
         fallback: float | None = None,
         fallback_pitch: float | None = None,
     ) -> tuple[SessionState, Decision]:
-        state = replace(
-            state,
-            pending_deg=delta,
-            fallback_deg=fallback,
-            fallback_pitch_deg=fallback_pitch,
-            direction=1 if delta > 0 else -1,
-        )
+        """Ask a move of ``delta`` on ``axis``; ``fallback`` / ``fallback_pitch`` is the yaw / pitch move
+        to try if it is refused. ``direction`` is the yaw chain's: a pitch move leaves it as it is."""
+        state = replace(state, fallback_deg=fallback, fallback_pitch_deg=fallback_pitch)
+        if axis == "pitch":
+            state = replace(state, pending_pitch_deg=delta)
+            return state, self._answer(state, obs, reason, done=False, pitch_delta=delta)
+        state = replace(state, pending_deg=delta, direction=1 if delta > 0 else -1)
         return state, self._answer(state, obs, reason, done=False, delta=delta)
-
-    def _move_pitch(
-        self,
-        state: SessionState,
-        obs: Observation,
-        delta: float,
-        reason: Reason,
-        *,
-        fallback: float | None = None,
-    ) -> tuple[SessionState, Decision]:
-        """Ask a pitch move (``fallback``: the yaw move to try if it is refused). ``direction`` is the
-        yaw chain's and stays as it is."""
-        state = replace(state, pending_pitch_deg=delta, fallback_deg=fallback, fallback_pitch_deg=None)
-        return state, self._answer(state, obs, reason, done=False, pitch_delta=delta)
 
     def _finish(
         self,
@@ -542,7 +526,7 @@ class PoseStepsPolicy(Policy):
         if pitch_move is not None and (
             yaw_move is None or _excess(obs.pitch, cfg.pitch_theta) > _excess(obs.yaw, cfg.theta)
         ):
-            return self._move_pitch(state, obs, pitch_move, Reason.PITCH_STEP, fallback=yaw_move)
+            return self._move(state, obs, pitch_move, Reason.PITCH_STEP, axis="pitch", fallback=yaw_move)
         assert yaw_move is not None  # side or pitch_side is set, and pitch did not win
         return self._move(state, obs, yaw_move, Reason.POSE_STEP, fallback_pitch=pitch_move)
 
