@@ -46,6 +46,7 @@ from gallery.service import Gallery
 from gallery.store import open_store
 from service.active import (
     DEFAULT_THRESHOLD_T,
+    POLICIES,
     Decision,
     Identity,
     Observation,
@@ -147,13 +148,13 @@ TWO_AXIS_SUFFIX = " +pitch"
 
 
 def two_axis_twins(specs: Sequence[PolicySpec]) -> tuple[PolicySpec, ...]:
-    """``specs`` followed by each moving one again with ``axes="yaw,pitch"`` (labelled ``"<label>
-    +pitch"``): the pan-only vs two-axis comparison of issue 15 in one run. Policies that cannot use
-    pitch ignore it, so their twins repeat their numbers (which the report shows)."""
+    """``specs`` followed by each one whose policy moves in pitch (:attr:`Policy.uses_pitch`) again
+    with ``axes="yaw,pitch"`` (labelled ``"<label> +pitch"``): issue 15's pan-only vs two-axis
+    comparison in one run. The other policies ignore the axis, so their two-axis run IS their row."""
     twins = tuple(
         PolicySpec(spec.label + TWO_AXIS_SUFFIX, spec.name, (*spec.options, ("axes", "yaw,pitch")))
         for spec in specs
-        if spec.uses_steps
+        if spec.uses_steps and POLICIES[spec.name].uses_pitch
     )
     return (*specs, *twins)
 

@@ -41,9 +41,9 @@ DEFAULT_THRESHOLD_T = 0.5
 MAX_MAX_STEPS = 8
 # Chosen on Pointing'04 series 1 (docs/results/two-axis.md §1): the estimated pitch is compressed (at
 # tilt +60 it reads +11 on average, at -60 -35), so the pitch dead zone θp/2 must be much smaller than
-# yaw's; θp = 5 gained most on (g)/(h) but started moving tilt-±30 queries of (e) in pitch and named a
-# stranger more there, θp = 10 gave most of the gain and left (e)/(f) unchanged.
-DEFAULT_PITCH_THETA = 10.0
+# yaw's. The smallest θp that left the tilt-±30 protocols (e)/(f) unchanged (θp = 5 started moving
+# their queries in pitch and named one stranger more) gained most on (g)/(h).
+DEFAULT_PITCH_THETA = 7.5
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -115,6 +115,8 @@ class Policy(ABC):
     name: ClassVar[str]
     #: True for the baselines whose answer may come from a synthesized view.
     synthetic_identity: ClassVar[bool] = False
+    #: True for the policies that move in pitch when the robot declares ``axes="yaw,pitch"``.
+    uses_pitch: ClassVar[bool] = False
 
     def __init__(self, config: PolicyConfig | None = None) -> None:
         self._config = config if config is not None else PolicyConfig()
@@ -510,6 +512,7 @@ class PoseStepsPolicy(Policy):
     """
 
     name = "pose-steps"
+    uses_pitch = True
 
     def _decide(self, state: SessionState, obs: Observation) -> tuple[SessionState, Decision]:
         cfg = self._config

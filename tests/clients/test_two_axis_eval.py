@@ -117,5 +117,5 @@ def test_protocols_g_and_h(dataset: Dataset) -> None:
 def test_two_axis_twins() -> None:
     specs = two_axis_twins(DEFAULT_POLICIES)
     twins = specs[len(DEFAULT_POLICIES) :]
-    assert [t.label for t in twins] == [f"{s.label} +pitch" for s in DEFAULT_POLICIES if s.uses_steps]
+    assert [t.label for t in twins] == ["pose-steps +pitch"]  # the only policy that moves in pitch
     assert all(t.option_dict()["axes"] == "yaw,pitch" for t in twins)
