@@ -70,7 +70,9 @@ class DegreeRange:
         return self.low - _EPS <= v <= self.high + _EPS
 
     def describe(self, name: str) -> str:
-        """``"yaw +30..+90°"`` or ``"|yaw| 30..90°"``."""
+        """``"yaw +30..+90°"``, ``"|yaw| 30..90°"`` or, for one value, ``"|tilt| 60°"``."""
+        if self.low == self.high:
+            return f"|{name}| {self.low:g}°" if self.both_sides else f"{name} {self.low:+g}°"
         if self.both_sides:
             return f"|{name}| {self.low:g}..{self.high:g}°"
         return f"{name} {self.low:+g}..{self.high:+g}°"
