@@ -18,13 +18,15 @@ policy object serves any number of concurrent sessions and a session can be stor
 
 Messy robots, handled the same way by every policy:
 
-* **Could not move** (``could_not_move`` or a reported ``moved_deg`` of 0): the position is unchanged
-  and no move is counted. The frame is still real evidence if it shows the face. If the policy left a
-  fallback (``synthesis``/``combined`` at step 0 when the other synthesized side also beat the real
-  frame; ``random`` at step 0) it asks for that move once (``try_other_side``), else it finishes with
-  ``cannot_move``. Mid-chain, a blocked move always finishes: going back only revisits seen views.
-* **Moved a different angle**: ``moved_deg`` is added to ``offset_deg`` instead of the asked value
-  and the move counts; the next synthesized view is rendered θ further from the NEW frame, as in
+* **Could not move** (``could_not_move`` or a reported ``moved_deg`` of 0; for a pitch move
+  ``moved_pitch_deg`` of 0): the position is unchanged and no move is counted. The frame is still
+  real evidence if it shows the face. If the policy left a fallback (``synthesis``/``combined`` at
+  step 0 when the other synthesized side also beat the real frame; ``random`` at step 0; two-axis
+  ``pose-steps``: the other axis when it is also off frontal) it asks for that move once
+  (``try_other_side`` / ``try_other_axis``), else it finishes with ``cannot_move``. Mid-chain, a
+  blocked move always finishes: going back only revisits seen views.
+* **Moved a different angle**: ``moved_deg`` (``moved_pitch_deg``) is added to ``offset_deg``
+  (``pitch_offset_deg``) instead of the asked value and the move counts; the next synthesized view is rendered θ further from the NEW frame, as in
   the paper, so the error does not accumulate in the policy's reasoning.
 * **No face** in the frame: not recorded as a view. The policy answers ``stay`` /
   ``no_face_retry`` (send another frame from the same spot) up to ``no_face_retries`` times in a
