@@ -26,8 +26,9 @@ Messy robots, handled the same way by every policy:
   (``try_other_side`` / ``try_other_axis``), else it finishes with ``cannot_move``. Mid-chain, a
   blocked move always finishes: going back only revisits seen views.
 * **Moved a different angle**: ``moved_deg`` (``moved_pitch_deg``) is added to ``offset_deg``
-  (``pitch_offset_deg``) instead of the asked value and the move counts; the next synthesized view is rendered θ further from the NEW frame, as in
-  the paper, so the error does not accumulate in the policy's reasoning.
+  (``pitch_offset_deg``) instead of the asked value and the move counts; the next synthesized view
+  is rendered θ further from the NEW frame, as in the paper, so the error does not accumulate in the
+  policy's reasoning.
 * **No face** in the frame: not recorded as a view. The policy answers ``stay`` /
   ``no_face_retry`` (send another frame from the same spot) up to ``no_face_retries`` times in a
   row, then finishes with ``no_face`` and the best evidence so far (identity None if there is none).
