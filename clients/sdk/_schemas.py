@@ -50,7 +50,9 @@ Reason: TypeAlias = Literal[
     "random_move",
     "jump",
     "pose_step",
+    "pitch_step",
     "try_other_side",
+    "try_other_axis",
     "no_face_retry",
     "real_best",
     "confident",
@@ -125,11 +127,15 @@ class IdentityPublic(_Model):
 class NextMoveResponse(_Model):
     session_id: str
     seq: int = Field(description="The number of the frame this answers (1 for a session's first frame).")
-    action: Literal["stay", "left", "right"] = Field(
-        description="The robot's move, on its own side while it circles the person."
+    action: Literal["stay", "left", "right", "up", "down"] = Field(
+        description="The robot's move: left | right on its own side while it circles the person, up | down for its camera (axes=yaw,pitch), stay."
     )
     yaw_change_deg: float = Field(
         description="Signed change of the observed face yaw the move should cause (pose.yaw convention)."
+    )
+    pitch_change_deg: float = Field(
+        default=0.0,
+        description="Signed observed-pitch change the move should cause (pose.pitch sign; up < 0 < down).",
     )
     done: bool
     identity: IdentityPublic | None = Field(
@@ -154,6 +160,7 @@ class NextMoveResponse(_Model):
     face: RecognizedFacePublic | None = Field(description="The session's target face in this frame.")
     faces_in_frame: int
     total_yaw_change_deg: float
+    total_pitch_change_deg: float = 0.0
     timings_ms: dict[str, float]
 
 

@@ -200,6 +200,7 @@ def next_move_public(result: NextMoveResult, recognizer: Recognizer, *, k: int) 
         seq=result.seq,
         action=d.action,
         yaw_change_deg=d.yaw_change_deg,
+        pitch_change_deg=d.pitch_change_deg,
         done=d.done,
         identity=identity_public(d.identity if d.recognized else None),
         frc=d.frc,
@@ -216,6 +217,7 @@ def next_move_public(result: NextMoveResult, recognizer: Recognizer, *, k: int) 
         face=face,
         faces_in_frame=result.faces_in_frame,
         total_yaw_change_deg=d.total_yaw_change_deg,
+        total_pitch_change_deg=d.total_pitch_change_deg,
         timings_ms=result.timings_ms,
     )
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 
 from service.active import Action, Reason
 from service.api.frames import Angle, FrameFields, Integer, Number, NumberList, Text
@@ -94,7 +94,11 @@ class NextMoveFields(FrameFields):
     moved_deg: Angle | None = Field(
         None, description="Observed-yaw change actually made since the last frame."
     )
-    moved: bool = Field(True, description="false when the robot could not make the asked move.")
+    moved: bool = Field(
+        True,
+        description="false when the robot could not make the asked move (one axis per answer: the yaw or "
+        "the pitch move asked).",
+    )
     theta_deg: Number | None = Field(None, description="First frame only: step θ in degrees.")
     max_steps: Integer | None = Field(None, description="First frame only: at most this many moves.")
     threshold_t: Number | None = Field(None, description="First frame only: FRC that ends the session.")
@@ -107,14 +111,36 @@ class NextMoveFields(FrameFields):
     unknown_below: Number | None = Field(
         None, description="First frame only: stop as unknown once the best confidence is below this (0..1)."
     )
+    axes: Text | None = Field(
+        None,
+        description="First frame only: the axes the robot can move: yaw (default: it circles the person) | "
+        "yaw,pitch (its camera can also go up/down).",
+    )
+    pitch_theta_deg: Number | None = Field(
+        None, gt=0, le=90, description="First frame only: pitch step θp in degrees (axes=yaw,pitch)."
+    )
+    moved_pitch_deg: Angle | None = Field(
+        None, description="Observed-pitch change actually made since the last frame (pose.pitch sign)."
+    )
     k: Candidates = DEFAULT_CANDIDATES
+
+    @field_validator("axes")
+    @classmethod
+    def _canonical_axes(cls, value: str | None) -> str | None:
+        # "pitch,yaw" and "yaw, pitch" mean the same; anything else is left for PolicyConfig to refuse.
+        if value is None:
+            return None
+        names = {a.strip() for a in value.split(",") if a.strip()}
+        return "yaw,pitch" if names == {"yaw", "pitch"} else ",".join(sorted(names)) or value
 
     @model_validator(mode="after")
     def _stayed(self) -> NextMoveFields:
-        if not self.moved and self.moved_deg not in (None, 0.0):
-            raise ValueError(
-                "moved=false means the robot stayed where it was; moved_deg must then be 0 or absent"
-            )
+        # One axis per answer: moved=false refers to whichever move was asked, so both reports must be 0.
+        for name in ("moved_deg", "moved_pitch_deg"):
+            if not self.moved and getattr(self, name) not in (None, 0.0):
+                raise ValueError(
+                    f"moved=false means the robot stayed where it was; {name} must then be 0 or absent"
+                )
         return self
 
 
@@ -282,9 +308,16 @@ class ViewFRCPublic(BaseModel):
 class NextMoveResponse(BaseModel):
     session_id: str
     seq: int = Field(description="The number of the frame this answers (1 for a session's first frame).")
-    action: Action = Field(description="The robot's move, on its own side while it circles the person.")
+    action: Action = Field(
+        description="The robot's move: left | right on its own side while it circles the person, up | down "
+        "for its camera (axes=yaw,pitch), stay."
+    )
     yaw_change_deg: float = Field(
         description="Signed change of the observed face yaw the move should cause (pose.yaw convention)."
+    )
+    pitch_change_deg: float = Field(
+        default=0.0,
+        description="Signed observed-pitch change the move should cause (pose.pitch sign; up < 0 < down).",
     )
     done: bool
     identity: IdentityPublic | None = Field(
@@ -313,6 +346,7 @@ class NextMoveResponse(BaseModel):
     face: RecognizedFacePublic | None = Field(description="The session's target face in this frame.")
     faces_in_frame: int
     total_yaw_change_deg: float
+    total_pitch_change_deg: float = 0.0
     timings_ms: dict[str, float]
 
 

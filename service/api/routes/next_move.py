@@ -33,12 +33,15 @@ def _request(frame: Frame[NextMoveFields], *, owner: str) -> NextMoveRequest:
         "side": fields.side,
         "stop": fields.stop,
         "unknown_below": fields.unknown_below,
+        "axes": fields.axes,
+        "pitch_theta": fields.pitch_theta_deg,
     }
     return NextMoveRequest(
         data=frame.data,
         media_type=frame.media_type,
         session_id=fields.session_id,
         moved_deg=fields.moved_deg,
+        moved_pitch_deg=fields.moved_pitch_deg,
         could_not_move=not fields.moved,
         seq=fields.seq,
         owner=owner,
@@ -63,8 +66,11 @@ async def next_move(
     """The first frame (no `session_id`) starts a session; send each next frame with that `session_id`,
     its `seq` and `moved_deg` (the observed-yaw change actually made) or `moved=false` if the robot could
     not move. Turn `yaw_change_deg` into a move on a circle around the person (README, robot
-    integration); stop when `done` is true: `identity` is then the session's answer from the evidence of
-    all its real frames (`null` = unknown at the operating point), with its `confidence` and `candidates`."""
+    integration). A robot whose camera can also go up/down declares `axes=yaw,pitch` on the first frame;
+    an answer then moves one axis: `pitch_change_deg` (action `up` / `down`, reported back as
+    `moved_pitch_deg`) or `yaw_change_deg`. Stop when `done` is true: `identity` is then the session's
+    answer from the evidence of all its real frames (`null` = unknown at the operating point), with its
+    `confidence` and `candidates`."""
     service = NextMoveService(core=core, sessions=core.sessions)
 
     def render(result: NextMoveResult) -> dict[str, Any]:
