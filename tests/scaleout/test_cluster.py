@@ -1,7 +1,7 @@
 """Three replicas on one PostgreSQL schema and one Redis prefix: same decisions as one process, gallery
 changes seen everywhere within a second, and a replica killed under load loses no session.
 
-A reduced run of ``bench/scaleout.py`` (6 robots instead of 16); the bench prints the full tables.
+A reduced run of ``python -m bench.scaleout`` (6 robots instead of 16); the bench prints the full tables.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """kill -9 during a burst of enrollments, restart: every acknowledged enrollment is there, none torn.
 
-Two trials per backend here; ``bench/scaleout.py --only durability`` runs 20. A kill -9 of the server
+Two trials per backend here; ``python -m bench.scaleout --only durability`` runs 20. A kill -9 of the server
 process shows that a 2xx is sent only after the commit and that no transaction is half applied; it does
 not cut power, so it says nothing about fsync (that is the stores' ``synchronous`` settings).
 """
