@@ -259,7 +259,9 @@ def test_nginx_never_replays_a_sent_post_and_lets_big_images_through() -> None:
 def test_nginx_config_passes_nginx_t(tmp_path: Path) -> None:
     binary = shutil.which("nginx")
     if binary is None:
-        pytest.skip("nginx is not installed (python -m bench.scaleout --nginx PATH runs it in front of replicas)")
+        pytest.skip(
+            "nginx is not installed (python -m bench.scaleout --nginx PATH runs it in front of replicas)"
+        )
     conf = tmp_path / "nginx.conf"
     conf.write_text(render_nginx_conf(upstreams=["127.0.0.1:9"], listen_port=9, work_dir=tmp_path))
     result = subprocess.run(
