@@ -1,6 +1,7 @@
 """Fixtures for the scale-out tests: converted models, the fixture dataset, backend checks, run dirs.
 
-The scenarios themselves live in :mod:`tests.scaleout.scenarios` (``python -m bench.scaleout`` runs them in full);
+The scenarios themselves live in :mod:`tests.scaleout.scenarios` (``python -m bench.scaleout`` runs them
+in full);
 these tests run them small. Tests needing PostgreSQL / Redis are marked and skipped when the server does not
 answer — unless ``ACTIVEFACE_TEST_REQUIRE_BACKENDS=1`` (CI), which turns the skip into a failure.
 """

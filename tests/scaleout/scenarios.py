@@ -1,4 +1,5 @@
-"""The scale-out scenarios, each a function returning a result record: run in full by ``python -m bench.scaleout``
+"""The scale-out scenarios, each a function returning a result record: run in full by
+``python -m bench.scaleout``
 (which prints the tables) and at reduced size by ``tests/scaleout`` (which asserts on the records).
 
 * :func:`baseline` — the decisions of a single embedded process (SQLite, in-memory sessions).
