@@ -1,9 +1,9 @@
 """Fixtures for the scale-out tests: converted models, the fixture dataset, backend checks, run dirs.
 
 The scenarios themselves live in :mod:`tests.scaleout.scenarios` (``python -m bench.scaleout`` runs them
-in full);
-these tests run them small. Tests needing PostgreSQL / Redis are marked and skipped when the server does not
-answer — unless ``ACTIVEFACE_TEST_REQUIRE_BACKENDS=1`` (CI), which turns the skip into a failure.
+in full); these tests run them small. Tests needing PostgreSQL / Redis are marked and skipped when the
+server does not answer — unless ``ACTIVEFACE_TEST_REQUIRE_BACKENDS=1`` (CI), which turns the skip into a
+failure.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The scale-out scenarios, each a function returning a result record: run in full by
-``python -m bench.scaleout``
-(which prints the tables) and at reduced size by ``tests/scaleout`` (which asserts on the records).
+``python -m bench.scaleout`` (which prints the tables) and at reduced size by ``tests/scaleout`` (which
+asserts on the records).
 
 * :func:`baseline` — the decisions of a single embedded process (SQLite, in-memory sessions).
 * :func:`consistency` — robots whose consecutive frames go to different replicas decide the same.
