@@ -115,6 +115,7 @@ DEFAULT_POLICIES: tuple[PolicySpec, ...] = (
     PolicySpec("pose-steps", "pose-steps"),
     PolicySpec("synthetic-frontal", "synthetic-frontal", uses_steps=False),
     PolicySpec("static+synthetic", "static+synthetic", uses_steps=False),
+    PolicySpec("learned", "learned"),
 )
 
 

@@ -33,6 +33,7 @@ from service.active.observation import (
 from service.active.policies import (
     POLICIES,
     FrontalJumpPolicy,
+    LearnedPolicy,
     Policy,
     PoseStepsPolicy,
     RandomPolicy,
@@ -64,6 +65,7 @@ __all__ = [
     "Fused",
     "Fusion",
     "Identity",
+    "LearnedPolicy",
     "Observation",
     "Policy",
     "PolicyConfig",

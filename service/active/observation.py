@@ -256,6 +256,7 @@ class Reason(StrEnum):
     RANDOM_MOVE = "random_move"
     JUMP = "jump"  # frontal-jump's single move
     POSE_STEP = "pose_step"
+    LEARNED_MOVE = "learned_move"  # the learned policy's Q-values favour this move
     TRY_OTHER_SIDE = "try_other_side"  # the asked move was impossible; the other side is worth a try
     NO_FACE_RETRY = "no_face_retry"  # no target face: stay and send another frame
     # Done.
@@ -270,6 +271,7 @@ class Reason(StrEnum):
     NEAR_FRONTAL = "near_frontal"  # |yaw| < θ/2 (pose-driven policies)
     JUMPED = "jumped"  # frontal-jump after its move
     STATIC = "static"
+    LEARNED_STAY = "learned_stay"  # the learned policy's Q-values favour answering now
     SYNTH_BEST = "synth_best"  # synthetic baselines: a synthesized view gave the answer
 
 

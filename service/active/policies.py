@@ -56,12 +56,14 @@ from service.active.config import (
 )
 from service.active.direction import action_for
 from service.active.fusion import Fused, fuse
+from service.active.learned import STAY, LearnedParameters, features, frame_sign, packaged_parameters
 from service.active.observation import Decision, Observation, Reason, ViewScore, delta_key
 from service.active.state import RealView, SessionState
 
 __all__ = [
     "POLICIES",
     "FrontalJumpPolicy",
+    "LearnedPolicy",
     "Policy",
     "PoseStepsPolicy",
     "RandomPolicy",
@@ -470,6 +472,49 @@ class PoseStepsPolicy(Policy):
         return self._move(state, obs, side * cfg.theta, Reason.POSE_STEP)
 
 
+class LearnedPolicy(Policy):
+    """Fitted Q-values (:mod:`service.active.learned`): stay, or move θ towards / away from frontal.
+
+    Each frame showing the face is summarised by :func:`service.active.learned.features` (session
+    confidence, margin, operating point, pose, moves so far, ...); the action with the highest Q among
+    those allowed (moves only while fewer than N were made) is taken, ties going to ``stay``. It keeps
+    every safety rule of the other policies: the identity comes from the real frames (the base class's
+    fusion), it is named only at the operating point, and ``stop="settled"`` still stops first.
+
+    ``parameters`` default to the packaged file, read once per process; the policy never reads disk
+    while deciding. A refused move finishes the session (``cannot_move``), as mid-chain for the others.
+
+    Usage: ``get_policy("learned", max_steps=2)`` or ``LearnedPolicy(config, parameters=load_parameters(p))``.
+    """
+
+    name = "learned"
+
+    def __init__(
+        self, config: PolicyConfig | None = None, *, parameters: LearnedParameters | None = None
+    ) -> None:
+        super().__init__(config)
+        self._parameters = parameters if parameters is not None else packaged_parameters()
+
+    @property
+    def parameters(self) -> LearnedParameters:
+        return self._parameters
+
+    def q_values(self, state: SessionState, obs: Observation) -> dict[str, float]:
+        """Q of each allowed action for a frame showing the face (``state`` holds it as its last view)."""
+        moves_left = self._config.max_steps - state.moves
+        return self._parameters.q_values(features(self._config, state, obs), moves_left=moves_left)
+
+    def _decide(self, state: SessionState, obs: Observation) -> tuple[SessionState, Decision]:
+        q = self.q_values(state, obs)
+        best = max(q, key=lambda name: (q[name], name == STAY))
+        if best == STAY:
+            reason = Reason.MAX_STEPS if len(q) == 1 else Reason.LEARNED_STAY
+            return self._finish(state, obs, reason)
+        action = next(a for a in self._parameters.move_actions if a.name == best)
+        delta = action.yaw * frame_sign(state, obs) * self._config.theta
+        return self._move(state, obs, delta, Reason.LEARNED_MOVE)
+
+
 class _SyntheticAnswer(Policy):
     """Shared by the no-move baselines that may answer from a synthesized view.
 
@@ -536,6 +581,7 @@ POLICIES: Mapping[str, type[Policy]] = MappingProxyType(
             PoseStepsPolicy,
             SyntheticFrontalPolicy,
             StaticSyntheticPolicy,
+            LearnedPolicy,
         )
     }
 )

@@ -133,6 +133,7 @@ class TestRegistry:
             "pose-steps",
             "synthetic-frontal",
             "static+synthetic",
+            "learned",
         )
         assert all(POLICIES[name].name == name for name in policy_names())
 
@@ -178,7 +179,7 @@ class TestScores:
 
 def test_exported_members_match_all() -> None:
     exported = {name for name in dir(active) if not name.startswith("_")}
-    modules = {"config", "direction", "fusion", "observation", "policies", "state", "target"}
+    modules = {"config", "direction", "fusion", "learned", "observation", "policies", "state", "target"}
     assert exported - modules == set(active.__all__)
 
 
