@@ -301,7 +301,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="also train on degraded queries (repeatable, or 'all')",
     )
     parser.add_argument("--horizon", type=int, default=4, help="most moves explored and modelled")
-    parser.add_argument("--move-cost", type=float, default=0.05)
+    parser.add_argument("--move-cost", type=float, default=0.02)
     parser.add_argument("--wrong-penalty", type=float, default=1.0)
     parser.add_argument("--ridge", type=float, default=1.0)
     parser.add_argument("--write", action="store_true", help=f"save the parameters to {PACKAGED_PARAMETERS}")

@@ -19,7 +19,7 @@ from service.config import Settings
 from service.vision.pipeline import VisionPipeline
 from tests.conftest import P04_FIXTURE
 
-MOVING = ("static", "random", "frontal-jump", "pose-steps")
+MOVING = ("static", "random", "frontal-jump", "pose-steps", "learned")
 
 
 @pytest.fixture(scope="module")
