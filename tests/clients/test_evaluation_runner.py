@@ -82,7 +82,7 @@ def test_fixture_splits(fixture_dataset: Dataset) -> None:
 
 def test_sane_numbers(results: dict[str, ProtocolResult], config: EvalConfig) -> None:
     for key, res in results.items():
-        assert len(res.rows) == 4 * len(STEPS) + 3, key  # 4 moving policies × N + 3 N-independent
+        assert len(res.rows) == 5 * len(STEPS) + 3, key  # 5 moving policies × N + 3 N-independent
         for row in (*res.rows, *res.variant_rows):
             assert 0.0 <= row.accuracy <= row.closed_set_accuracy <= 100.0
             assert row.moves.mean <= (row.steps or 0)
