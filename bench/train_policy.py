@@ -45,10 +45,10 @@ sys.path.insert(0, str(ROOT))
 from clients.datasets import Dataset, DatasetImage, load_dataset  # noqa: E402
 from clients.evaluation.analysis import AnalysisCache  # noqa: E402
 from clients.evaluation.degradations import DEGRADATIONS  # noqa: E402
-from clients.evaluation.metrics import Outcome, accuracy, open_set  # noqa: E402
+from clients.evaluation.metrics import accuracy, open_set  # noqa: E402
 from clients.evaluation.protocols import DegreeRange, EvalProtocol, select  # noqa: E402
-from clients.evaluation.runner import CachedScorer, EvalConfig, PolicySpec, enroll, seed_for  # noqa: E402
-from clients.simulator import VirtualRobot, run_episode  # noqa: E402
+from clients.evaluation.runner import CachedScorer, EvalConfig, PolicySpec, enroll, play  # noqa: E402
+from clients.simulator import VirtualRobot  # noqa: E402
 from service.active import Decision, Observation, Policy, PolicyConfig, Reason, SessionState  # noqa: E402
 from service.active.learned import (  # noqa: E402
     FEATURES,
@@ -263,24 +263,7 @@ class Episodes:
 
 def _row(label: str, episodes: Episodes, dataset: Dataset, policy: Policy) -> str:
     """One table row: ``policy``'s real episodes (``run_episode``) over the split's queries."""
-    outcomes = []
-    for q in episodes.queries:
-        robot = VirtualRobot(dataset, start=q)
-        episode = run_episode(policy, robot, episodes.scorer, seed=seed_for(q.path.name))
-        correct, closed = episodes.scorer.judge_decision(episode.final, q.identity)
-        outcomes.append(
-            Outcome(
-                start_yaw=q.yaw_deg,
-                detected=episode.decisions[0].real_frc is not None,
-                correct=correct,
-                correct_closed=closed,
-                moves=episode.state.moves,
-                path_yaws=tuple(i.yaw_deg for i in robot.history),
-                reason=episode.final.reason.value,
-                enrolled=episodes.scorer.is_enrolled(q.identity),
-                named=episode.final.recognized,
-            )
-        )
+    outcomes = [play(policy, dataset, episodes.scorer, q) for q in episodes.queries]
     rates = open_set(outcomes)
     closed_set = accuracy(outcomes, closed_set=True)
     mean_moves = sum(o.moves for o in outcomes) / len(outcomes)

@@ -49,6 +49,7 @@ from service.active import (
     Decision,
     Identity,
     Observation,
+    Policy,
     PolicyConfig,
     ViewScore,
     delta_key,
@@ -78,6 +79,7 @@ __all__ = [
     "evaluate_backend",
     "evaluate_split",
     "limit_queries",
+    "play",
     "prepare",
     "seed_for",
     "synthesis_variants",
@@ -679,7 +681,6 @@ class InProcessBackend:
         self._dataset = dataset
         self._scorer = scorer
         self._config = config
-        self._key = scorer.cache_key
         self.gallery_persons = enrolled.persons
         self.gallery_faces = enrolled.faces
         self.gallery_without_face = len(enrolled.without_face)
@@ -694,20 +695,25 @@ class InProcessBackend:
         options = self._config.policy_options(self._scorer.recognizer, spec)
         options["max_steps"] = max_steps
         policy = policy_from_config(spec.name, PolicyConfig.from_dict(options))
-        robot = VirtualRobot(self._dataset, start=query)
-        episode = run_episode(policy, robot, self._scorer, seed=seed_for(self._key(query)))
-        correct, closed = self._scorer.judge_decision(episode.final, query.identity)
-        return Outcome(
-            start_yaw=query.yaw_deg,
-            detected=episode.decisions[0].real_frc is not None,
-            correct=correct,
-            correct_closed=closed,
-            moves=episode.state.moves,
-            path_yaws=tuple(img.yaw_deg for img in robot.history),
-            reason=episode.final.reason.value,
-            enrolled=self._scorer.is_enrolled(query.identity),
-            named=episode.final.recognized,
-        )
+        return play(policy, self._dataset, self._scorer, query)
+
+
+def play(policy: Policy, dataset: Dataset, scorer: CachedScorer, query: DatasetImage) -> Outcome:
+    """One episode of ``policy`` from ``query`` on the virtual robot, judged (the evaluation's unit)."""
+    robot = VirtualRobot(dataset, start=query)
+    episode = run_episode(policy, robot, scorer, seed=seed_for(scorer.cache_key(query)))
+    correct, closed = scorer.judge_decision(episode.final, query.identity)
+    return Outcome(
+        start_yaw=query.yaw_deg,
+        detected=episode.decisions[0].real_frc is not None,
+        correct=correct,
+        correct_closed=closed,
+        moves=episode.state.moves,
+        path_yaws=tuple(img.yaw_deg for img in robot.history),
+        reason=episode.final.reason.value,
+        enrolled=scorer.is_enrolled(query.identity),
+        named=episode.final.recognized,
+    )
 
 
 def _oracle_paths(
