@@ -57,7 +57,7 @@ from service.active.learned import (  # noqa: E402
     LearnedAction,
     LearnedParameters,
     features,
-    frame_sign,
+    yaw_change,
 )
 from service.active.policies import LearnedPolicy, policy_from_config  # noqa: E402
 from service.config import get_settings  # noqa: E402
@@ -141,7 +141,7 @@ class _Scripted(Policy):
         self._seen.append(features(self._config, state, obs))
         if self._action.name == STAY:
             return self._finish(state, obs, Reason.LEARNED_STAY)
-        delta = self._action.yaw * frame_sign(state, obs) * self._config.theta
+        delta = yaw_change(self._action, state, obs, self._config.theta)
         return self._move(state, obs, delta, Reason.LEARNED_MOVE)
 
 

@@ -45,6 +45,7 @@ __all__ = [
     "frame_sign",
     "load_parameters",
     "packaged_parameters",
+    "yaw_change",
 ]
 
 #: Bump when the file layout changes (a file of another version is refused, not misread).
@@ -195,6 +196,11 @@ def frame_sign(state: SessionState, obs: Observation) -> int:
     if obs.yaw is not None and obs.yaw != 0:
         return 1 if obs.yaw > 0 else -1
     return -state.direction if state.direction else 1
+
+
+def yaw_change(action: LearnedAction, state: SessionState, obs: Observation, theta: float) -> float:
+    """The observed-yaw change Δ (degrees) that ``action`` means on this frame (its mirrored frame)."""
+    return action.yaw * frame_sign(state, obs) * theta
 
 
 def features(config: PolicyConfig, state: SessionState, obs: Observation) -> tuple[float, ...]:

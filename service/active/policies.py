@@ -56,7 +56,7 @@ from service.active.config import (
 )
 from service.active.direction import action_for
 from service.active.fusion import Fused, fuse
-from service.active.learned import STAY, LearnedParameters, features, frame_sign, packaged_parameters
+from service.active.learned import STAY, LearnedParameters, features, packaged_parameters, yaw_change
 from service.active.observation import Decision, Observation, Reason, ViewScore, delta_key
 from service.active.state import RealView, SessionState
 
@@ -511,8 +511,7 @@ class LearnedPolicy(Policy):
             reason = Reason.MAX_STEPS if len(q) == 1 else Reason.LEARNED_STAY
             return self._finish(state, obs, reason)
         action = next(a for a in self._parameters.move_actions if a.name == best)
-        delta = action.yaw * frame_sign(state, obs) * self._config.theta
-        return self._move(state, obs, delta, Reason.LEARNED_MOVE)
+        return self._move(state, obs, yaw_change(action, state, obs, self._config.theta), Reason.LEARNED_MOVE)
 
 
 class _SyntheticAnswer(Policy):
