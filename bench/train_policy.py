@@ -63,7 +63,7 @@ from service.active.policies import LearnedPolicy, policy_from_config  # noqa: E
 from service.config import get_settings  # noqa: E402
 from service.core import build_pipeline  # noqa: E402
 
-#: The shipped action set: yaw only (pitch moves are added by listing them here and retraining).
+#: The shipped action set: yaw only (a pitch move: list it here, map it in LearnedPolicy, retrain).
 ACTIONS: tuple[LearnedAction, ...] = (
     LearnedAction(STAY),
     LearnedAction("yaw_towards", yaw=-1),

@@ -113,6 +113,11 @@ class LearnedParameters:
             raise ValueError("the first action must be 'stay' (0, 0)")
         if self.horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        for action in self.actions[1:]:
+            # A pitch move needs the robot protocol's pitch change (the two-axis work); until the policy
+            # maps it, a file asking for one is refused rather than served as a yaw move of 0.
+            if action.pitch != 0 or action.yaw == 0:
+                raise ValueError(f"action {action.name!r}: only yaw moves (yaw != 0, pitch 0) are served")
         n = len(self.features)
         names = [a.name for a in self.actions[1:]]
         if sorted(names) != sorted(self.moves) or len(set(names)) != len(names):

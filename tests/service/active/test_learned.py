@@ -92,6 +92,16 @@ class TestParametersFile:
             ({"moves": {"yaw_towards": []}}, "do not match"),
             ({"actions": [{"name": "yaw_away", "yaw": 1, "pitch": 0}]}, "first action must be 'stay'"),
             ({"horizon": None}, "malformed"),
+            (
+                {
+                    "actions": [
+                        {"name": "stay", "yaw": 0, "pitch": 0},
+                        {"name": "yaw_towards", "yaw": -1, "pitch": 0},
+                        {"name": "yaw_away", "yaw": 0, "pitch": 1},
+                    ]
+                },
+                "only yaw moves",
+            ),
         ],
     )
     def test_refuses_a_file_it_would_misread(self, change: dict[str, Any], message: str) -> None:
