@@ -51,6 +51,7 @@ Reason: TypeAlias = Literal[
     "jump",
     "pose_step",
     "pitch_step",
+    "learned_move",
     "try_other_side",
     "try_other_axis",
     "no_face_retry",
@@ -65,6 +66,7 @@ Reason: TypeAlias = Literal[
     "near_frontal",
     "jumped",
     "static",
+    "learned_stay",
     "synth_best",
 ]
 """Why the policy answered what it did (stable, machine-readable)."""
