@@ -13,14 +13,9 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from service.active import (  # noqa: E402
+from service.active import (
     Candidate,
     Observation,
     PolicyConfig,

@@ -39,18 +39,15 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from clients.datasets import Dataset, DatasetImage, load_dataset  # noqa: E402
-from clients.evaluation.analysis import AnalysisCache  # noqa: E402
-from clients.evaluation.degradations import DEGRADATIONS  # noqa: E402
-from clients.evaluation.metrics import accuracy, open_set  # noqa: E402
-from clients.evaluation.protocols import DegreeRange, EvalProtocol, select  # noqa: E402
-from clients.evaluation.runner import CachedScorer, EvalConfig, PolicySpec, enroll, play  # noqa: E402
-from clients.simulator import VirtualRobot  # noqa: E402
-from service.active import Decision, Observation, Policy, PolicyConfig, Reason, SessionState  # noqa: E402
-from service.active.learned import (  # noqa: E402
+from clients.datasets import Dataset, DatasetImage, load_dataset
+from clients.evaluation.analysis import AnalysisCache
+from clients.evaluation.degradations import DEGRADATIONS
+from clients.evaluation.metrics import accuracy, open_set
+from clients.evaluation.protocols import DegreeRange, EvalProtocol, select
+from clients.evaluation.runner import CachedScorer, EvalConfig, PolicySpec, enroll, play
+from clients.simulator import VirtualRobot
+from service.active import Decision, Observation, Policy, PolicyConfig, Reason, SessionState
+from service.active.learned import (
     FEATURES,
     PACKAGED_PARAMETERS,
     STAY,
@@ -59,10 +56,11 @@ from service.active.learned import (  # noqa: E402
     features,
     yaw_change,
 )
-from service.active.policies import LearnedPolicy, policy_from_config  # noqa: E402
-from service.config import get_settings  # noqa: E402
-from service.core import build_pipeline  # noqa: E402
+from service.active.policies import LearnedPolicy, policy_from_config
+from service.config import get_settings
+from service.core import build_pipeline
 
+ROOT = Path(__file__).resolve().parents[1]
 #: The shipped action set: yaw only (a pitch move: list it here, map it in LearnedPolicy, retrain).
 ACTIONS: tuple[LearnedAction, ...] = (
     LearnedAction(STAY),
