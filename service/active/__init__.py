@@ -43,6 +43,7 @@ from service.active.observation import (
 from service.active.policies import (
     POLICIES,
     FrontalJumpPolicy,
+    LearnedPolicy,
     Policy,
     PoseStepsPolicy,
     RandomPolicy,
@@ -78,6 +79,7 @@ __all__ = [
     "Fused",
     "Fusion",
     "Identity",
+    "LearnedPolicy",
     "Observation",
     "Policy",
     "PolicyConfig",

@@ -280,6 +280,7 @@ class Reason(StrEnum):
     JUMP = "jump"  # frontal-jump's single move
     POSE_STEP = "pose_step"
     PITCH_STEP = "pitch_step"  # pose-steps with axes="yaw,pitch": a step of θp in pitch towards frontal
+    LEARNED_MOVE = "learned_move"  # the learned policy's Q-values favour this move
     TRY_OTHER_SIDE = "try_other_side"  # the asked move was impossible; the other side is worth a try
     TRY_OTHER_AXIS = "try_other_axis"  # the asked move was impossible; the other axis is worth a try
     NO_FACE_RETRY = "no_face_retry"  # no target face: stay and send another frame
@@ -295,6 +296,7 @@ class Reason(StrEnum):
     NEAR_FRONTAL = "near_frontal"  # |yaw| < θ/2 (pose-driven policies)
     JUMPED = "jumped"  # frontal-jump after its move
     STATIC = "static"
+    LEARNED_STAY = "learned_stay"  # the learned policy's Q-values favour answering now
     SYNTH_BEST = "synth_best"  # synthetic baselines: a synthesized view gave the answer
 
 

@@ -26,7 +26,9 @@ def test_yaw_only_sessions_decide_exactly_as_before_the_pitch_axis() -> None:
     """The scripted episodes of every policy, replayed now, give the decisions main gave before
     (recorded in the fixture); the only difference is the two new pitch fields, at 0."""
     before = json.loads(FIXTURE.read_text())
-    now = replay()
+    # Policies added since the recording (``learned``) have no "before" to match.
+    recorded = {e["policy"] for e in before}
+    now = [e for e in replay() if e["policy"] in recorded]
     assert len(now) == len(before)
     for old, new in zip(before, now, strict=True):
         assert (new["policy"], new["episode"]) == (old["policy"], old["episode"])
