@@ -2,8 +2,9 @@
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/fit_confidence.py [--write] [--degradations]
 
-* Fit: :func:`clients.evaluation.calibration.build_events` on series-1 faces only (enrolment |yaw|,
-  |tilt| ≤ 15; queries |tilt| ≤ 30), then :func:`service.calibration.fit.fit_model`. With
+* Fit: :func:`clients.evaluation.calibration.build_events` and ``build_episodes`` (virtual-robot
+  sessions, for the session operating point) on series-1 faces only (enrolment |yaw|, |tilt| ≤ 15;
+  queries |tilt| ≤ 30), then :func:`service.calibration.fit.fit_model`. With
   ``--degradations`` the series-1 queries are also taken under every degradation of
   ``clients/evaluation/degradations.py`` (still series 1 only).
 * Check: series-1 galleries, series-2 queries, clean and under every degradation: ECE, strangers named
@@ -28,11 +29,18 @@ sys.path.insert(0, str(ROOT))
 
 from clients.datasets import DatasetImage, load_dataset  # noqa: E402
 from clients.evaluation.analysis import AnalysisCache  # noqa: E402
-from clients.evaluation.calibration import LabelledFace, build_events  # noqa: E402
+from clients.evaluation.calibration import LabelledFace, build_episodes, build_events  # noqa: E402
 from clients.evaluation.degradations import DEGRADATIONS  # noqa: E402
 from clients.evaluation.plots import line_chart  # noqa: E402
 from service.calibration import DEFAULT_ASSET, FaceContext  # noqa: E402
-from service.calibration.fit import Event, answer_confidences, ece, fit_model, reliability  # noqa: E402
+from service.calibration.fit import (  # noqa: E402
+    Episode,
+    Event,
+    answer_confidences,
+    ece,
+    fit_model,
+    reliability,
+)
 from service.config import Settings  # noqa: E402
 from service.core import build_pipeline  # noqa: E402
 
@@ -44,7 +52,8 @@ def _faces(cache: AnalysisCache, images: Sequence[DatasetImage]) -> list[Labelle
         if not r.found:
             continue
         ctx = FaceContext(yaw=r.pose.yaw, pitch=r.pose.pitch, det_score=r.det_score, face_size=r.face_size)
-        out.append(LabelledFace(img.identity, r.embedding, ctx, cache.key(img)))
+        label = (img.series, img.tilt_deg, img.yaw_deg)
+        out.append(LabelledFace(img.identity, r.embedding, ctx, cache.key(img), label))
     return out
 
 
@@ -86,18 +95,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     clean = caches["clean"]
     enrol = _faces(clean, enrol_imgs)
     fit_events: list[Event] = []
+    episodes: list[Episode] = []
     for cache in caches.values():
-        fit_events += build_events(enrol, _faces(cache, s1), seed=1 + len(fit_events))
+        s1_faces = _faces(cache, s1)
+        fit_events += build_events(enrol, s1_faces, seed=1 + len(fit_events))
+        episodes += build_episodes(enrol, s1_faces, seed=1 + len(episodes))
     version = f"p04-series1-{dt.date.today().isoformat()}"
     model = fit_model(
         fit_events,
+        episodes=episodes,
         version=version,
         fitted_on="Pointing'04 series 1"
         + (", clean and " + ", ".join(n for n in transforms if n != "clean") if len(transforms) > 1 else ""),
     )
     tau = model.min_confidence(args.target_far)
     print(
-        f"fit: {len(fit_events)} events; operating point at FAR {args.target_far:g}: confidence ≥ {tau:.4f}"
+        f"fit: {len(fit_events)} events, {len(episodes)} episodes; operating point at FAR "
+        f"{args.target_far:g}: confidence ≥ {tau:.4f} (a session pooled over views: "
+        f"≥ {model.session_min_confidence(args.target_far):.4f})"
     )
     print()
     print("| data (queries) | events | ECE | strangers named | enrolled named right | enrolled named wrong |")

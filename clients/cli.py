@@ -93,6 +93,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         "impostor_pairs": result.impostor_pairs,
         "confidence_model": str(out),
         "min_confidence_at_target_far": round(model.min_confidence(settings.target_far), 4),
+        "session_min_confidence_at_target_far": round(model.session_min_confidence(settings.target_far), 4),
     }
     print(json.dumps(report, indent=2))
     print(f"\nexport ACTIVEFACE_CONFIDENCE_MODEL_PATH={out}", file=sys.stderr)

@@ -65,6 +65,7 @@ def calibrated_options(recognizer: Recognizer) -> dict[str, Any]:
     service runs."""
     return {
         "min_confidence": recognizer.operating_point.min_confidence,
+        "session_min_confidence": recognizer.operating_point.session_min_confidence,
         "evidence_weight": recognizer.model.evidence_weight,
         "prior": recognizer.model.prior,
     }

@@ -82,10 +82,13 @@ def view_context(source: FaceContext, pose: Pose) -> FaceContext:
 @dataclass(frozen=True, slots=True)
 class OperatingPoint:
     """The open-set operating point: name a face when its confidence ≥ ``min_confidence``, which the
-    calibration maps from ``target_far`` (the share of strangers that may be named)."""
+    calibration maps from ``target_far`` (the share of strangers that may be named); a session's answer
+    pooled over two or more views needs ``session_min_confidence`` (see
+    :meth:`service.calibration.ConfidenceModel.session_min_confidence`)."""
 
     target_far: float
     min_confidence: float
+    session_min_confidence: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -133,7 +136,9 @@ class Recognizer:
         self.gallery = gallery
         self.threshold = threshold
         self.model = model
-        self.operating_point = OperatingPoint(target_far, model.min_confidence(target_far))
+        self.operating_point = OperatingPoint(
+            target_far, model.min_confidence(target_far), model.session_min_confidence(target_far)
+        )
 
     @classmethod
     def from_settings(

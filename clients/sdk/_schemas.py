@@ -136,6 +136,10 @@ class OperatingPointPublic(_Model):
         description="Share of strangers the service accepts to name (ACTIVEFACE_TARGET_FAR)."
     )
     min_confidence: float = Field(description="A face is named only when its confidence is at least this.")
+    session_min_confidence: float | None = Field(
+        default=None,
+        description="/v1/next-move: an answer pooled over two or more frames is named only when its confidence is at least this (never below min_confidence; null from an older server).",
+    )
 
 
 class PersonCreate(_Model):

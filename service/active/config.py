@@ -59,6 +59,10 @@ class PolicyConfig:
         seed: ``random``: default RNG seed of a session (see :meth:`Policy.start`).
         min_confidence: the open-set operating point: the session names its identity only when the
             fused calibrated confidence reaches it (the service derives it from the target FAR).
+        session_min_confidence: the operating point once the answer pools two or more real views
+            (:meth:`naming_point`; the larger of the two applies). Pooling lets a stranger's later
+            view lift an undecided first one, so the service fits this cut on virtual-robot
+            episodes (:mod:`service.calibration.fit`) such that moving adds no false names there.
         stop: ``"paper"`` (each policy's own rule, FRC > t) or ``"settled"``: every moving policy
             also stops as soon as the answer is settled — named (confidence ≥ ``min_confidence``)
             or confidently unknown (confidence < ``unknown_below``) — and otherwise follows its rule.
@@ -83,6 +87,7 @@ class PolicyConfig:
     synth_views: int = 4
     seed: int = 0
     min_confidence: float = 0.0
+    session_min_confidence: float = 0.0
     stop: Stop = "paper"
     unknown_below: float = 0.0
     evidence_weight: float = 0.5
@@ -112,6 +117,7 @@ class PolicyConfig:
             raise ValueError(f"stop must be one of {', '.join(STOPS)}; got {self.stop!r}")
         for name, low, high, low_open in (
             ("min_confidence", 0.0, 1.0, False),
+            ("session_min_confidence", 0.0, 1.0, False),
             ("unknown_below", 0.0, 1.0, False),
             ("evidence_weight", 0.0, 1.0, True),
             ("prior", 0.0, 1.0, True),
@@ -126,6 +132,14 @@ class PolicyConfig:
             raise ValueError(f"prior must be below 1, got {self.prior!r}")
         object.__setattr__(self, "theta", float(self.theta))
         object.__setattr__(self, "threshold_t", float(self.threshold_t))
+
+    def naming_point(self, views: int) -> float:
+        """The confidence an answer pooled over ``views`` real views needs to be named.
+
+        >>> PolicyConfig(min_confidence=0.5, session_min_confidence=0.8).naming_point(2)
+        0.8
+        """
+        return self.min_confidence if views <= 1 else max(self.min_confidence, self.session_min_confidence)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -189,7 +189,7 @@ class Policy(ABC):
         fused = self._fused([v.score for v in state.views])
         if fused is None:
             return None
-        if fused.frc > 0.0 and fused.confidence >= cfg.min_confidence:
+        if fused.frc > 0.0 and fused.confidence >= cfg.naming_point(_pooled(state)):
             return Reason.CONFIDENT
         if fused.confidence < cfg.unknown_below:
             return Reason.SETTLED_UNKNOWN
@@ -298,7 +298,7 @@ class Policy(ABC):
             from_synthetic=from_synthetic,
             total_yaw_change_deg=state.offset_deg,
             confidence=fused.confidence if fused else 0.0,
-            min_confidence=self._config.min_confidence,
+            min_confidence=self._config.naming_point(_pooled(state)),
             candidates=fused.ranking if fused else (),
         )
 
@@ -308,6 +308,11 @@ class Policy(ABC):
 
     def _synth_frc(self, obs: Observation, delta: float) -> float:
         return obs.synth[delta_key(delta)].frc
+
+
+def _pooled(state: SessionState) -> int:
+    """Real views the session's answer pools (a view without candidates adds no evidence)."""
+    return sum(1 for v in state.views if v.score.candidates)
 
 
 class StaticPolicy(Policy):

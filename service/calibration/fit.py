@@ -17,6 +17,15 @@ Procedure (documented in ``docs/results/open-set.md``):
    the next dataset being a little harder than the fit data.
 3. ``prior``: the share of events whose nearest listed person is right (the base rate a view's
    evidence is weighed against when a session pools views).
+4. The session table, from **episodes** (:class:`Episode`: the views a virtual robot would see of
+   one face, in order). A session that moves has not named anyone at its first view; pooling its
+   later views (:func:`service.active.fuse`, ``"evidence"``, with this model's α and π) may then name
+   someone. For each FAR of the grid, among the episodes whose first view is NOT named at that FAR's
+   per-frame cut, the session cut is the lowest confidence above every pooled answer, after any
+   move, that names a wrong person or a stranger (and never below the per-frame cut). So on the fit
+   data moving never adds a false name: a session names no more strangers than its first view would.
+   Without episodes (an operator's photos have no pose rows) the fallback's session table is kept,
+   or the per-frame table is used.
 
 Usage::
 
@@ -28,15 +37,19 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from service.active.fusion import fuse
+from service.active.observation import ViewScore
 from service.calibration.model import FEATURE_NAMES, ConfidenceModel, FaceContext, features
 
 __all__ = [
     "DEFAULT_FAR_GRID",
     "DEFAULT_YAW_EDGES",
+    "Episode",
+    "EpisodeView",
     "Event",
     "answer_confidences",
     "ece",
@@ -64,6 +77,33 @@ class Event:
             raise ValueError("event distances must be sorted, nearest first")
         if self.truth is not None and not 0 <= self.truth < len(self.distances):
             raise ValueError("truth must index distances")
+
+
+@dataclass(frozen=True, slots=True)
+class EpisodeView:
+    """One view of an episode: the listed persons ``(person, distance)``, nearest first, and the face's
+    context."""
+
+    listed: tuple[tuple[str, float], ...]
+    ctx: FaceContext
+
+
+@dataclass(frozen=True, slots=True)
+class Episode:
+    """The views a virtual robot sees of one face, in order (the first is the session's first frame),
+    and the face's identity (None: a stranger)."""
+
+    views: tuple[EpisodeView, ...]
+    identity: str | None
+
+    def __post_init__(self) -> None:
+        if len(self.views) < 2:
+            raise ValueError("an episode needs a first view and at least one view after a move")
+
+
+#: Episodes ignore the embedder's threshold (FRC > 0 also bounds a served answer): scoring them with
+#: the largest L2 distance between unit vectors keeps every pooled answer eligible, the cautious side.
+_EPISODE_THRESHOLD = 2.0
 
 
 def fit_logistic(x: np.ndarray, y: np.ndarray, *, ridge: float = 1e-3, iterations: int = 50) -> np.ndarray:
@@ -133,8 +173,9 @@ def fit_model(
     evidence_weight: float = 0.5,
     ridge: float = 1e-3,
     fallback: ConfidenceModel | None = None,
+    episodes: Sequence[Episode] = (),
 ) -> ConfidenceModel:
-    """Fit the per-bin logistic regressions and the operating table (see the module docstring).
+    """Fit the per-bin logistic regressions and the operating tables (see the module docstring).
 
     A yaw bin without enough rows of both labels (an operator's photos are mostly frontal) keeps
     ``fallback``'s weights for that bin (same ``yaw_edges`` required); without a fallback it is an error.
@@ -159,6 +200,7 @@ def fit_model(
         yaw_edges=tuple(float(e) for e in yaw_edges),
         weights=tuple(weights),
         far_table=((0.5, 0.5),),
+        session_table=((0.5, 0.5),),
         evidence_weight=evidence_weight,
         prior=0.5,
         version=version,
@@ -184,15 +226,45 @@ def fit_model(
     # Confidences must not increase with FAR (ties at the top of a small negative set).
     for i in range(1, len(table)):
         table[i] = (table[i][0], min(table[i][1], table[i - 1][1]))
-    return ConfidenceModel(
-        yaw_edges=provisional.yaw_edges,
-        weights=provisional.weights,
-        far_table=tuple(table),
-        evidence_weight=evidence_weight,
-        prior=prior,
-        version=version,
-        fitted_on=fitted_on,
+    model = replace(provisional, far_table=tuple(table), session_table=tuple(table), prior=prior)
+    if episodes:
+        session = _session_table(model, episodes)
+    elif fallback is not None:
+        session = [(f, max(c, fallback.session_min_confidence(f))) for f, c in table]
+    else:
+        return model
+    return replace(model, session_table=tuple(session))
+
+
+def _view_score(model: ConfidenceModel, view: EpisodeView) -> ViewScore:
+    confidences = model.confidences([d for _, d in view.listed], view.ctx)
+    return ViewScore.from_distances(
+        ((p, p, d) for p, d in view.listed), threshold=_EPISODE_THRESHOLD, confidences=confidences
     )
+
+
+def _session_table(model: ConfidenceModel, episodes: Sequence[Episode]) -> list[tuple[float, float]]:
+    """Step 4 of the module docstring, for every FAR of ``model.far_table``."""
+    highest_cut = model.far_table[0][1]
+    first, worst = [], []  # per episode: first view's confidence; highest false pooled confidence
+    for ep in episodes:
+        scores = [_view_score(model, v) for v in ep.views]
+        if scores[0].confidence >= highest_cut:
+            continue  # named at its first view at every FAR of the grid: the session never moves
+        false = 0.0
+        for n in range(2, len(scores) + 1):
+            fused = fuse(scores[:n], "evidence", evidence_weight=model.evidence_weight, prior=model.prior)
+            if fused is not None and fused.identity.person_id != ep.identity:
+                false = max(false, fused.confidence)
+        first.append(scores[0].confidence)
+        worst.append(false)
+    first_arr, worst_arr = np.asarray(first), np.asarray(worst)
+    table = []
+    for far, cut in model.far_table:
+        moving = worst_arr[first_arr < cut]
+        top = float(moving.max()) if len(moving) else 0.0
+        table.append((far, min(1.0, max(cut, float(np.nextafter(top, 2.0))))))
+    return table
 
 
 def _allowed(n: int, far: float, *, z: float = 1.645) -> int:

@@ -1,13 +1,17 @@
 """The calibrated confidence model: P(the named person is right | what the service saw).
 
-For one face and one enrolled person the model reads six numbers (:func:`features`):
+For one face and one enrolled person the model reads eight numbers (:func:`features`):
 
 * ``distance``: L2 distance between the face's unit embedding and the person's nearest sample;
 * ``margin``: distance to the nearest OTHER listed person minus ``distance`` (clipped to ±0.5; +0.5
   when no other person is listed): positive for the nearest person, negative for the runners-up;
 * ``det_score``: the detector's score of the face;
 * ``size``: log2 of the face box side (√(w·h)) over 64 px, clipped to [-3, 3];
-* ``pitch`` and ``yaw``: the estimated |pitch| and |yaw| over 90°.
+* ``pitch`` and ``yaw``: the estimated |pitch| and |yaw| over 90°;
+* ``distance_sq`` and ``size_sq``: the squares of ``distance`` and ``size``. Odds do not fall linearly
+  with distance, and size is U-shaped: very small faces (far away) and very large ones (a tight crop
+  upscaled to fill the frame) are both less reliable than a face of ordinary size. Without them the
+  2×-upscaled 100 px crops were over-confident (ECE 0.063 on series 2).
 
 It is a logistic regression per bin of estimated |yaw| (``yaw_edges``, default 20° and 40°: the pose
 estimator saturates near ±52°, so finer profile bins would not separate anything): the weights of the
@@ -19,7 +23,10 @@ person, maybe nobody we know".
 The open-set operating point comes from a target false-accept rate: ``far_table`` holds, for a grid of
 FARs, the confidence above which that share of the training faces that should NOT be named (strangers,
 and enrolled people whose nearest person is someone else) would still be named. See
-:meth:`ConfidenceModel.min_confidence`.
+:meth:`ConfidenceModel.min_confidence`. A session that has pooled more than one view is named against
+``session_table`` instead (:meth:`ConfidenceModel.session_min_confidence`, never below the per-frame
+point): pooling lets a stranger's later, more frontal view lift an undecided first view, so the cut
+for pooled answers is fitted on virtual-robot episodes (see :mod:`service.calibration.fit`).
 
 Usage::
 
@@ -27,6 +34,7 @@ Usage::
     ctx = FaceContext(yaw=32.0, pitch=-4.0, det_score=0.93, face_size=88.0)
     model.confidences([0.71, 1.02, 1.10], ctx)    # one probability per listed person, nearest first
     model.min_confidence(0.01)                   # the operating point for FAR 1 %
+    model.session_min_confidence(0.01)           # ... for a session's answer pooled over views
 """
 
 from __future__ import annotations
@@ -54,8 +62,17 @@ __all__ = [
 #: The shipped, versioned model (refit with ``activeface calibrate DIR`` or ``bench/fit_confidence.py``).
 DEFAULT_ASSET = Path(__file__).resolve().parent / "assets" / "confidence.json"
 #: Bump when the asset layout or the meaning of a feature changes.
-MODEL_FORMAT = 1
-FEATURE_NAMES: tuple[str, ...] = ("distance", "margin", "det_score", "size", "pitch", "yaw")
+MODEL_FORMAT = 2
+FEATURE_NAMES: tuple[str, ...] = (
+    "distance",
+    "margin",
+    "det_score",
+    "size",
+    "pitch",
+    "yaw",
+    "distance_sq",
+    "size_sq",
+)
 #: Margins beyond this carry no more information (and a lone enrolled person gets exactly this).
 MARGIN_CAP = 0.5
 _SIZE_REF_PX = 64.0
@@ -85,7 +102,7 @@ class FaceContext:
 
 
 def features(distances: Sequence[float], ctx: FaceContext) -> np.ndarray:
-    """The ``(len(distances), 6)`` feature rows of each listed person (distances nearest first)."""
+    """The ``(len(distances), len(FEATURE_NAMES))`` feature rows of each listed person (distances nearest first)."""
     d = np.asarray(distances, dtype=np.float64)
     n = len(d)
     out = np.zeros((n, len(FEATURE_NAMES)), dtype=np.float64)
@@ -103,6 +120,8 @@ def features(distances: Sequence[float], ctx: FaceContext) -> np.ndarray:
     out[:, 3] = size
     out[:, 4] = min(abs(ctx.pitch), 90.0) / 90.0
     out[:, 5] = min(abs(ctx.yaw), 90.0) / 90.0
+    out[:, 6] = d * d
+    out[:, 7] = size * size
     return out
 
 
@@ -114,6 +133,8 @@ class ConfidenceModel:
         yaw_edges: bin edges of estimated |yaw| in degrees (k edges → k + 1 bins).
         weights: per bin, one weight per feature of :data:`FEATURE_NAMES` then the bias.
         far_table: ``(far, min_confidence)`` pairs, FAR increasing, confidence decreasing.
+        session_table: the same for a session's answer pooled over two or more views (same FARs;
+            each entry at least ``far_table``'s).
         evidence_weight: α, how much each further view's log-likelihood ratio counts when a session
             pools its views (1 = independent views; fitted below 1 because views of one face correlate).
         prior: the share of events in which a listed person is right in the fit data (the base rate a
@@ -125,6 +146,7 @@ class ConfidenceModel:
     yaw_edges: tuple[float, ...]
     weights: tuple[tuple[float, ...], ...]
     far_table: tuple[tuple[float, float], ...]
+    session_table: tuple[tuple[float, float], ...]
     evidence_weight: float
     prior: float
     version: str
@@ -142,6 +164,10 @@ class ConfidenceModel:
         fars = [f for f, _ in self.far_table]
         if fars != sorted(fars) or not all(0.0 < f < 1.0 for f in fars):
             raise ValueError("far_table FARs must increase within (0, 1)")
+        if [f for f, _ in self.session_table] != fars:
+            raise ValueError("session_table must hold far_table's FARs")
+        if any(s < c for (_, c), (_, s) in zip(self.far_table, self.session_table, strict=True)):
+            raise ValueError("session_table confidences must be at least far_table's")
         if not 0.0 < self.evidence_weight <= 1.0:
             raise ValueError(f"evidence_weight must be in (0, 1], got {self.evidence_weight!r}")
         if not 0.0 < self.prior < 1.0:
@@ -171,16 +197,18 @@ class ConfidenceModel:
 
         Interpolated in log FAR between the table's points; a target outside the table takes its end.
 
-        >>> m = ConfidenceModel(yaw_edges=(), weights=((0.0,) * 7,), far_table=((0.001, 0.99),
-        ...     (0.1, 0.5)), evidence_weight=0.5, prior=0.2, version="t")
+        >>> table = ((0.001, 0.99), (0.1, 0.5))
+        >>> m = ConfidenceModel(yaw_edges=(), weights=((0.0,) * 9,), far_table=table,
+        ...     session_table=table, evidence_weight=0.5, prior=0.2, version="t")
         >>> round(m.min_confidence(0.01), 3)
         0.745
         """
-        if not 0.0 < target_far < 1.0:
-            raise ValueError(f"target FAR must be in (0, 1), got {target_far!r}")
-        fars = np.log([f for f, _ in self.far_table])
-        confs = np.asarray([c for _, c in self.far_table])
-        return float(np.interp(math.log(target_far), fars, confs))
+        return _interpolate(self.far_table, target_far)
+
+    def session_min_confidence(self, target_far: float) -> float:
+        """The operating point for a session's answer pooled over two or more views (see the module
+        docstring); never below :meth:`min_confidence` for the same target."""
+        return max(self.min_confidence(target_far), _interpolate(self.session_table, target_far))
 
     # -- persistence -------------------------------------------------------------------------------
 
@@ -193,6 +221,7 @@ class ConfidenceModel:
             "yaw_edges": list(self.yaw_edges),
             "weights": [list(w) for w in self.weights],
             "far_table": [list(p) for p in self.far_table],
+            "session_table": [list(p) for p in self.session_table],
             "evidence_weight": self.evidence_weight,
             "prior": self.prior,
         }
@@ -208,6 +237,7 @@ class ConfidenceModel:
                 yaw_edges=tuple(float(v) for v in data["yaw_edges"]),
                 weights=tuple(tuple(float(v) for v in row) for row in data["weights"]),
                 far_table=tuple((float(f), float(c)) for f, c in data["far_table"]),
+                session_table=tuple((float(f), float(c)) for f, c in data["session_table"]),
                 evidence_weight=float(data["evidence_weight"]),
                 prior=float(data["prior"]),
                 version=str(data["version"]),
@@ -219,6 +249,15 @@ class ConfidenceModel:
     def save(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(self.to_dict(), indent=1) + "\n", encoding="utf-8")
+
+
+def _interpolate(table: Sequence[tuple[float, float]], target_far: float) -> float:
+    """A table's confidence at ``target_far``, interpolated in log FAR (ends beyond the table)."""
+    if not 0.0 < target_far < 1.0:
+        raise ValueError(f"target FAR must be in (0, 1), got {target_far!r}")
+    fars = np.log([f for f, _ in table])
+    confs = np.asarray([c for _, c in table])
+    return float(np.interp(math.log(target_far), fars, confs))
 
 
 def load_model(path: Path | None = None) -> ConfidenceModel:

@@ -59,7 +59,11 @@ def candidates_public(candidates: Sequence[Candidate], k: int) -> list[Candidate
 
 
 def operating_point_public(point: OperatingPoint) -> OperatingPointPublic:
-    return OperatingPointPublic(target_far=point.target_far, min_confidence=point.min_confidence)
+    return OperatingPointPublic(
+        target_far=point.target_far,
+        min_confidence=point.min_confidence,
+        session_min_confidence=point.session_min_confidence,
+    )
 
 
 def identity_public(identity: Identity | None) -> IdentityPublic | None:

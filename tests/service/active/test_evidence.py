@@ -65,3 +65,26 @@ def test_paper_stop_is_unchanged_by_confidence() -> None:
     policy = policy_from_config("pose-steps", config)
     _, decision = policy.step(policy.start(), Observation(real=_view(("a", 0.9, 0.99)), yaw=60.0))
     assert not decision.done  # FRC 0.2 < t = 0.5: the paper's rule moves
+
+
+def test_a_pooled_answer_needs_the_session_operating_point() -> None:
+    config = PolicyConfig(
+        stop="settled",
+        min_confidence=0.6,
+        session_min_confidence=0.9,
+        unknown_below=0.05,
+        fusion="evidence",
+        prior=0.5,
+    )
+    policy = policy_from_config("pose-steps", config)
+    state, decision = policy.step(policy.start(), Observation(real=_view(("a", 0.9, 0.3)), yaw=60.0))
+    assert not decision.done and decision.min_confidence == 0.6
+    # The second view lifts "a" above the per-frame point (pooled ≈ 0.72) but not to the session's.
+    second = Observation(real=_view(("a", 0.6, 0.8)), yaw=45.0, moved_deg=-15.0)
+    state, decision = policy.step(state, second)
+    assert 0.6 < decision.confidence < 0.9 and decision.min_confidence == 0.9
+    assert not decision.recognized and not decision.done
+    # A view that settles it names "a" against the session's point.
+    third = Observation(real=_view(("a", 0.3, 0.999)), yaw=30.0, moved_deg=-15.0)
+    _, decision = policy.step(state, third)
+    assert decision.done and decision.recognized and decision.confidence >= 0.9

@@ -6,7 +6,16 @@ import numpy as np
 import pytest
 
 from service.calibration import ConfidenceModel, FaceContext, load_model
-from service.calibration.fit import Event, answer_confidences, ece, fit_model, reliability
+from service.calibration.fit import (
+    Episode,
+    EpisodeView,
+    Event,
+    answer_confidences,
+    ece,
+    fit_model,
+    reliability,
+)
+from service.active import ViewScore, fuse
 from service.calibration.model import features
 
 FRONTAL = FaceContext(yaw=5.0, pitch=0.0, det_score=0.95, face_size=100.0)
@@ -33,10 +42,11 @@ def _events(n: int, seed: int = 0) -> list[Event]:
 
 def test_features_margin_and_clipping() -> None:
     x = features([0.5, 0.9, 1.6], FRONTAL)
-    assert x.shape == (3, 6)
+    assert x.shape == (3, 8)
     assert x[0, 1] == pytest.approx(0.4) and x[1, 1] == pytest.approx(-0.4) and x[2, 1] == -0.5
     assert features([0.5], FRONTAL)[0, 1] == 0.5  # a lone person gets the cap
-    assert features([], FRONTAL).shape == (0, 6)
+    assert features([], FRONTAL).shape == (0, 8)
+    assert x[1, 6] == pytest.approx(0.81) and x[0, 7] == pytest.approx(x[0, 3] ** 2)
 
 
 def test_shipped_asset_is_sane() -> None:
@@ -48,6 +58,9 @@ def test_shipped_asset_is_sane() -> None:
     assert model.confidences([1.0, 1.3], FRONTAL)[0] > model.confidences([1.0, 1.05], FRONTAL)[0]
     # A lower target FAR asks for more confidence.
     assert model.min_confidence(0.001) >= model.min_confidence(0.01) >= model.min_confidence(0.1)
+    # A pooled session answer is never named on less than a single frame is.
+    for far in (0.001, 0.01, 0.1):
+        assert model.session_min_confidence(far) >= model.min_confidence(far)
     assert ConfidenceModel.from_dict(model.to_dict()) == model
 
 
@@ -80,3 +93,38 @@ def test_bad_models_are_refused() -> None:
         ConfidenceModel.from_dict({**good, "weights": good["weights"][:1]})
     with pytest.raises(ValueError):
         load_model().min_confidence(0.0)
+
+
+def _episode(identity: str | None, *views: tuple[float, float]) -> Episode:
+    """Views listing persons "a" and "b" at these distances (frontal faces)."""
+    return Episode(tuple(EpisodeView((("a", a), ("b", b)), FRONTAL) for a, b in views), identity)
+
+
+def test_session_cut_rises_above_every_false_pooled_answer() -> None:
+    events = _events(3000)
+    plain = fit_model(events, version="t", yaw_edges=(40.0,))
+    far = 0.01
+    cut = plain.min_confidence(far)
+    assert plain.session_min_confidence(far) == cut  # no episodes: the per-frame table
+    # A stranger whose first view is undecided (well below the cut at every FAR near 1 %) and whose
+    # second looks like "a" until pooled past the cut.
+    first = next(d for d in np.linspace(0.6, 1.2, 601) if plain.confidences([d, 1.3], FRONTAL)[0] < cut / 2)
+    stranger = _episode(None, (float(first), 1.3), (0.55, 1.3))
+    right = _episode("a", (float(first), 1.3), (0.5, 1.3))
+    fitted = fit_model(events, version="t", yaw_edges=(40.0,), episodes=[stranger, right])
+    assert fitted.min_confidence(far) == cut and fitted.weights == plain.weights
+    pooled = fuse(
+        [
+            ViewScore.from_distances(
+                [("a", "a", d), ("b", "b", 1.3)], threshold=2.0, confidences=fitted.confidences([d, 1.3], FRONTAL)
+            )
+            for d in (float(first), 0.55)
+        ],
+        "evidence",
+        evidence_weight=fitted.evidence_weight,
+        prior=fitted.prior,
+    )
+    assert pooled is not None and pooled.confidence >= cut  # the guard is needed here
+    assert fitted.session_min_confidence(far) > pooled.confidence
+    # A right answer never raises it: with only the genuine episode it stays at the per-frame cut.
+    assert fit_model(events, version="t", yaw_edges=(40.0,), episodes=[right]).session_min_confidence(far) == cut
