@@ -96,9 +96,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     enrol = _faces(clean, enrol_imgs)
     fit_events: list[Event] = []
     episodes: list[Episode] = []
-    for cache in caches.values():
+    for name, cache in caches.items():
         s1_faces = _faces(cache, s1)
-        fit_events += build_events(enrol, s1_faces, seed=1 + len(fit_events))
+        fit_events += build_events(enrol, s1_faces, seed=1 + len(fit_events), condition=name)
         episodes += build_episodes(enrol, s1_faces, seed=1 + len(episodes))
     version = f"p04-series1-{dt.date.today().isoformat()}"
     model = fit_model(

@@ -46,7 +46,9 @@ class LabelledFace:
     pose_label: PoseLabel | None = None  # None: not on a pose grid (no episodes start here)
 
 
-def _listed(gallery: Sequence[LabelledFace], queries: Sequence[LabelledFace]) -> list[list[tuple[str, float]]]:
+def _listed(
+    gallery: Sequence[LabelledFace], queries: Sequence[LabelledFace]
+) -> list[list[tuple[str, float]]]:
     """Per query, the :data:`SCORED_PERSONS` nearest persons ``(identity, distance)``, nearest first."""
     if not gallery or not queries:
         return []
@@ -93,8 +95,10 @@ def build_events(
     *,
     rounds: int = 12,
     seed: int = 0,
+    condition: str = "",
 ) -> list[Event]:
-    """Events over ``rounds`` random half-enrolments (see the module docstring).
+    """Events over ``rounds`` random half-enrolments (see the module docstring), each labelled with the
+    image ``condition`` the queries were seen under.
 
     A query whose image is in the round's gallery is skipped (it would match itself at distance 0).
     """
@@ -105,7 +109,7 @@ def build_events(
         for face, listed in zip(queries, _listed(gallery, queries), strict=True):
             names = [p for p, _ in listed]
             truth = names.index(face.identity) if face.identity in names else None
-            events.append(Event(tuple(d for _, d in listed), face.ctx, truth))
+            events.append(Event(tuple(d for _, d in listed), face.ctx, truth, condition))
     return events
 
 

@@ -102,7 +102,8 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=None,
         help="also run every protocol with the query frames degraded (repeatable, or 'all'): "
-        "clean, grey, tight_crop, low_res, blur, jpeg30, gamma, noise, roll; the gallery stays clean",
+        "clean, grey, tight_crop, low_res, blur, jpeg30, gamma, noise, roll, grey_tight; the gallery stays "
+        "clean",
     )
     parser.add_argument("--url", default=None, help="run the episodes through a running service's HTTP API")
     parser.add_argument("--api-key", default=None, help="API key for --url")

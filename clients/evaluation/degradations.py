@@ -8,7 +8,7 @@ and a :class:`numpy.random.Generator` and returns a new BGR ``uint8`` frame (the
 The result depends only on the frame and the generator's state, so ``np.random.default_rng(seed)`` per
 image makes a degraded copy of a dataset reproducible. Every degradation accepts the keyword ``box`` (the
 face box ``(x, y, w, h)`` in pixels, e.g. from the detector or the dataset's labels); only ``tight_crop``
-and ``roll`` use it.
+(and ``grey_tight``) and ``roll`` use it.
 
 =============  ==========================================================================================
 name           what it does
@@ -23,6 +23,8 @@ name           what it does
 ``gamma``      random gamma in [0.6, 1.6] (log-uniform) and gain in [0.75, 1.25] (exposure, lighting)
 ``noise``      additive Gaussian sensor noise, σ = 10 grey levels per channel
 ``roll``       in-plane rotation by ±20° (random sign) about the face centre (a tilted camera or head)
+``grey_tight`` ``tight_crop`` then ``grey``: the held-out multi-view set's full recipe (tight 100 px
+               greyscale crops upscaled 2× and padded), the proxy for data we do not have
 =============  ==========================================================================================
 
 Usage::
@@ -58,6 +60,7 @@ __all__ = [
     "clean",
     "gamma",
     "grey",
+    "grey_tight",
     "jpeg30",
     "low_res",
     "noise",
@@ -206,6 +209,11 @@ def roll(image: np.ndarray, rng: np.random.Generator, /, *, box: Box | None = No
     return cv2.warpAffine(image, matrix, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
+def grey_tight(image: np.ndarray, rng: np.random.Generator, /, *, box: Box | None = None) -> np.ndarray:
+    """:func:`tight_crop`, then :func:`grey`."""
+    return grey(tight_crop(image, rng, box=box), rng)
+
+
 #: The suite, in report order; ``clean`` first.
 DEGRADATIONS: Final[Mapping[str, Degradation]] = MappingProxyType(
     {
@@ -218,6 +226,7 @@ DEGRADATIONS: Final[Mapping[str, Degradation]] = MappingProxyType(
         "gamma": gamma,
         "noise": noise,
         "roll": roll,
+        "grey_tight": grey_tight,
     }
 )
 NAMES: Final[tuple[str, ...]] = tuple(DEGRADATIONS)

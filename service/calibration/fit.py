@@ -9,12 +9,15 @@ Procedure (documented in ``docs/results/open-set.md``):
 
 1. Rows are binned by estimated |yaw| (``yaw_edges``); in each bin an L2-regularised logistic regression
    is fitted by Newton's method (IRLS) on the six features of :mod:`service.calibration.model`.
-2. The operating table: for each FAR on a log grid, the lowest confidence at which, IN EVERY yaw bin,
-   the "should not be named" events (strangers, and enrolled faces whose nearest listed person is
-   someone else) that still reach it are few enough that the 95 % upper (Wilson) bound of their share
-   stays within the FAR. Per bin, because strangers seen in profile reach far higher confidences than
-   frontal ones: one global cut would spend the whole FAR on profiles. The upper bound leaves room for
-   the next dataset being a little harder than the fit data.
+2. The operating table: for each FAR on a log grid, the lowest confidence at which, IN EVERY yaw bin
+   AND EVERY image condition (:attr:`Event.condition`: clean, or a degraded copy), the "should not be
+   named" events (strangers, and enrolled faces whose nearest listed person is someone else) that
+   still reach it are few enough that the 95 % upper (Wilson) bound of their share stays within the
+   FAR. Per bin, because strangers seen in profile reach far higher confidences than frontal ones: one
+   global cut would spend the whole FAR on profiles. Per condition, because a robot's camera may
+   produce any of them: pooled, the many easy negatives of one condition would pay for the false names
+   of another (greyscale profiles named strangers at 4.6 % on series 2 with a pooled cut). The upper
+   bound leaves room for the next dataset being a little harder than the fit data.
 3. ``prior``: the share of events whose nearest listed person is right (the base rate a view's
    evidence is weighed against when a session pools views).
 4. The session table, from **episodes** (:class:`Episode`: the views a virtual robot would see of
@@ -66,11 +69,13 @@ DEFAULT_FAR_GRID: tuple[float, ...] = tuple(float(f) for f in np.geomspace(1e-4,
 @dataclass(frozen=True, slots=True)
 class Event:
     """One face against one gallery (see the module docstring). ``truth``: index in ``distances`` of
-    the face's identity, or None (stranger or not listed)."""
+    the face's identity, or None (stranger or not listed); ``condition``: the image condition the face
+    was seen under (e.g. a degradation's name; the operating point must hold in each)."""
 
     distances: tuple[float, ...]
     ctx: FaceContext
     truth: int | None
+    condition: str = ""
 
     def __post_init__(self) -> None:
         if list(self.distances) != sorted(self.distances):
@@ -210,13 +215,19 @@ def fit_model(
     prior = float(np.clip(right.mean(), 1e-4, 1 - 1e-4))
     answer_yaw = np.asarray([abs(e.ctx.yaw) for e in events if e.distances])
     answer_bin = np.searchsorted(np.asarray(yaw_edges, dtype=np.float64), answer_yaw, side="right")
+    answer_condition = np.asarray([e.condition for e in events if e.distances])
     if not (~right).any():
         raise ValueError("no event should go unnamed: the fit data needs strangers")
+    groups = [
+        (~right) & (answer_bin == b) & (answer_condition == c)
+        for b in range(len(yaw_edges) + 1)
+        for c in sorted(set(answer_condition))
+    ]
     table = []
     for far in sorted(far_grid):
         cuts = [0.0]
-        for b in range(len(yaw_edges) + 1):
-            negatives = np.sort(conf[(~right) & (answer_bin == b)])
+        for group in groups:
+            negatives = np.sort(conf[group])
             if len(negatives) == 0:
                 continue
             allowed = _allowed(len(negatives), far)

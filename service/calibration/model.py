@@ -102,7 +102,7 @@ class FaceContext:
 
 
 def features(distances: Sequence[float], ctx: FaceContext) -> np.ndarray:
-    """The ``(len(distances), len(FEATURE_NAMES))`` feature rows of each listed person (distances nearest first)."""
+    """One row of :data:`FEATURE_NAMES` per listed person (``distances`` nearest first)."""
     d = np.asarray(distances, dtype=np.float64)
     n = len(d)
     out = np.zeros((n, len(FEATURE_NAMES)), dtype=np.float64)

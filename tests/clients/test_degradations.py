@@ -9,7 +9,18 @@ import pytest
 from clients.evaluation.degradations import DEGRADATIONS, NAMES, Box
 from tests.conftest import fixture_image
 
-EXPECTED = ("clean", "grey", "tight_crop", "low_res", "blur", "jpeg30", "gamma", "noise", "roll")
+EXPECTED = (
+    "clean",
+    "grey",
+    "tight_crop",
+    "low_res",
+    "blur",
+    "jpeg30",
+    "gamma",
+    "noise",
+    "roll",
+    "grey_tight",
+)
 
 
 @pytest.fixture(scope="module")
@@ -51,6 +62,13 @@ def test_every_degradation_changes_the_frame(name: str, frame: np.ndarray) -> No
 
 def test_clean_is_a_copy(frame: np.ndarray) -> None:
     assert np.array_equal(DEGRADATIONS["clean"](frame, np.random.default_rng(0)), frame)
+
+
+def test_grey_tight_is_the_tight_crop_in_grey(frame: np.ndarray) -> None:
+    out = DEGRADATIONS["grey_tight"](frame, np.random.default_rng(0), box=FACE_BOX)
+    crop = DEGRADATIONS["tight_crop"](frame, np.random.default_rng(0), box=FACE_BOX)
+    assert np.array_equal(out[..., 0], cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY))
+    assert np.array_equal(out[..., 0], out[..., 2])
 
 
 def test_grey_has_equal_channels_and_keeps_luminance(frame: np.ndarray) -> None:

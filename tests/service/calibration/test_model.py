@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from service.active import ViewScore, fuse
 from service.calibration import ConfidenceModel, FaceContext, load_model
 from service.calibration.fit import (
     Episode,
@@ -15,7 +16,6 @@ from service.calibration.fit import (
     fit_model,
     reliability,
 )
-from service.active import ViewScore, fuse
 from service.calibration.model import features
 
 FRONTAL = FaceContext(yaw=5.0, pitch=0.0, det_score=0.95, face_size=100.0)
@@ -116,7 +116,9 @@ def test_session_cut_rises_above_every_false_pooled_answer() -> None:
     pooled = fuse(
         [
             ViewScore.from_distances(
-                [("a", "a", d), ("b", "b", 1.3)], threshold=2.0, confidences=fitted.confidences([d, 1.3], FRONTAL)
+                [("a", "a", d), ("b", "b", 1.3)],
+                threshold=2.0,
+                confidences=fitted.confidences([d, 1.3], FRONTAL),
             )
             for d in (float(first), 0.55)
         ],
@@ -127,4 +129,6 @@ def test_session_cut_rises_above_every_false_pooled_answer() -> None:
     assert pooled is not None and pooled.confidence >= cut  # the guard is needed here
     assert fitted.session_min_confidence(far) > pooled.confidence
     # A right answer never raises it: with only the genuine episode it stays at the per-frame cut.
-    assert fit_model(events, version="t", yaw_edges=(40.0,), episodes=[right]).session_min_confidence(far) == cut
+    assert (
+        fit_model(events, version="t", yaw_edges=(40.0,), episodes=[right]).session_min_confidence(far) == cut
+    )
