@@ -18,7 +18,9 @@ pool all views per identity, so one lucky (or unlucky) frame weighs less:
   So one view gives exactly the static confidence; a view that looks unlike the person lowers its
   odds, one that looks like it raises them, and a stranger who happens to resemble someone in one view
   does not get a fresh chance with every move (the answer is NOT a maximum over views). α < 1 because
-  views of one face are correlated (fitted, see :mod:`service.calibration.fit`).
+  views of one face are correlated (a fixed 0.5, stored with the calibration model; the session
+  operating point, fitted on virtual-robot episodes, is what guards pooled answers: see
+  :mod:`service.calibration.fit`).
 
 Ties are broken by the other statistic and then by ``person_id`` so the result is deterministic.
 """

@@ -136,7 +136,8 @@ class ConfidenceModel:
         session_table: the same for a session's answer pooled over two or more views (same FARs;
             each entry at least ``far_table``'s).
         evidence_weight: α, how much each further view's log-likelihood ratio counts when a session
-            pools its views (1 = independent views; fitted below 1 because views of one face correlate).
+            pools its views (1 = independent views; 0.5 by choice, not fitted, because views of one
+            face correlate).
         prior: the share of events in which a listed person is right in the fit data (the base rate a
             likelihood ratio is taken against).
         version: free text naming the fit (data, date); reported by ``/v1/health`` callers and docs.
