@@ -80,7 +80,11 @@ def candidates_public(candidates: Sequence[Candidate], k: int) -> list[Candidate
 
 
 def operating_point_public(point: OperatingPoint) -> OperatingPointPublic:
-    return OperatingPointPublic(target_far=point.target_far, min_confidence=point.min_confidence)
+    return OperatingPointPublic(
+        target_far=point.target_far,
+        min_confidence=point.min_confidence,
+        session_min_confidence=point.session_min_confidence,
+    )
 
 
 def recognized_public(
