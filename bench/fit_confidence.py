@@ -18,22 +18,18 @@ import argparse
 import datetime as dt
 import logging
 import os
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from clients.datasets import DatasetImage, load_dataset  # noqa: E402
-from clients.evaluation.analysis import AnalysisCache  # noqa: E402
-from clients.evaluation.calibration import LabelledFace, build_episodes, build_events  # noqa: E402
-from clients.evaluation.degradations import DEGRADATIONS  # noqa: E402
-from clients.evaluation.plots import line_chart  # noqa: E402
-from service.calibration import DEFAULT_ASSET, FaceContext  # noqa: E402
-from service.calibration.fit import (  # noqa: E402
+from clients.datasets import DatasetImage, load_dataset
+from clients.evaluation.analysis import AnalysisCache
+from clients.evaluation.calibration import LabelledFace, build_episodes, build_events
+from clients.evaluation.degradations import DEGRADATIONS
+from clients.evaluation.plots import line_chart
+from service.calibration import DEFAULT_ASSET, FaceContext
+from service.calibration.fit import (
     Episode,
     Event,
     answer_confidences,
@@ -41,8 +37,11 @@ from service.calibration.fit import (  # noqa: E402
     fit_model,
     reliability,
 )
-from service.config import Settings  # noqa: E402
-from service.core import build_pipeline  # noqa: E402
+from service.config import Settings
+from service.core import build_pipeline
+
+# The repository root, for default output paths; the packages come from the installed project (make install).
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _faces(cache: AnalysisCache, images: Sequence[DatasetImage]) -> list[LabelledFace]:
