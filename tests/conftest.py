@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
@@ -86,6 +87,18 @@ def core(settings: Settings, pipeline: VisionPipeline) -> Iterator[Core]:
 def client(settings: Settings, core: Core) -> Iterator[TestClient]:
     with TestClient(create_app(settings, core=core)) as test_client:
         yield test_client
+
+
+@contextmanager
+def app_client(settings: Settings, pipeline: VisionPipeline) -> Iterator[tuple[TestClient, Core]]:
+    """An in-process app on ``settings`` (its own core, closed afterwards) for tests whose settings differ
+    from the ``settings`` fixture's."""
+    built = build_core(settings, pipeline=pipeline)
+    try:
+        with TestClient(create_app(settings, core=built)) as test_client:
+            yield test_client, built
+    finally:
+        built.close()
 
 
 @pytest.fixture(scope="session")

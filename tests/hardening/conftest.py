@@ -13,7 +13,7 @@ from service.app import create_app
 from service.config import Settings
 from service.core import Core
 from service.vision.pipeline import VisionPipeline
-from tests.conftest import fixture_image
+from tests.conftest import app_client, fixture_image
 
 #: One front-facing frame per fixture person (Pointing'04 series 1, yaw 0, pitch 0).
 FRONT_FACES = ("person01146+0+0.jpg", "person02146+0+0.jpg", "person03146+0+0.jpg")
@@ -89,7 +89,6 @@ def backend_api(
     gallery_url: str, tmp_path: Path, model_cache: Path, pipeline: VisionPipeline
 ) -> Iterator[TestClient]:
     """The API over the ``gallery_url`` backend (parametrize ``gallery_url`` indirectly)."""
-    from service.core import build_core
 
     settings = Settings(
         data_dir=tmp_path / "data",
@@ -98,12 +97,8 @@ def backend_api(
         max_upload_bytes=MAX_UPLOAD_BYTES,
         gallery_url=gallery_url,
     )
-    core = build_core(settings, pipeline=pipeline)
-    try:
-        with TestClient(create_app(settings, core=core)) as test_client:
-            yield test_client
-    finally:
-        core.close()
+    with app_client(settings, pipeline) as (test_client, _):
+        yield test_client
 
 
 SESSION_BACKENDS = [

@@ -9,7 +9,6 @@ the in-process store and on Redis, where the replay must work from another repli
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +38,7 @@ def auth(key_id: str) -> dict[str, str]:
 
 
 @pytest.fixture
-def keyed_settings(tmp_path: Path, model_cache: Path, sessions_url: tuple[str | None, str]) -> Settings:
+def settings(tmp_path: Path, model_cache: Path, sessions_url: tuple[str | None, str]) -> Settings:
     url, prefix = sessions_url
     lines = [
         hash_key_line(key_id=k, role="operator" if k == "operator" else "robot", key=v)
@@ -57,24 +56,17 @@ def keyed_settings(tmp_path: Path, model_cache: Path, sessions_url: tuple[str | 
 
 
 @pytest.fixture
-def keyed_core(keyed_settings: Settings, pipeline: VisionPipeline) -> Iterator[Core]:
-    core = build_core(keyed_settings, pipeline=pipeline)
-    yield core
-    core.close()
-
-
-@pytest.fixture
-def keyed(keyed_settings: Settings, keyed_core: Core) -> Iterator[TestClient]:
-    with TestClient(create_app(keyed_settings, core=keyed_core)) as client:
-        person = client.post("/v1/persons", json={"name": "person02"}, headers=auth("operator"))
-        assert person.status_code == 201, person.text
-        face = client.post(
-            f"/v1/persons/{person.json()['id']}/faces",
-            files=_frame("person02146+0+0.jpg"),
-            headers=auth("operator"),
-        )
-        assert face.status_code == 201, face.text
-        yield client
+def keyed(client: TestClient) -> TestClient:
+    """tests/conftest.py's app on these keyed settings, with person02 enrolled."""
+    person = client.post("/v1/persons", json={"name": "person02"}, headers=auth("operator"))
+    assert person.status_code == 201, person.text
+    face = client.post(
+        f"/v1/persons/{person.json()['id']}/faces",
+        files=_frame("person02146+0+0.jpg"),
+        headers=auth("operator"),
+    )
+    assert face.status_code == 201, face.text
+    return client
 
 
 # A session that does not settle on its first frame (the calibrated stop rule would answer a frontal
@@ -180,11 +172,9 @@ class _LosesAnswers:
 
 
 @pytest.mark.parametrize("sessions_url", SESSION_BACKENDS, indirect=True)
-def test_a_frame_whose_answer_was_lost_to_a_503_is_not_counted_twice(
-    keyed: TestClient, keyed_core: Core
-) -> None:
-    flaky = _LosesAnswers(keyed_core.sessions)
-    keyed_core.sessions = flaky
+def test_a_frame_whose_answer_was_lost_to_a_503_is_not_counted_twice(keyed: TestClient, core: Core) -> None:
+    flaky = _LosesAnswers(core.sessions)
+    core.sessions = flaky
     sid = _move(keyed, "robot-a", FRAMES[0], seq=1).json()["session_id"]
     flaky.lose_next = True
     lost = _move(keyed, "robot-a", FRAMES[1], session_id=sid, seq=2, moved_deg=15)
@@ -198,15 +188,15 @@ def test_a_frame_whose_answer_was_lost_to_a_503_is_not_counted_twice(
 @pytest.mark.redis
 @pytest.mark.parametrize("sessions_url", ["redis"], indirect=True)
 def test_another_replica_sharing_redis_replays_the_frame(
-    keyed: TestClient, keyed_settings: Settings, pipeline: VisionPipeline
+    keyed: TestClient, settings: Settings, pipeline: VisionPipeline
 ) -> None:
     first = _move(keyed, "robot-a", FRAMES[0], seq=1)
     sid = first.json()["session_id"]
     other_core = build_core(
-        keyed_settings.model_copy(update={"data_dir": keyed_settings.data_dir / "b"}), pipeline=pipeline
+        settings.model_copy(update={"data_dir": settings.data_dir / "b"}), pipeline=pipeline
     )
     try:
-        with TestClient(create_app(keyed_settings, core=other_core)) as other:
+        with TestClient(create_app(settings, core=other_core)) as other:
             again = _move(other, "robot-a", FRAMES[0], session_id=sid, seq=1)
             assert again.status_code == 200 and again.headers["idempotent-replay"] == "true"
             assert again.json() == first.json()

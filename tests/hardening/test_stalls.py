@@ -15,11 +15,9 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
-from service.app import create_app
 from service.config import Settings
-from service.core import build_core
 from service.vision.pipeline import VisionPipeline
-from tests.conftest import fixture_image
+from tests.conftest import app_client, fixture_image
 from tests.hardening.backends import PrivateServer, private_postgres, private_redis, stopped
 
 GALLERY_TIMEOUT_S = 1.0
@@ -66,12 +64,8 @@ def stalling_api(
         sessions_timeout_s=SESSIONS_TIMEOUT_S,
         readiness_budget_s=0.5,
     )
-    core = build_core(settings, pipeline=pipeline)
-    try:
-        with TestClient(create_app(settings, core=core)) as client:
-            yield client
-    finally:
-        core.close()
+    with app_client(settings, pipeline) as (client, _):
+        yield client
 
 
 def _timed(call: object) -> tuple[object, float]:

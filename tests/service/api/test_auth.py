@@ -11,9 +11,9 @@ from pydantic import ValidationError
 from service.app import create_app
 from service.auth import KeyRing, Role, generate_key, hash_key_line
 from service.config import Settings
-from service.core import Core, build_core
+from service.core import build_core
 from service.vision.pipeline import VisionPipeline
-from tests.conftest import fixture_image
+from tests.conftest import app_client, fixture_image
 
 KEYS = {role: generate_key() for role in ("robot", "operator", "admin")}
 LINES = [hash_key_line(key_id=f"{role}-1", role=role, key=key) for role, key in KEYS.items()]
@@ -53,10 +53,8 @@ def keyed(tmp_path, model_cache, pipeline: VisionPipeline) -> Iterator[TestClien
     settings = Settings(
         data_dir=tmp_path / "d", model_cache_dir=model_cache, threads=1, api_keys=LINES, host="0.0.0.0"
     )
-    core: Core = build_core(settings, pipeline=pipeline)
-    with TestClient(create_app(settings, core=core)) as client:
+    with app_client(settings, pipeline) as (client, _):
         yield client
-    core.close()
 
 
 @pytest.mark.parametrize(

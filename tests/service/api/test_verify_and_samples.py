@@ -6,7 +6,7 @@ import base64
 
 from fastapi.testclient import TestClient
 
-from tests.conftest import fixture_image
+from tests.conftest import app_client, fixture_image
 
 P1 = fixture_image("person01146+0+0.jpg").read_bytes()
 P1_TURNED = fixture_image("person01244+0-30.jpg").read_bytes()
@@ -100,19 +100,12 @@ def test_sample_image_is_served_as_enrolled(client: TestClient) -> None:
 
 
 def test_sample_image_absent_when_images_are_not_kept(settings, pipeline) -> None:  # type: ignore[no-untyped-def]
-    from service.app import create_app
-    from service.core import build_core
-
     lean = settings.model_copy(update={"store_face_images": False})
-    core = build_core(lean, pipeline=pipeline)
-    try:
-        with TestClient(create_app(lean, core=core)) as client:
-            person = _person(client, "person01", P1)
-            face = client.get(f"/v1/persons/{person}/faces").json()["items"][0]
-            response = client.get(f"/v1/persons/{person}/faces/{face['id']}/image")
-            assert response.status_code == 404 and response.json()["error"]["detail"]["has_image"] is False
-    finally:
-        core.close()
+    with app_client(lean, pipeline) as (client, _):
+        person = _person(client, "person01", P1)
+        face = client.get(f"/v1/persons/{person}/faces").json()["items"][0]
+        response = client.get(f"/v1/persons/{person}/faces/{face['id']}/image")
+        assert response.status_code == 404 and response.json()["error"]["detail"]["has_image"] is False
 
 
 def test_same_image_twice_is_409_with_the_existing_sample(client: TestClient) -> None:
