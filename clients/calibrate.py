@@ -1,12 +1,15 @@
-"""Refit the confidence model, and report the distance threshold, on an operator's labelled folder.
+"""Refit the open-set model, and report the distance threshold, on an operator's labelled folder.
 
-``activeface calibrate DIR`` analyses the largest face of every image in ``DIR/<person>/<image>`` with
-the service's pipeline and
+``activeface calibrate DIR [--background DIR2]`` analyses the largest face of every image in
+``DIR/<person>/<image>`` with the service's pipeline and
 
-* refits the calibrated confidence model (:mod:`service.calibration`) on open-set events drawn from the
-  folder (:func:`clients.evaluation.calibration.build_events`: random halves of the people enrolled,
-  every face queried), keeping the shipped model's weights for poses the folder does not cover, and
-  writes it to ``--out`` (set ``ACTIVEFACE_CONFIDENCE_MODEL_PATH`` to it);
+* refits the open-set model (:mod:`service.calibration`) with the shipped procedure
+  (:func:`service.calibration.fit.fit_model`) on galleries drawn from the folder
+  (:mod:`clients.evaluation.openset`: half of the people who have two or more photos enrolled, up to
+  three photos each, every other photo queried, so the rest are strangers). The cohort background is
+  ``--background`` (a folder of other people's photos, e.g. the site's visitors) when given, otherwise
+  the shipped model's; the session table stays the shipped model's (a folder has no views to move
+  between). It writes the model to ``--out`` (set ``ACTIVEFACE_CONFIDENCE_MODEL_PATH`` to it);
 * reports the L2 distance threshold from all same-person (genuine) and different-person (impostor)
   pairs: the one maximising balanced accuracy or, with ``--target-far``, the largest whose false-accept
   rate stays at or below the target (``ACTIVEFACE_RECOGNITION_THRESHOLD``, the FRC's scale).
@@ -16,28 +19,15 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
-from pathlib import Path
 
-import cv2
 import numpy as np
 
-from clients.evaluation.calibration import LabelledFace, build_events
-from service.active import DetectedFace, select_target
+from clients.evaluation.face_table import FaceTable
+from clients.evaluation.openset import draw_events, photo_split
 from service.calibration import ConfidenceModel
-from service.calibration.fit import fit_model
-from service.recognition import face_context
-from service.vision.pipeline import VisionPipeline
+from service.calibration.fit import Background, Event, background_statistics, fit_model
 
-__all__ = [
-    "Calibration",
-    "choose_threshold",
-    "embed_folder",
-    "labelled_faces",
-    "pair_distances",
-    "refit_model",
-]
-
-IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".webp"})
+__all__ = ["Calibration", "choose_threshold", "pair_distances", "refit_model"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,44 +41,32 @@ class Calibration:
     impostor_pairs: int
 
 
-def labelled_faces(pipeline: VisionPipeline, root: Path) -> tuple[list[LabelledFace], list[Path]]:
-    """The subject's face (the service's first-frame rule) of every image under ``root/<label>/``,
-    and the images without a face."""
-    faces_out: list[LabelledFace] = []
-    skipped: list[Path] = []
-    for folder in sorted(p for p in root.iterdir() if p.is_dir()):
-        for path in sorted(folder.iterdir()):
-            if path.suffix.lower() not in IMAGE_SUFFIXES:
-                continue
-            image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-            faces = pipeline.analyze(image).faces if image is not None else ()
-            index = select_target([DetectedFace(box=f.detection.box, embedding=f.embedding) for f in faces])
-            if index is None:
-                skipped.append(path)
-                continue
-            face = faces[index]
-            faces_out.append(LabelledFace(folder.name, face.embedding, face_context(face), str(path)))
-    return faces_out, skipped
-
-
-def embed_folder(pipeline: VisionPipeline, root: Path) -> tuple[np.ndarray, list[str], list[Path]]:
-    """Embed the subject's face of every image under ``root/<label>/``; images with no face are skipped."""
-    faces, skipped = labelled_faces(pipeline, root)
-    dim = pipeline.embedder.dim
-    vectors = np.stack([f.embedding for f in faces]) if faces else np.zeros((0, dim), np.float32)
-    return vectors, [f.identity for f in faces], skipped
-
-
-def refit_model(faces: list[LabelledFace], *, version: str, base: ConfidenceModel) -> ConfidenceModel:
-    """The confidence model refitted on ``faces`` (see the module docstring)."""
-    events = build_events(faces, faces)
-    people = len({f.identity for f in faces})
+def refit_model(
+    table: FaceTable, *, version: str, base: ConfidenceModel, background: FaceTable | None = None
+) -> ConfidenceModel:
+    """The open-set model refitted on an operator's ``table`` (see the module docstring)."""
+    split = photo_split(table)
+    eligible = len(np.intersect1d(np.unique(table.identities[split.enrol]), np.unique(table.identities[split.query])))
+    if eligible < 3:
+        raise ValueError(
+            f"{eligible} people have two or more photos with a face; the refit needs at least 3 "
+            "(some enrolled, some strangers)"
+        )
+    size = max(2, eligible // 2)
+    events: list[Event] = draw_events(table, table, split, size=size, rounds=8, seed=0)[0]
+    people = len(np.unique(table.identities))
+    if background is not None:
+        stats: Background = background_statistics(background.embeddings, background.identities.tolist())
+    else:
+        stats = (np.asarray(base.background_mean), np.asarray(base.background_cov))
     return fit_model(
         events,
+        background=stats,
         version=version,
-        fitted_on=f"{len(faces)} labelled faces of {people} people (operator folder)",
-        yaw_edges=base.yaw_edges,
+        fitted_on=f"{len(table)} labelled faces of {people} people (operator folder)"
+        + (f"; background: {len(background)} faces" if background is not None else ""),
         evidence_weight=base.evidence_weight,
+        prior=base.prior,
         fallback=base,
     )
 

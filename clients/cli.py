@@ -2,7 +2,7 @@
 
     activeface serve [--host 127.0.0.1] [--port 8080]
     activeface new-key --id robot-7 --role robot                         key, then its config line
-    activeface calibrate DIR [--target-far 0.001] [--out confidence.json]
+    activeface calibrate DIR [--background DIR] [--target-far 0.001] [--out confidence.json]
     activeface reembed
     activeface augment [--progress-every 50]                           offline: add synthetic samples
     activeface eval [--dataset pointing04] [--protocol a] [--out out/eval]
@@ -61,28 +61,27 @@ def _cmd_new_key(args: argparse.Namespace) -> int:
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     import datetime as dt
 
-    import numpy as np
-
-    from clients.calibrate import choose_threshold, labelled_faces, pair_distances, refit_model
+    from clients.calibrate import choose_threshold, pair_distances, refit_model
+    from clients.evaluation.face_table import folder_table
     from service.calibration import load_model
     from service.core import build_pipeline
 
     settings = get_settings()
     pipeline = build_pipeline(settings)
-    faces, skipped = labelled_faces(pipeline, Path(args.folder))
-    labels = [f.identity for f in faces]
-    vectors = np.stack([f.embedding for f in faces]) if faces else np.zeros((0, pipeline.embedder.dim))
-    genuine, impostor = pair_distances(vectors, labels)
+    table, skipped = folder_table(pipeline, Path(args.folder))
+    genuine, impostor = pair_distances(table.embeddings, table.identities.tolist())
     result = choose_threshold(genuine, impostor, target_far=args.target_far)
+    background = folder_table(pipeline, Path(args.background))[0] if args.background else None
     model = refit_model(
-        faces,
+        table,
         version=f"operator-{dt.date.today().isoformat()}",
         base=load_model(settings.confidence_model_path),
+        background=background,
     )
     out = Path(args.out) if args.out else settings.data_dir / "confidence.json"
     model.save(out)
     report = {
-        "images": len(labels),
+        "images": table.images,
         "skipped_no_face": [str(p) for p in skipped],
         "threshold": round(result.threshold, 4),
         "tar": round(result.tar, 4),
@@ -455,6 +454,11 @@ def build_parser() -> argparse.ArgumentParser:
         "calibrate", help="refit the confidence model (and report the threshold) on a labelled folder"
     )
     calibrate.add_argument("folder", help="DIR/<person>/<images>")
+    calibrate.add_argument(
+        "--background",
+        default=None,
+        help="DIR/<person>/<images> of other people (the site's usual strangers): the cohort background",
+    )
     calibrate.add_argument("--target-far", type=float, default=None, help="max false-accept rate")
     calibrate.add_argument(
         "--out", default=None, help="where to write the refitted model (default <data_dir>/confidence.json)"

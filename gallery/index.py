@@ -33,7 +33,8 @@ import shutil
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -141,6 +142,11 @@ class FaceIndex:
         self._state = self._empty_state(self._config.kind_for(0))
         # Bumped by every change; save() records it so a caller can tell whether a snapshot is stale.
         self._version = 0
+        # (state, version) -> live faces per person; recounted only after a change.
+        self._faces_per_person: tuple[int, int, dict[str, int]] = (-1, -1, {})
+        self._cohort: tuple[int, int, int, npt.NDArray[np.float32], list[str]] = (
+            -1, -1, 0, np.zeros((0, dim), np.float32), []
+        )
 
     @property
     def dim(self) -> int:
@@ -165,6 +171,36 @@ class FaceIndex:
     def __len__(self) -> int:
         with self._lock:
             return len(self._state.label_of)
+
+    def cohort_sample(self, size: int) -> tuple[npt.NDArray[np.float32], list[str]]:
+        """Up to ``size`` indexed faces drawn at random (vectors and their persons): the deployment's
+        own impostors, against which the open-set model normalises every face's similarities. Drawn
+        once per change, reproducibly (the same gallery built the same way gives the same sample)."""
+        with self._lock:
+            state, version = self._state, self._version
+            if self._cohort[:3] != (id(state), version, size):
+                labels = list(state.label_of.values())
+                if len(labels) > size:
+                    rng = np.random.default_rng(len(labels))
+                    labels = [labels[i] for i in sorted(rng.choice(len(labels), size=size, replace=False))]
+                vectors = (
+                    np.stack([np.asarray(state.index.reconstruct(int(label)), np.float32) for label in labels])
+                    if labels
+                    else np.zeros((0, self._dim), np.float32)
+                )
+                self._cohort = (id(state), version, size, vectors, [state.person_of[label] for label in labels])
+            return self._cohort[3], self._cohort[4]
+
+    def faces_per_person(self) -> Mapping[str, int]:
+        """Indexed faces of each person with any: what the open-set posterior weighs a stranger
+        against (how many persons, and how many chances each had to match). Counted once per change
+        (a pass over the labels), not per search; do not modify the mapping."""
+        with self._lock:
+            state, version = self._state, self._version
+            if self._faces_per_person[:2] != (id(state), version):
+                counts = Counter(state.person_of[label] for label in state.label_of.values())
+                self._faces_per_person = (id(state), version, dict(counts))
+            return self._faces_per_person[2]
 
     def __contains__(self, face_id: object) -> bool:
         with self._lock:

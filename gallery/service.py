@@ -502,6 +502,14 @@ class Gallery:
         """Faces searchable right now (the in-memory index; reads no backend, so it works in an outage)."""
         return len(self._index)
 
+    def cohort_sample(self, size: int) -> tuple[npt.NDArray[np.float32], list[str]]:
+        """Up to ``size`` random searchable faces and their persons (see :meth:`FaceIndex.cohort_sample`)."""
+        return self._index.cohort_sample(size)
+
+    def faces_per_person(self) -> Mapping[str, int]:
+        """Searchable faces of each person that has any (the in-memory index; reads no backend)."""
+        return self._index.faces_per_person()
+
     @property
     def index_kind(self) -> str:
         """Which index answers searches now: ``"exact"`` or ``"hnsw"`` (see :class:`IndexConfig`)."""

@@ -68,7 +68,7 @@ def calibrated_options(recognizer: Recognizer) -> dict[str, Any]:
         "min_confidence": recognizer.operating_point.min_confidence,
         "session_min_confidence": recognizer.operating_point.session_min_confidence,
         "evidence_weight": recognizer.model.evidence_weight,
-        "prior": recognizer.model.prior,
+        "prior": recognizer.person_prior(),
     }
 
 

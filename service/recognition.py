@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
@@ -48,6 +48,10 @@ __all__ = [
 #: Persons scored per face at least: the margin feature needs the runner-up, and session fusion
 #: compares the listed persons across views (sessions keep this many per view).
 SCORED_PERSONS = 5
+#: Enrolled faces each face is compared with for its cohort (the deployment's own impostors; see
+#: :meth:`service.calibration.ConfidenceModel.cohort`): a fixed random sample, redrawn when the gallery
+#: changes, so a search stays as cheap at a million faces as at a hundred.
+COHORT_FACES = 512
 #: The most candidates a response may list (``k``).
 MAX_CANDIDATES = 20
 #: Candidates listed when the client does not say.
@@ -56,6 +60,10 @@ DEFAULT_CANDIDATES = 3
 
 class Searchable(Protocol):
     def search_persons(self, *, embeddings: np.ndarray, k: int = 1) -> list[list[Match]]: ...
+
+    def faces_per_person(self) -> Mapping[str, int]: ...
+
+    def cohort_sample(self, size: int) -> tuple[np.ndarray, list[str]]: ...
 
 
 def face_side(box: tuple[float, float, float, float]) -> float:
@@ -70,13 +78,23 @@ def face_context(face: AnalyzedFace) -> FaceContext:
         pitch=face.pose.pitch,
         det_score=float(face.detection.score),
         face_size=face_side(face.detection.box),
+        quality=face.quality,
+        embedding=face.embedding,
     )
 
 
-def view_context(source: FaceContext, pose: Pose) -> FaceContext:
-    """The context of a view synthesized from a face: the rendered face's estimated pose, and the
-    source face's detector score and size (a rendered view is never detected on its own)."""
-    return FaceContext(yaw=pose.yaw, pitch=pose.pitch, det_score=source.det_score, face_size=source.face_size)
+def view_context(source: FaceContext, pose: Pose, embedding: np.ndarray | None = None) -> FaceContext:
+    """The context of a view synthesized from a face: the rendered face's estimated pose and embedding,
+    and the source face's detector score, size and quality (a rendered view is never detected on its
+    own, and its crop is only as good as the frame it was rendered from)."""
+    return FaceContext(
+        yaw=pose.yaw,
+        pitch=pose.pitch,
+        det_score=source.det_score,
+        face_size=source.face_size,
+        quality=source.quality,
+        embedding=embedding,
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,6 +122,18 @@ class RecognizedFace:
 class RecognitionResult:
     faces: tuple[RecognizedFace, ...]
     timings_ms: dict[str, float]
+
+
+def _gallery_cohort(
+    similarities: np.ndarray, owners: np.ndarray, nearest: str | None
+) -> tuple[float, float, int] | None:
+    """``(mean, variance, persons)`` of a face's similarities to the cohort sample, the faces of its
+    nearest person left out (it may be the face's own identity, which is no impostor)."""
+    keep = owners != nearest if nearest is not None else np.ones(len(owners), dtype=bool)
+    if not keep.any():
+        return None
+    sims = similarities[keep]
+    return float(sims.mean()), float(sims.var()), len(set(owners[keep].tolist()))
 
 
 class Recognizer:
@@ -172,8 +202,13 @@ class Recognizer:
         rows = self.gallery.search_persons(
             embeddings=np.asarray(embeddings, dtype=np.float32), k=max(k, SCORED_PERSONS)
         )
+        counts = self.gallery.faces_per_person()
+        enrolled = len(counts)
+        cohort_vectors, cohort_persons = self.gallery.cohort_sample(COHORT_FACES)
+        cohort_sims = np.asarray(embeddings, dtype=np.float64) @ cohort_vectors.T.astype(np.float64)
+        owners = np.asarray(cohort_persons, dtype=object)
         out = []
-        for matches, ctx in zip(rows, contexts, strict=True):
+        for row, (matches, ctx) in enumerate(zip(rows, contexts, strict=True)):
             # A match on a synthetic sample (a rendered view, pose-augmented enrollment) is weaker
             # evidence: it counts synthetic_penalty further away, for FRC and confidence alike. Each
             # person's best match is known, not its best real one, so a person whose photo is within the
@@ -185,9 +220,28 @@ class Recognizer:
                 ),
                 key=lambda row: row[2],
             )
-            confidences = self.model.confidences([d for _, _, d in scored], ctx) if scored else []
+            ctx = replace(
+                ctx,
+                embedding=np.asarray(embeddings[row], dtype=np.float32),
+                gallery_cohort=_gallery_cohort(cohort_sims[row], owners, scored[0][0] if scored else None),
+            )
+            confidences = (
+                self.model.confidences(
+                    [d for _, _, d in scored],
+                    ctx,
+                    enrolled=enrolled,
+                    samples=[counts.get(pid, 1) for pid, _, _ in scored],
+                )
+                if scored
+                else []
+            )
             out.append(ViewScore.from_distances(scored, threshold=self.threshold, confidences=confidences))
         return out
+
+    def person_prior(self) -> float:
+        """The prior of one enrolled person against "nobody" in the gallery as it is now (what a
+        session's evidence fusion weighs each view against)."""
+        return self.model.person_prior(len(self.gallery.faces_per_person()))
 
     def named(self, score: ViewScore) -> Identity | None:
         """The identity ``score`` names at the operating point, None when it names nobody."""
@@ -213,8 +267,8 @@ class Recognizer:
         embeddings = self.pipeline.embed_views(views)
         ctx = face_context(source)
         contexts = [
-            view_context(ctx, self.pipeline.pose.infer(lms, (img.shape[1], img.shape[0])))
-            for img, lms in views
+            view_context(ctx, self.pipeline.pose.infer(lms, (img.shape[1], img.shape[0])), emb)
+            for (img, lms), emb in zip(views, embeddings, strict=True)
         ]
         return self.score(embeddings, contexts)
 

@@ -94,7 +94,7 @@ def verify(
         best = int(np.argmin(distances))
         distance, face_id = distances[best], samples[best].id
     frc = frc_from_distance(distance, threshold)
-    confidence = core.recognizer.model.confidences([distance], face_context(face))[0]
+    confidence = core.recognizer.model.confidences([distance], face_context(face), enrolled=1)[0]
     return Verification(
         face=face,
         faces_in_image=count,

@@ -45,12 +45,13 @@ __all__ = [
     "ViewRecord",
     "labelled_box",
     "record_context",
+    "vision_key",
 ]
 
 logger = logging.getLogger(__name__)
 
 #: Bump when the file layout or what a record means changes.
-CACHE_VERSION = 3
+CACHE_VERSION = 4
 
 _VISION_DIR = Path(__file__).resolve().parents[2] / "service" / "vision"
 _DEGRADATIONS_FILE = Path(__file__).resolve().parent / "degradations.py"
@@ -81,8 +82,9 @@ class ViewRecord:
 
     ``found`` is False when the real frame shows no face, or the synthesizer refused the view; the other
     fields are then zeros. ``pose`` is the estimated head pose (for a synthesized view: estimated from
-    the rendered landmarks). ``det_score`` and ``face_size`` (box side √(w·h), px) are the detection's;
-    a synthesized view keeps its source face's, as the service scores it.
+    the rendered landmarks). ``det_score``, ``face_size`` (box side √(w·h), px) and ``quality`` (the
+    embedding's raw norm) are the real face's; a synthesized view keeps its source face's, as the
+    service scores it.
     """
 
     found: bool
@@ -91,6 +93,7 @@ class ViewRecord:
     landmarks: npt.NDArray[np.float32]
     det_score: float = 0.0
     face_size: float = 0.0
+    quality: float = 0.0
 
     @property
     def yaw(self) -> float:
@@ -111,7 +114,11 @@ def record_context(record: ViewRecord) -> FaceContext:
     """What the service's confidence model reads about the face of ``record`` (for a synthesized view
     this equals :func:`service.recognition.view_context` of its source, which the record copies)."""
     return FaceContext(
-        yaw=record.pose.yaw, pitch=record.pose.pitch, det_score=record.det_score, face_size=record.face_size
+        yaw=record.pose.yaw,
+        pitch=record.pose.pitch,
+        det_score=record.det_score,
+        face_size=record.face_size,
+        quality=record.quality,
     )
 
 
@@ -137,6 +144,20 @@ def _file_digest(paths: Iterable[Path]) -> str:
 def vision_code_digest() -> str:
     """Digest of every file under ``service/vision`` (code and assets): results depend on all of them."""
     return _file_digest(p for p in _VISION_DIR.rglob("*") if p.is_file() and "__pycache__" not in p.parts)
+
+
+def vision_key(pipeline: VisionPipeline, degradation: str) -> str:
+    """Everything a face's analysis under ``degradation`` depends on: the embedder, the detector's
+    settings, the vision code and assets, and the degradation's code."""
+    det = pipeline.detector
+    return "|".join(
+        (
+            pipeline.embedder.fingerprint,
+            f"{det.score_threshold}|{det.fallback_threshold}|{det.max_side}|{det.min_face_size}",
+            vision_code_digest(),
+            f"degradation={degradation}|{_file_digest([_DEGRADATIONS_FILE])}",
+        )
+    )
 
 
 class AnalysisCache:
@@ -204,15 +225,11 @@ class AnalysisCache:
         degradation: str = "clean",
     ) -> str:
         """File name identifying everything the records depend on."""
-        det = pipeline.detector
         parts = (
             f"v{CACHE_VERSION}",
-            pipeline.embedder.fingerprint,
-            f"{det.score_threshold}|{det.fallback_threshold}|{det.max_side}|{det.min_face_size}",
             f"scale={scale}",
             f"synth={synthesizer}",
-            vision_code_digest(),
-            f"degradation={degradation}|{_file_digest([_DEGRADATIONS_FILE])}",
+            vision_key(pipeline, degradation),
         )
         digest = hashlib.sha256("|".join(parts).encode()).hexdigest()[:12]
         tag = "" if degradation == "clean" else f"-{degradation}"
@@ -283,6 +300,7 @@ class AnalysisCache:
                 landmarks=np.asarray(face.detection.landmarks, np.float32),
                 det_score=float(face.detection.score),
                 face_size=face_side(face.detection.box),
+                quality=face.quality,
             )
         else:
             real = known
@@ -312,6 +330,7 @@ class AnalysisCache:
                         landmarks=lms,
                         det_score=real.det_score,
                         face_size=real.face_size,
+                        quality=real.quality,
                     )
         for d in deltas:
             synth.setdefault(d, self._empty())
@@ -430,8 +449,8 @@ class AnalysisCache:
                 [(r.pose.yaw, r.pose.pitch, r.pose.roll) for r in records], np.float64
             ).reshape(-1, 3)
             arrays[f"{prefix}_det"] = np.array(
-                [(r.det_score, r.face_size) for r in records], np.float64
-            ).reshape(-1, 2)
+                [(r.det_score, r.face_size, r.quality) for r in records], np.float64
+            ).reshape(-1, 3)
             arrays[f"{prefix}_lms"] = (
                 np.stack([r.landmarks for r in records]) if records else np.zeros((0, 5, 2), np.float32)
             )
@@ -465,6 +484,7 @@ class AnalysisCache:
                         landmarks=lms[i].astype(np.float32),
                         det_score=float(det[i, 0]),
                         face_size=float(det[i, 1]),
+                        quality=float(det[i, 2]),
                     )
                     if deltas is None:
                         self._real[str(key)] = record

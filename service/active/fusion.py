@@ -9,18 +9,20 @@ pool all views per identity, so one lucky (or unlucky) frame weighs less:
 * ``"sum_similarity"``: the highest sum of FRCs wins; a view where the identity is missing adds 0.
   Unlike a mean distance, a very bad view cannot outweigh good ones, since FRC is clamped at 0.
 
-* ``"evidence"`` (the service's default): calibrated evidence pooled per person with the stranger kept
-  explicit. Each candidate's ``confidence`` c is P(this person | view); its log-odds against the base
-  rate π (``prior``) is the view's log-likelihood ratio for "this person" versus "anyone else or a
-  stranger". A person's session log-odds is its best view's log-odds plus ``weight`` (α ≤ 1) times the
-  other views' log-likelihood ratios. A view that does not list the person charges it that view's
-  lowest listed confidence (an upper bound of the truth: the person is not even among the nearest).
-  So one view gives exactly the static confidence; a view that looks unlike the person lowers its
-  odds, one that looks like it raises them, and a stranger who happens to resemble someone in one view
-  does not get a fresh chance with every move (the answer is NOT a maximum over views). α < 1 because
-  views of one face are correlated (a fixed 0.5, stored with the calibration model; the session
-  operating point, fitted on virtual-robot episodes, is what guards pooled answers: see
-  :mod:`service.calibration.fit`).
+* ``"evidence"`` (the service's default): the calibrated posterior pooled over views, with the stranger
+  kept explicit (:mod:`service.calibration.model`). In each view, a listed candidate's confidence c_i is
+  P(this person | view) and P(nobody | view) is c_0 = 1 − Σ c; the ratio c_i / c_0 is that view's
+  likelihood ratio LR_i for "this person" against "nobody", divided by the prior odds S of "nobody"
+  against one person (``prior`` is 1 / (1 + S)). A person's pooled log ratio is its best view's
+  ``log(c_i / c_0)`` plus ``weight`` (α ≤ 1) times the other views' log LR; the pooled posterior
+  normalises the ratios of every person seen, and "nobody", to 1. A view that does not list the person
+  charges it that view's lowest listed ratio (an upper bound of the truth: the person is not even
+  among the nearest). So one view gives exactly its own confidences; a view that looks unlike the
+  person lowers it, one that looks like it raises it; a near-tie stays split between the persons; and a
+  stranger who happens to resemble someone in one view does not get a fresh chance with every move
+  (the answer is NOT a maximum over views). α < 1 because views of one face are correlated (a fixed
+  0.5; the session operating point, fitted on virtual-robot episodes, is what guards pooled answers:
+  see :mod:`service.calibration.fit`).
 
 Ties are broken by the other statistic and then by ``person_id`` so the result is deterministic.
 """
@@ -29,7 +31,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from service.active.config import Fusion
 from service.active.observation import Candidate, Identity, ViewScore
@@ -44,7 +46,10 @@ class Fused:
     over the views, ``view`` the index (in the sequence given to :func:`fuse`) of the view where the
     identity scored best, ``confidence`` the calibrated probability that the identity is right
     (``evidence``: pooled; ``max``: that view's; pooling FRC rules: the mean over views), and
-    ``ranking`` every person's fused score, best first (``frc``/``confidence`` as above).
+    ``ranking`` every person's fused score, best first (``frc``/``confidence`` as above), and
+    ``evidence`` the log-likelihood ratio of the identity against "nobody" (``evidence``: pooled over
+    the views; otherwise read off ``confidence`` against ``prior``): the stop rule's measure of how
+    strongly the views speak against everyone enrolled, whatever the gallery's size.
 
     Usage: ``fused = fuse([v.score for v in state.views], "sum_similarity")``.
     """
@@ -55,45 +60,45 @@ class Fused:
     view: int
     confidence: float = 0.0
     ranking: tuple[Candidate, ...] = ()
-
-
-def _logit(p: float) -> float:
-    p = min(1.0 - 1e-9, max(1e-9, p))
-    return math.log(p / (1.0 - p))
-
-
-def _sigmoid(z: float) -> float:
-    return 1.0 / (1.0 + math.exp(-max(-60.0, min(60.0, z))))
+    evidence: float = 0.0
 
 
 def _evidence(scored: list[tuple[int, ViewScore]], weight: float, prior: float) -> Fused:
-    base = _logit(prior)
+    log_s = math.log((1.0 - prior) / prior)  # prior odds of "nobody" against one person
     names: dict[str, str] = {}
     for _, view in scored:
         for c in view.candidates:
             names.setdefault(c.person_id, c.name)
-    rows: list[tuple[float, float, float, int, str]] = []  # (log-odds, frc, distance, view, pid)
+    # Per view: log(c_i / c_0) of each listed person, and the floor charged to an unlisted one.
+    ratios: list[tuple[int, dict[str, Candidate], dict[str, float], float]] = []
+    for index, view in scored:
+        nobody = max(1e-12, 1.0 - sum(c.confidence for c in view.candidates))
+        logs = {c.person_id: math.log(max(c.confidence, 1e-12) / nobody) for c in view.candidates}
+        ratios.append((index, {c.person_id: c for c in view.candidates}, logs, min(logs.values())))
+    rows: list[tuple[float, float, float, int, str]] = []  # (log ratio, frc, distance, view, pid)
     for pid in names:
-        per_view: list[tuple[float, float, float, int]] = []  # (logit c, frc, distance, view)
-        for index, view in scored:
-            cand = next((c for c in view.candidates if c.person_id == pid), None)
+        per_view: list[tuple[float, float, float, int]] = []  # (log c_i/c_0, frc, distance, view)
+        for index, listed, logs, floor in ratios:
+            cand = listed.get(pid)
             if cand is not None:
-                per_view.append((_logit(cand.confidence), cand.frc, cand.distance, index))
+                per_view.append((logs[pid], cand.frc, cand.distance, index))
             else:
-                floor = min(c.confidence for c in view.candidates)
-                per_view.append((_logit(floor), 0.0, math.inf, index))
+                per_view.append((floor, 0.0, math.inf, index))
         best = max(per_view, key=lambda r: (r[0], -r[2], -r[3]))
-        others = sum(r[0] - base for r in per_view if r is not best)
+        others = sum(r[0] + log_s for r in per_view if r is not best)
         nearest = min(per_view, key=lambda r: (r[2], r[3]))
         rows.append((best[0] + weight * others, best[1], nearest[2], best[3], pid))
     rows.sort(key=lambda r: (-r[0], r[2], r[4]))
+    top = max(0.0, rows[0][0])
+    total = math.exp(-top) + sum(math.exp(r[0] - top) for r in rows)  # "nobody" has ratio 1
     ranking = tuple(
-        Candidate(pid, names[pid], dist, frc, _sigmoid(z))
+        Candidate(pid, names[pid], dist, frc, min(1.0, math.exp(z - top) / total))
         for z, frc, dist, _, pid in rows
         if math.isfinite(dist)
     )
     z, frc, dist, at, pid = rows[0]
-    return Fused(Identity(pid, names[pid]), frc, dist, at, _sigmoid(z), ranking)
+    confidence = min(1.0, math.exp(z - top) / total)
+    return Fused(Identity(pid, names[pid]), frc, dist, at, confidence, ranking, evidence=z + log_s)
 
 
 def fuse(
@@ -112,6 +117,12 @@ def fuse(
         return None
     if fusion == "evidence":
         return _evidence(scored, evidence_weight, prior)
+    fused = _pooled_frc(scored, fusion)
+    c = min(1.0 - 1e-12, max(1e-12, fused.confidence))
+    return replace(fused, evidence=math.log(c / (1.0 - c)) - math.log(prior / (1.0 - prior)))
+
+
+def _pooled_frc(scored: list[tuple[int, ViewScore]], fusion: Fusion) -> Fused:
     if fusion == "max":
         # Highest FRC; equal FRCs (e.g. all clamped to 0) fall back to the smaller distance.
         index, view = min(scored, key=lambda iv: (-iv[1].frc, iv[1].candidates[0].distance, iv[0]))

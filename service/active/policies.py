@@ -201,7 +201,10 @@ class Policy(ABC):
             return None
         if fused.frc > 0.0 and fused.confidence >= cfg.naming_point(_pooled(state)):
             return Reason.CONFIDENT
-        if fused.confidence < cfg.unknown_below:
+        # "Nobody" only on strong evidence against the best person (its likelihood ratio), not on a low
+        # posterior: in a large gallery even a weak view has a low posterior, and a weak view asks for
+        # a move.
+        if fused.evidence < math.log(max(cfg.unknown_below, 1e-300)):
             return Reason.SETTLED_UNKNOWN
         return None
 

@@ -1,38 +1,37 @@
 """Fit a :class:`~service.calibration.model.ConfidenceModel` on labelled events (pure numpy).
 
-An **event** is one face scored against one gallery: its listed persons (nearest first) with their
-distances, its :class:`FaceContext`, and which listed person is the face's identity (None for a
-stranger, or when the identity is enrolled but not listed). Every listed person is one training row
-(label 1 for the true one), so the model also learns how unlikely a runner-up is.
+An **event** is one face scored against one gallery of ``enrolled`` persons: its listed persons
+(nearest first) with their distances, its :class:`FaceContext` (with the face's embedding, for the
+cohort), and which listed person is the face's identity (None for a stranger, or when the identity is
+enrolled but not listed).
 
 Procedure (documented in ``docs/results/open-set.md``):
 
-1. Rows are binned by estimated |yaw| (``yaw_edges``); in each bin an L2-regularised logistic regression
-   is fitted by Newton's method (IRLS) on the six features of :mod:`service.calibration.model`.
-2. The operating table: for each FAR on a log grid, the lowest confidence at which, IN EVERY yaw bin
-   AND EVERY image condition (:attr:`Event.condition`: clean, or a degraded copy), the "should not be
-   named" events (strangers, and enrolled faces whose nearest listed person is someone else) that
-   still reach it are few enough that the 95 % upper (Wilson) bound of their share stays within the
-   FAR. Per bin, because strangers seen in profile reach far higher confidences than frontal ones: one
-   global cut would spend the whole FAR on profiles. Per condition, because a robot's camera may
-   produce any of them: pooled, the many easy negatives of one condition would pay for the false names
-   of another (greyscale profiles named strangers at 4.6 % on series 2 with a pooled cut). The upper
-   bound leaves room for the next dataset being a little harder than the fit data.
-3. ``prior``: the share of events whose nearest listed person is right (the base rate a view's
-   evidence is weighed against when a session pools views).
-4. The session table, from **episodes** (:class:`Episode`: the views a virtual robot would see of
-   one face, in order). A session that moves has not named anyone at its first view; pooling its
-   later views (:func:`service.active.fuse`, ``"evidence"``, with this model's α and π) may then name
-   someone. For each FAR of the grid, among the episodes whose first view is NOT named at that FAR's
-   per-frame cut, the session cut is the lowest confidence above every pooled answer, after any
-   move, that names a wrong person or a stranger (and never below the per-frame cut). So on the fit
-   data moving never adds a false name: a session names no more strangers than its first view would.
-   Without episodes (an operator's photos have no pose rows) the fallback's session table is kept,
-   or the per-frame table is used.
+1. **Cohort**: the background population's mean embedding and covariance
+   (:func:`background_statistics`, identity-balanced: each person counts once however many photos it
+   has). Statistics only; no face template is kept.
+2. **Evidence**: every listed person of every event is one row (label 1 for the true one); an
+   L2-regularised logistic regression (Newton's method) on :data:`FEATURE_NAMES` gives log-odds in the
+   listed sample, and the evidence (log-likelihood ratio) is that minus the log of the genuine : impostor
+   ratio among ALL pairs of the events (one genuine pair per enrolled face, every other enrolled person
+   an impostor pair), since the listing keeps the nearest persons whatever their label.
+3. **Operating table**: for each FAR on a log grid, the lowest posterior at which, in EVERY group of
+   the fit data (image condition × gallery size), the "should not be named" events (strangers, and
+   enrolled faces whose nearest listed person is someone else) that still reach it are few enough that
+   the 95 % upper (Wilson) bound of their share stays within the FAR. Per condition and size, because a
+   robot's camera may produce any of them and a deployment may enrol any number of people: pooled, the
+   many easy negatives of one group would pay for the false names of another.
+4. **Session table**, from **episodes** (:class:`Episode`: the views a virtual robot would see of one
+   face, in order). Among the episodes whose first view is NOT named at a FAR's per-frame cut (the
+   sessions that move), the session cut is the lowest posterior that at most that FAR's share of them
+   reach with a pooled answer, after any move, naming a wrong person or a stranger (and never below the
+   per-frame cut): moving then adds false names at no more than the FAR, and only among faces the
+   first view could not name. Without episodes the fallback's session
+   table is kept, or the per-frame table is used.
 
 Usage::
 
-    model = fit_model(events, version="p04-s1-2026-12-14")
+    model = fit_model(events, background=(mean, cov), version="lfw+p04-2026-12-18")
     ece(*answer_confidences(model, held_out))
 """
 
@@ -43,6 +42,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
+import numpy.typing as npt
 
 from service.active.fusion import fuse
 from service.active.observation import ViewScore
@@ -50,38 +50,46 @@ from service.calibration.model import FEATURE_NAMES, ConfidenceModel, FaceContex
 
 __all__ = [
     "DEFAULT_FAR_GRID",
-    "DEFAULT_YAW_EDGES",
+    "Background",
     "Episode",
     "EpisodeView",
     "Event",
     "answer_confidences",
+    "background_statistics",
     "ece",
     "fit_logistic",
     "fit_model",
     "reliability",
 ]
 
-DEFAULT_YAW_EDGES: tuple[float, ...] = (20.0, 40.0)
 #: FARs the operating table holds (log-spaced 1e-4 .. 0.3).
 DEFAULT_FAR_GRID: tuple[float, ...] = tuple(float(f) for f in np.geomspace(1e-4, 0.3, 25))
+#: Mean unit embedding and covariance of a background population.
+Background = tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]
 
 
 @dataclass(frozen=True, slots=True)
 class Event:
     """One face against one gallery (see the module docstring). ``truth``: index in ``distances`` of
     the face's identity, or None (stranger or not listed); ``condition``: the image condition the face
-    was seen under (e.g. a degradation's name; the operating point must hold in each)."""
+    was seen under (the operating point must hold in each); ``enrolled``: persons in the gallery."""
 
     distances: tuple[float, ...]
     ctx: FaceContext
     truth: int | None
     condition: str = ""
+    enrolled: int = 0
+    samples: tuple[int, ...] | None = None  # each listed person's sample count (None: one each)
 
     def __post_init__(self) -> None:
+        if self.samples is not None and len(self.samples) != len(self.distances):
+            raise ValueError("one sample count per listed person")
         if list(self.distances) != sorted(self.distances):
             raise ValueError("event distances must be sorted, nearest first")
         if self.truth is not None and not 0 <= self.truth < len(self.distances):
             raise ValueError("truth must index distances")
+        if self.enrolled < len(self.distances):
+            object.__setattr__(self, "enrolled", len(self.distances))
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,15 +99,17 @@ class EpisodeView:
 
     listed: tuple[tuple[str, float], ...]
     ctx: FaceContext
+    samples: tuple[int, ...] | None = None  # each listed person's sample count (None: one each)
 
 
 @dataclass(frozen=True, slots=True)
 class Episode:
     """The views a virtual robot sees of one face, in order (the first is the session's first frame),
-    and the face's identity (None: a stranger)."""
+    the face's identity (None: a stranger) and the persons enrolled in its gallery."""
 
     views: tuple[EpisodeView, ...]
     identity: str | None
+    enrolled: int = 0
 
     def __post_init__(self) -> None:
         if len(self.views) < 2:
@@ -109,6 +119,21 @@ class Episode:
 #: Episodes ignore the embedder's threshold (FRC > 0 also bounds a served answer): scoring them with
 #: the largest L2 distance between unit vectors keeps every pooled answer eligible, the cautious side.
 _EPISODE_THRESHOLD = 2.0
+
+
+def background_statistics(embeddings: np.ndarray, identities: Sequence[str]) -> Background:
+    """Identity-balanced mean and covariance of unit ``embeddings`` (each person weighs 1)."""
+    x = np.asarray(embeddings, dtype=np.float64)
+    ids = np.asarray(identities)
+    if len(x) == 0 or len(x) != len(ids):
+        raise ValueError("one identity per embedding, and at least one embedding")
+    _, inverse, counts = np.unique(ids, return_inverse=True, return_counts=True)
+    w = 1.0 / counts[inverse]
+    w /= w.sum()
+    mean = w @ x
+    centred = x - mean
+    cov = (centred * w[:, None]).T @ centred
+    return mean, (cov + cov.T) / 2.0
 
 
 def fit_logistic(x: np.ndarray, y: np.ndarray, *, ridge: float = 1e-3, iterations: int = 50) -> np.ndarray:
@@ -140,104 +165,90 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, *, ridge: float = 1e-3, iteration
     return np.concatenate([raw, [bias]])
 
 
-def _rows(events: Sequence[Event]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    xs, ys, yaws = [], [], []
+def _rows(events: Sequence[Event], cohort: ConfidenceModel) -> tuple[np.ndarray, np.ndarray, float]:
+    """Feature rows and labels of every listed person, and log(genuine : impostor) over ALL pairs."""
+    xs, ys = [], []
+    genuine = impostor = 0
     for ev in events:
         if not ev.distances:
             continue
-        x = features(ev.distances, ev.ctx)
-        y = np.zeros(len(ev.distances))
+        d = np.asarray(ev.distances, dtype=np.float64)
+        xs.append(features(1.0 - d * d / 2.0, ev.ctx, cohort.cohort(ev.ctx), ev.samples))
+        y = np.zeros(len(d))
         if ev.truth is not None:
             y[ev.truth] = 1.0
-        xs.append(x)
         ys.append(y)
-        yaws.append(np.full(len(ev.distances), abs(ev.ctx.yaw)))
+        genuine += ev.truth is not None
+        impostor += ev.enrolled - (ev.truth is not None)
     if not xs:
         raise ValueError("no event lists any person")
-    return np.vstack(xs), np.concatenate(ys), np.concatenate(yaws)
+    if genuine == 0 or impostor == 0:
+        raise ValueError("the fit data needs both genuine and impostor pairs")
+    return np.vstack(xs), np.concatenate(ys), math.log(genuine / impostor)
 
 
 def answer_confidences(model: ConfidenceModel, events: Sequence[Event]) -> tuple[np.ndarray, np.ndarray]:
-    """(confidence of the nearest listed person, whether that person is right) per event with a list."""
+    """(posterior of the nearest listed person, whether that person is right) per event with a list."""
     conf, right = [], []
     for ev in events:
         if not ev.distances:
             continue
-        conf.append(model.confidences(ev.distances, ev.ctx)[0])
+        conf.append(model.confidences(ev.distances, ev.ctx, enrolled=ev.enrolled, samples=ev.samples)[0])
         right.append(ev.truth == 0)
     return np.asarray(conf, dtype=np.float64), np.asarray(right, dtype=bool)
+
+
+def _size_group(enrolled: int) -> int:
+    """Gallery sizes grouped by powers of 4 (8, 32, 128, 512, ...) for the operating table."""
+    return int(round(math.log(max(enrolled, 1), 4)))
 
 
 def fit_model(
     events: Sequence[Event],
     *,
+    background: Background,
     version: str,
     fitted_on: str = "",
-    yaw_edges: Sequence[float] = DEFAULT_YAW_EDGES,
     far_grid: Sequence[float] = DEFAULT_FAR_GRID,
     evidence_weight: float = 0.5,
+    prior: float = 0.5,
     ridge: float = 1e-3,
     fallback: ConfidenceModel | None = None,
     episodes: Sequence[Episode] = (),
 ) -> ConfidenceModel:
-    """Fit the per-bin logistic regressions and the operating tables (see the module docstring).
-
-    A yaw bin without enough rows of both labels (an operator's photos are mostly frontal) keeps
-    ``fallback``'s weights for that bin (same ``yaw_edges`` required); without a fallback it is an error.
-    """
-    x, y, yaw = _rows(events)
-    if fallback is not None and tuple(fallback.yaw_edges) != tuple(float(e) for e in yaw_edges):
-        raise ValueError("the fallback model must use the same yaw_edges")
-    bins = np.searchsorted(np.asarray(yaw_edges, dtype=np.float64), yaw, side="right")
-    weights: list[tuple[float, ...]] = []
-    for b in range(len(yaw_edges) + 1):
-        mask = bins == b
-        if int(y[mask].sum()) < len(FEATURE_NAMES) or int((1 - y[mask]).sum()) < len(FEATURE_NAMES):
-            if fallback is None:
-                raise ValueError(
-                    f"yaw bin {b} has too few genuine or impostor rows ({int(mask.sum())} rows): "
-                    "the fit data needs both at every pose (or a fallback model)"
-                )
-            weights.append(tuple(fallback.weights[b]))
-            continue
-        weights.append(tuple(float(v) for v in fit_logistic(x[mask], y[mask], ridge=ridge)))
+    """Fit the evidence and the operating tables (see the module docstring)."""
+    mean, cov = background
+    neutral = ((0.5, 0.5),)
     provisional = ConfidenceModel(
-        yaw_edges=tuple(float(e) for e in yaw_edges),
-        weights=tuple(weights),
-        far_table=((0.5, 0.5),),
-        session_table=((0.5, 0.5),),
+        weights=(0.0,) * (len(FEATURE_NAMES) + 1),
+        background_mean=tuple(float(v) for v in mean),
+        background_cov=tuple(tuple(float(v) for v in row) for row in cov),
+        far_table=neutral,
+        session_table=neutral,
         evidence_weight=evidence_weight,
-        prior=0.5,
+        prior=prior,
         version=version,
         fitted_on=fitted_on,
     )
+    x, y, log_ratio = _rows(events, provisional)
+    if int(y.sum()) < len(FEATURE_NAMES) or int((1 - y).sum()) < len(FEATURE_NAMES):
+        raise ValueError(f"too few genuine or impostor rows to fit ({int(y.sum())} genuine, {len(y)} rows)")
+    w = fit_logistic(x, y, ridge=ridge)
+    w[-1] -= log_ratio
+    provisional = replace(provisional, weights=tuple(float(v) for v in w))
     conf, right = answer_confidences(provisional, events)
-    prior = float(np.clip(right.mean(), 1e-4, 1 - 1e-4))
-    answer_yaw = np.asarray([abs(e.ctx.yaw) for e in events if e.distances])
-    answer_bin = np.searchsorted(np.asarray(yaw_edges, dtype=np.float64), answer_yaw, side="right")
-    answer_condition = np.asarray([e.condition for e in events if e.distances])
     if not (~right).any():
         raise ValueError("no event should go unnamed: the fit data needs strangers")
-    groups = [
-        (~right) & (answer_bin == b) & (answer_condition == c)
-        for b in range(len(yaw_edges) + 1)
-        for c in sorted(set(answer_condition))
-    ]
-    table = []
-    for far in sorted(far_grid):
-        cuts = [0.0]
-        for group in groups:
-            negatives = np.sort(conf[group])
-            if len(negatives) == 0:
-                continue
-            allowed = _allowed(len(negatives), far)
-            cut = negatives[len(negatives) - allowed - 1] if allowed < len(negatives) else 0.0
-            cuts.append(float(np.nextafter(cut, 2.0)))
-        table.append((float(far), float(min(1.0, max(cuts)))))
+    listed = [e for e in events if e.distances]
+    condition = np.asarray([e.condition for e in listed])
+    size = np.asarray([_size_group(e.enrolled) for e in listed])
+    groups = [(~right) & (condition == c) & (size == g) for c in sorted(set(condition)) for g in sorted(set(size))]
+    groups = [g for g in groups if g.any()]
+    table = [(float(far), _balanced_cut([conf[g] for g in groups], far)) for far in sorted(far_grid)]
     # Confidences must not increase with FAR (ties at the top of a small negative set).
     for i in range(1, len(table)):
         table[i] = (table[i][0], min(table[i][1], table[i - 1][1]))
-    model = replace(provisional, far_table=tuple(table), session_table=tuple(table), prior=prior)
+    model = replace(provisional, far_table=tuple(table), session_table=tuple(table))
     if episodes:
         session = _session_table(model, episodes)
     elif fallback is not None:
@@ -247,8 +258,10 @@ def fit_model(
     return replace(model, session_table=tuple(session))
 
 
-def _view_score(model: ConfidenceModel, view: EpisodeView) -> ViewScore:
-    confidences = model.confidences([d for _, d in view.listed], view.ctx)
+def _view_score(model: ConfidenceModel, view: EpisodeView, enrolled: int) -> ViewScore:
+    confidences = model.confidences(
+        [d for _, d in view.listed], view.ctx, enrolled=enrolled, samples=view.samples
+    )
     return ViewScore.from_distances(
         ((p, p, d) for p, d in view.listed), threshold=_EPISODE_THRESHOLD, confidences=confidences
     )
@@ -259,12 +272,14 @@ def _session_table(model: ConfidenceModel, episodes: Sequence[Episode]) -> list[
     highest_cut = model.far_table[0][1]
     first, worst = [], []  # per episode: first view's confidence; highest false pooled confidence
     for ep in episodes:
-        scores = [_view_score(model, v) for v in ep.views]
+        enrolled = max(ep.enrolled, max(len(v.listed) for v in ep.views))
+        scores = [_view_score(model, v, enrolled) for v in ep.views]
         if scores[0].confidence >= highest_cut:
             continue  # named at its first view at every FAR of the grid: the session never moves
         false = 0.0
+        prior = model.person_prior(enrolled)
         for n in range(2, len(scores) + 1):
-            fused = fuse(scores[:n], "evidence", evidence_weight=model.evidence_weight, prior=model.prior)
+            fused = fuse(scores[:n], "evidence", evidence_weight=model.evidence_weight, prior=prior)
             if fused is not None and fused.identity.person_id != ep.identity:
                 false = max(false, fused.confidence)
         first.append(scores[0].confidence)
@@ -272,10 +287,33 @@ def _session_table(model: ConfidenceModel, episodes: Sequence[Episode]) -> list[
     first_arr, worst_arr = np.asarray(first), np.asarray(worst)
     table = []
     for far, cut in model.far_table:
-        moving = worst_arr[first_arr < cut]
-        top = float(moving.max()) if len(moving) else 0.0
+        # Moving sessions may add false names only within the FAR's share of the sessions that move
+        # (their first view named nobody): the cut is the lowest above all but that many of them.
+        moving = np.sort(worst_arr[(first_arr < cut) & (worst_arr > 0.0)])
+        n_moving = int((first_arr < cut).sum())
+        allowed = int(math.floor(far * n_moving))
+        top = float(moving[len(moving) - allowed - 1]) if allowed < len(moving) else 0.0
         table.append((far, min(1.0, max(cut, float(np.nextafter(top, 2.0))))))
-    return table
+    # Keep the table non-increasing in FAR like the per-frame one.
+    for i in range(1, len(table)):
+        table[i] = (table[i][0], min(table[i][1], table[i - 1][1]))
+    return [(f, max(c, pc)) for (f, c), (_, pc) in zip(table, model.far_table, strict=True)]
+
+
+def _balanced_cut(negatives: Sequence[np.ndarray], far: float) -> float:
+    """The lowest cut at which the negatives' named share, averaged over the groups (each group
+    weighing the same however many events it has), stays within ``far``."""
+    candidates = np.unique(np.concatenate([n for n in negatives if len(n)] + [np.array([0.0, 1.0])]))
+    lo, hi = 0, len(candidates) - 1
+    def rate(cut: float) -> float:
+        return float(np.mean([np.mean(n >= cut) for n in negatives if len(n)]))
+    while lo < hi:  # the named share only falls as the cut rises
+        mid = (lo + hi) // 2
+        if rate(float(np.nextafter(candidates[mid], 2.0))) <= far:
+            hi = mid
+        else:
+            lo = mid + 1
+    return float(min(1.0, np.nextafter(candidates[lo], 2.0))) if rate(0.0) > far else 0.0
 
 
 def _allowed(n: int, far: float, *, z: float = 1.645) -> int:

@@ -66,13 +66,21 @@ class SFaceEmbedder:
 
     def infer(self, crops: Sequence[np.ndarray]) -> np.ndarray:
         """Embed BGR uint8 crops of the model's input size; returns ``(len(crops), dim)`` unit rows."""
+        return self.infer_with_norms(crops)[0]
+
+    def infer_with_norms(self, crops: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`infer` plus each embedding's L2 norm before normalisation, ``(len(crops),)``.
+
+        The norm is a face-quality estimate: margin-trained recognisers such as SFace give blurred,
+        small or badly aligned crops shorter raw embeddings (the confidence model reads it).
+        """
         if len(crops) == 0:
-            return np.zeros((0, self.dim), dtype=np.float32)
+            return np.zeros((0, self.dim), dtype=np.float32), np.zeros(0, dtype=np.float32)
         parts: list[np.ndarray] = []
         for start in range(0, len(crops), self.max_batch):
             blob = self._preprocess(crops[start : start + self.max_batch])
             parts.append(np.asarray(self._session.run(None, {self._input_name: blob})[0]))
         vectors = np.concatenate(parts).astype(np.float32)
-        norms = np.linalg.norm(vectors, axis=1, keepdims=True)
-        unit: np.ndarray = vectors / np.maximum(norms, 1e-12)
-        return unit
+        norms = np.linalg.norm(vectors, axis=1)
+        unit: np.ndarray = vectors / np.maximum(norms, 1e-12)[:, None]
+        return unit, norms.astype(np.float32)

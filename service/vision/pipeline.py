@@ -24,11 +24,16 @@ class PoseModel(Protocol):
 
 @dataclass(frozen=True, slots=True)
 class AnalyzedFace:
-    """A detected face with its unit embedding and head pose."""
+    """A detected face with its unit embedding and head pose.
+
+    ``quality`` is the embedding's norm before normalisation (the confidence model's face-quality
+    feature; 0 = unknown).
+    """
 
     detection: Detection
     embedding: np.ndarray
     pose: Pose
+    quality: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,7 +78,7 @@ class VisionPipeline:
         size = self.embedder.input_size[0]
         crops = [align_face(image, d.landmarks, size=size) for d in detections]
         t2 = time.perf_counter()
-        embeddings = self.embedder.infer(crops)
+        embeddings, norms = self.embedder.infer_with_norms(crops)
         t3 = time.perf_counter()
         h, w = image.shape[:2]
         poses = [self.pose.infer(d.landmarks, (w, h)) for d in detections]
@@ -82,7 +87,7 @@ class VisionPipeline:
             detect=(t1 - t0) * 1e3, align=(t2 - t1) * 1e3, embed=(t3 - t2) * 1e3, pose=(t4 - t3) * 1e3
         )
         faces = tuple(
-            AnalyzedFace(detection=d, embedding=e, pose=p)
-            for d, e, p in zip(detections, embeddings, poses, strict=True)
+            AnalyzedFace(detection=d, embedding=e, pose=p, quality=float(n))
+            for d, e, p, n in zip(detections, embeddings, poses, norms, strict=True)
         )
         return FrameAnalysis(faces=faces, timings_ms=timings)

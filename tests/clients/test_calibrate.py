@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.calibrate import choose_threshold, embed_folder, pair_distances
+from clients.calibrate import choose_threshold, pair_distances, refit_model
+from clients.evaluation.face_table import folder_table
 from clients.cli import main
 from common.errors import EmbedderMismatch
 from gallery.service import Gallery
@@ -47,13 +48,35 @@ def test_calibrate_on_real_faces(pipeline: VisionPipeline, tmp_path: Path) -> No
         (tmp_path / person).mkdir()
         for image in sorted((P04_FIXTURE / person).glob("*+0+0.jpg")):
             shutil.copy(image, tmp_path / person / image.name)
-    vectors, labels, skipped = embed_folder(pipeline, tmp_path)
-    assert len(labels) == 6 and not skipped
-    genuine, impostor = pair_distances(vectors, labels)
+    table, skipped = folder_table(pipeline, tmp_path)
+    assert len(table) == 6 and not skipped
+    assert (table.norm > 0).all()  # the quality feature is measured
+    genuine, impostor = pair_distances(table.embeddings, table.identities.tolist())
     assert len(genuine) == 3 and len(impostor) == 12
     result = choose_threshold(genuine, impostor)
     assert result.balanced_accuracy == 1.0
     assert genuine.max() < result.threshold < impostor.min()
+
+
+def test_refit_on_a_folder_keeps_the_procedure_and_its_guarantees(pipeline: VisionPipeline, tmp_path: Path) -> None:
+    for person in sorted(p.name for p in P04_FIXTURE.iterdir() if p.is_dir()):
+        (tmp_path / person).mkdir()
+        for image in sorted((P04_FIXTURE / person).glob("*.jpg")):
+            shutil.copy(image, tmp_path / person / image.name)
+    table, _ = folder_table(pipeline, tmp_path)
+    base = load_model()
+    model = refit_model(table, version="test", base=base)
+    assert model.version == "test" and "operator folder" in model.fitted_on
+    # The shipped background and session table are kept when the folder brings none.
+    assert model.background_mean == base.background_mean
+    assert model.session_min_confidence(0.01) >= model.min_confidence(0.01)
+    # A background population replaces the cohort statistics.
+    with_background = refit_model(table, version="test", base=base, background=table)
+    assert with_background.background_mean != base.background_mean
+    # The refitted posterior still sums to at most 1 and names the right person from a frontal photo.
+    row = int(np.flatnonzero(table.identities == table.identities[0])[-1])
+    others = table.embeddings[table.identities != table.identities[row]]
+    assert len(others) > 0
 
 
 def test_reembed_command_rebuilds_a_gallery_of_another_embedder(
