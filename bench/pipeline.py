@@ -166,12 +166,12 @@ def bench_ours(pipeline: VisionPipeline, frames: list[bytes], repeat: int) -> di
     rng = np.random.default_rng(0)
     for p in range(100):
         person = gallery.create_person(name=f"p{p}")
-        for _ in range(10):
+        for f in range(10):
             gallery.add_face(
                 person_id=person.id,
                 embedding=rng.standard_normal(pipeline.embedder.dim),
                 pose=Pose(0.0, 0.0, 0.0),
-                image_digest="0" * 64,
+                image_digest=f"{p * 10 + f:064x}",  # one per sample: a person keeps one sample per image
             )
     per_stage: dict[str, list[float]] = {k: [] for k in STAGES}
     for r in range(repeat + 1):  # round 0 is the warm-up

@@ -21,6 +21,7 @@ import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -50,11 +51,17 @@ def _time(fn: Callable[[int], object], repeat: int) -> tuple[float, float, float
 def bench(store: GalleryStore, *, faces: int, repeat: int) -> list[tuple[str, tuple[float, float, float]]]:
     rng = np.random.default_rng(0)
     image = rng.bytes(4096)
-    kwargs = {"pose": Pose(yaw=0.0, pitch=0.0, roll=0.0), "image_digest": "0" * 64, "image_bytes": image}
+    pose = Pose(yaw=0.0, pitch=0.0, roll=0.0)
+    serial = iter(range(10**9))
+
+    def kwargs() -> dict[str, Any]:
+        # A digest per sample (a person keeps one sample per image); the bytes stay the same 4 KB.
+        return {"pose": pose, "image_digest": f"{next(serial):064x}", "image_bytes": image}
+
     store.set_fingerprint(fingerprint="bench")
     persons = [store.create_person(name=f"p{i}", metadata={"i": i}) for i in range(faces // FACES_PER_PERSON)]
     face_ids = [
-        store.add_face(person_id=p.id, embedding=_unit(rng), **kwargs).id
+        store.add_face(person_id=p.id, embedding=_unit(rng), **kwargs()).id
         for p in persons
         for _ in range(FACES_PER_PERSON)
     ]
@@ -62,7 +69,7 @@ def bench(store: GalleryStore, *, faces: int, repeat: int) -> list[tuple[str, tu
     extra: list[str] = []
 
     def add(_: int) -> None:
-        extra.append(store.add_face(person_id=target, embedding=_unit(rng), **kwargs).id)
+        extra.append(store.add_face(person_id=target, embedding=_unit(rng), **kwargs()).id)
 
     def delete(i: int) -> None:
         store.delete_face(person_id=target, face_id=extra[i + 1])

@@ -45,7 +45,7 @@ from gallery._checks import (
 from gallery.index import FaceIndex, Hit, LoadProgress
 from gallery.index_config import IndexConfig
 from gallery.models import FaceSample, Match, Person, Pose, SyntheticView
-from gallery.store._common import face_not_found
+from gallery.store._common import duplicate_face, face_not_found
 from gallery.store.base import GalleryStore
 
 __all__ = ["Gallery", "IndexDelta", "ReembedReport", "gallery_fingerprint", "reembed_store"]
@@ -391,6 +391,11 @@ class Gallery:
         self._check_open()
         return self._store.count_persons()
 
+    def check_writable(self) -> None:
+        """``BackendUnavailable`` unless the store could commit a write now (for readiness)."""
+        self._check_open()
+        self._store.check_writable()
+
     # --- faces --------------------------------------------------------------------------------------------
     def add_face(
         self,
@@ -406,7 +411,8 @@ class Gallery:
         ``embedding`` is a ``(dim,)`` vector of finite numbers, stored unit length. ``image_digest`` is the
         SHA-256 hex of the uploaded image; ``image_bytes``, if given, must be exactly those bytes and is
         kept so the face can be re-embedded when the embedder changes (faces without it are deleted by a
-        re-embedding).
+        re-embedding). ``DuplicateFace`` if the person already has a sample of these bytes (the store
+        checks it atomically with the insert).
         """
         check_digest(image_digest)
         checked_pose = check_pose(pose)
@@ -433,11 +439,22 @@ class Gallery:
             raise face_not_found(face_id, person_id=person_id)
         return face
 
-    def face_with_digest(self, *, person_id: str, image_digest: str) -> FaceSample | None:
-        """The person's sample enrolled from exactly these bytes (SHA-256 hex), if any."""
+    def faces_with_digest(self, *, image_digest: str) -> list[FaceSample]:
+        """Every real sample enrolled from exactly these bytes (SHA-256 hex), of any person, oldest first."""
         self._check_open()
-        faces = self._store.list_faces(person_id=person_id)
-        return next((face for face in faces if face.image_digest == image_digest), None)
+        return self._store.faces_with_digest(image_digest=image_digest)
+
+    def check_new_image(self, *, person_id: str, image_digest: str) -> list[FaceSample]:
+        """Before enrolling these bytes for ``person_id``: ``DuplicateFace`` (409, ``existing_face``) if the
+        person already has them, else the real samples of *other* persons enrolled from them.
+
+        Only an early answer (before any model runs): :meth:`add_face` refuses the duplicate atomically.
+        """
+        same = self.faces_with_digest(image_digest=image_digest)
+        mine = [face for face in same if face.person_id == person_id]
+        if mine:
+            raise duplicate_face(mine[0])
+        return same
 
     def get_face_image(self, *, person_id: str, face_id: str) -> bytes:
         """The enrolled image bytes of one sample of one person.

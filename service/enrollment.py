@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from common.errors import DuplicateFace, FaceNotFound, NoFace, ServiceError, TooManyFaces
+from common.errors import FaceNotFound, NoFace, ServiceError, TooManyFaces
 from common.pose import Pose
 from gallery.models import FaceSample, SyntheticView
 from gallery.service import Gallery
@@ -50,6 +50,8 @@ class EnrolledFace:
     sample: FaceSample
     detection: Detection
     synthetic: tuple[FaceSample, ...] = ()
+    # Real samples of *other* persons enrolled from exactly these bytes (when the upload was checked).
+    same_image_elsewhere: tuple[FaceSample, ...] = ()
 
 
 class ViewAugmenter:
@@ -191,28 +193,17 @@ def enroll_face(core: Core, *, person_id: str, data: bytes, media_type: str | No
 
     Raises:
         IdentityNotFound: unknown person (checked before any model runs).
-        DuplicateFace: the person already has a sample of exactly these bytes (409, ``existing_face``).
+        DuplicateFace: the person already has a sample of exactly these bytes (409, ``existing_face``),
+            also when an identical upload for this person wins a race with this one.
         InvalidImage / UnsupportedMediaType / PayloadTooLarge: unusable bytes.
         NoFace / TooManyFaces: the image does not show exactly one face (422, with the count).
     """
     core.gallery.get_person(person_id=person_id)
     image = core.decode(data, media_type=media_type)
     # The same bytes twice add no information (and would weigh one photo double): refused once the upload
-    # is known to be a valid image, before any model runs. Two concurrent uploads of one image can both
-    # pass; that costs a redundant sample only.
-    existing = core.gallery.face_with_digest(person_id=person_id, image_digest=image.sha256)
-    if existing is not None:
-        raise DuplicateFace(
-            f"person {person_id!r} already has this image (face {existing.id!r})",
-            detail={
-                "existing_face": {
-                    "id": existing.id,
-                    "person_id": existing.person_id,
-                    "image_digest": existing.image_digest,
-                    "created_at": existing.created_at.isoformat(),
-                }
-            },
-        )
+    # is known to be a valid image, before any model runs. This early check only saves the models' time;
+    # the store refuses the duplicate atomically with its insert, so concurrent uploads store it once.
+    same_bytes = core.gallery.check_new_image(person_id=person_id, image_digest=image.sha256)
     face = single_face(core.pipeline, image.pixels)
     # Rendered before anything is stored, so a failure here leaves no half-enrolled sample.
     views = core.enrollment_views.render(core.pipeline, image.pixels, face)
@@ -226,7 +217,13 @@ def enroll_face(core: Core, *, person_id: str, data: bytes, media_type: str | No
     # A separate write: if the process dies in between, the real sample stands alone and
     # `activeface augment` renders its views later.
     synthetic = core.gallery.add_synthetic_faces(source_face_id=sample.id, views=views)
-    return EnrolledFace(sample=sample, detection=face.detection, synthetic=tuple(synthetic))
+    # Enrolled, but the same photo filed under two names is usually an operator's mistake: say so.
+    return EnrolledFace(
+        sample=sample,
+        detection=face.detection,
+        synthetic=tuple(synthetic),
+        same_image_elsewhere=tuple(same_bytes),
+    )
 
 
 @dataclass(frozen=True, slots=True)

@@ -15,6 +15,7 @@ Usage::
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import time
@@ -89,8 +90,11 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-#: Digest used for gallery faces enrolled from cached embeddings (no upload to hash).
-_NO_IMAGE_DIGEST = "0" * 64
+
+def _cached_image_digest(img: DatasetImage) -> str:
+    """The digest of a gallery face enrolled from a cached embedding (no upload to hash): one per dataset
+    image, so a person's several images are several samples (the store keeps one per digest and person)."""
+    return hashlib.sha256(f"activeface-eval:{img.path}".encode()).hexdigest()
 
 
 @dataclass(frozen=True, slots=True)
@@ -297,7 +301,7 @@ def enroll(
             person_id=person_of[img.identity],
             embedding=record.embedding,
             pose=record.pose,
-            image_digest=_NO_IMAGE_DIGEST,
+            image_digest=_cached_image_digest(img),
         )
         faces += 1
         if views is not None:

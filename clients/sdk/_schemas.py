@@ -17,6 +17,7 @@ __all__ = [
     "ErrorBody",
     "ErrorResponse",
     "FacePublic",
+    "FaceRefPublic",
     "FacesPublic",
     "HealthPublic",
     "IdentityPublic",
@@ -109,6 +110,15 @@ class FacePublic(_Model):
     synthetic_samples: int | None = Field(
         default=None, description="On enrollment: how many synthetic samples were rendered from this one."
     )
+    same_image_elsewhere: list[FaceRefPublic] | None = Field(
+        default=None,
+        description="On enrollment, a warning: samples of OTHER persons enrolled from exactly these bytes (one photo filed under two names is usually a mistake). The enrollment itself succeeded; empty when there are none.",
+    )
+
+
+class FaceRefPublic(_Model):
+    person_id: str
+    face_id: str
 
 
 class FacesPublic(_Model):
@@ -324,6 +334,7 @@ CandidatePublic.model_rebuild()
 ErrorBody.model_rebuild()
 ErrorResponse.model_rebuild()
 FacePublic.model_rebuild()
+FaceRefPublic.model_rebuild()
 FacesPublic.model_rebuild()
 HealthPublic.model_rebuild()
 IdentityPublic.model_rebuild()

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from common.errors import FaceNotFound, IdentityExists, IdentityNotFound
+from common.errors import DuplicateFace, FaceNotFound, IdentityExists, IdentityNotFound
 from gallery.models import FaceBatch, FaceSample
 
 
@@ -37,6 +37,21 @@ def face_not_found(face_id: str, *, person_id: str | None = None) -> FaceNotFoun
     return FaceNotFound(
         f"person {person_id!r} has no face with id {face_id!r}",
         detail={"face_id": face_id, "person_id": person_id},
+    )
+
+
+def duplicate_face(existing: FaceSample) -> DuplicateFace:
+    """The 409 for a second real sample of one person from the same bytes, naming the one kept."""
+    return DuplicateFace(
+        f"person {existing.person_id!r} already has this image (face {existing.id!r})",
+        detail={
+            "existing_face": {
+                "id": existing.id,
+                "person_id": existing.person_id,
+                "image_digest": existing.image_digest,
+                "created_at": existing.created_at.isoformat(),
+            }
+        },
     )
 
 

@@ -28,18 +28,19 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 import numpy.typing as npt
 
-from common.errors import BackendUnavailable, ServiceError
+from common.errors import BackendUnavailable, DuplicateFace, ServiceError
 from gallery._checks import check_text, frozen_vector
 from gallery.models import FaceBatch, FaceSample, Person, Pose, SyntheticView
 from gallery.store._common import (
     batch_of,
     check_real_source,
+    duplicate_face,
     face_not_found,
     new_id,
     person_exists,
     person_not_found,
 )
-from gallery.store._sql import MIGRATIONS, SCHEMA_VERSION, Dialect, Tx, placeholders
+from gallery.store._sql import MIGRATIONS, REAL_DIGEST_CONFLICT, SCHEMA_VERSION, Dialect, Tx, placeholders
 from gallery.store.base import GalleryStore, NewFace, Vectors, Views
 
 __all__ = ["FACE_COLUMNS", "ChangeKind", "RelationalStore", "face_of"]
@@ -74,6 +75,13 @@ FACE_COLUMNS = (
 _INSERT_FACE = (
     "INSERT INTO faces (id, person_id, embedding, yaw, pitch, roll, image_digest, created_at, "
     "source_face_id, view_yaw_delta, view_pitch_delta) VALUES (?, ?, ?, ?, ?, ?, ?, {now}, ?, ?, ?)"
+)
+# A real sample: refused by the unique index (not an error: the statement reports it by returning no row)
+# when the person already has one of these bytes. DO NOTHING waits for a concurrent insert of the same
+# image to commit, then reports the clash, so exactly one of two racing uploads is stored.
+_INSERT_REAL_FACE = f"{_INSERT_FACE} ON CONFLICT {REAL_DIGEST_CONFLICT} DO NOTHING RETURNING id"
+_REAL_WITH_DIGEST = (
+    f"SELECT {FACE_COLUMNS} FROM faces f WHERE f.image_digest = ? AND f.source_face_id IS NULL"
 )
 _COUNT_FACES = {
     None: "SELECT count(*) FROM faces",
@@ -194,13 +202,22 @@ class RelationalStore(GalleryStore):
         with self._writing() as tx:
             try:
                 # The foreign key check is the existence check, atomic with the insert.
-                tx.run(
-                    _INSERT_FACE,
+                inserted = tx.row(
+                    _INSERT_REAL_FACE,
                     (face.id, face.person_id, _blob(face.embedding), pose.yaw, pose.pitch, pose.roll,
                      face.image_digest, None, None, None),
                 )  # fmt: skip
             except self._dialect.foreign_key_violation as exc:
                 raise person_not_found(face.person_id) from exc
+            if inserted is None:
+                # A new statement, so (PostgreSQL, read committed) it sees the sample that won the race.
+                kept = tx.row(
+                    f"{_REAL_WITH_DIGEST} AND f.person_id = ? ORDER BY f.{{pos}} LIMIT 1",
+                    (face.image_digest, face.person_id),
+                )
+                if kept is None:  # the winner was deleted in between: this upload simply lost
+                    raise DuplicateFace(f"person {face.person_id!r} was enrolled with this image meanwhile")
+                raise duplicate_face(face_of(kept, self._dialect))
             if face.image_bytes is not None:
                 tx.run("INSERT INTO face_images (face_id, data) VALUES (?, ?)", (face.id, face.image_bytes))
             self._record(tx, "add_face", person_id=face.person_id, face_ids=[face.id])
@@ -210,6 +227,12 @@ class RelationalStore(GalleryStore):
         self._check_lookup(face_id, face_not_found)
         with self._reading() as tx:
             return self._fetch_face(tx, face_id)
+
+    def faces_with_digest(self, *, image_digest: str) -> list[FaceSample]:
+        # The predicate matches the unique index's, so both databases answer from it.
+        with self._reading() as tx:
+            rows = tx.rows(f"{_REAL_WITH_DIGEST} ORDER BY f.{{pos}}", (image_digest,))
+        return [face_of(row, self._dialect) for row in rows]
 
     def get_face_image(self, *, face_id: str) -> bytes | None:
         self._check_lookup(face_id, face_not_found)
@@ -340,6 +363,13 @@ class RelationalStore(GalleryStore):
             _set_fingerprint(tx, fingerprint)
             self._record(tx, "replace_embeddings", face_ids=dropped)
             return dropped
+
+    # --- health -------------------------------------------------------------------------------------------
+    def check_writable(self) -> None:
+        # An empty write transaction: SQLite's BEGIN IMMEDIATE takes the file's write lock (busy_timeout
+        # bounds the wait for another process holding it); PostgreSQL adds the lock a write needs.
+        with self._writing():
+            pass
 
     # --- schema -------------------------------------------------------------------------------------------
     def _upgrade(self, tx: Tx, version: int, *, extra: Sequence[tuple[str, ...]] = ()) -> None:

@@ -23,11 +23,20 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any, Protocol
 
-__all__ = ["MIGRATIONS", "SCHEMA_VERSION", "Connection", "Cursor", "Dialect", "Tx", "placeholders"]
+__all__ = [
+    "MIGRATIONS",
+    "REAL_DIGEST_CONFLICT",
+    "SCHEMA_VERSION",
+    "Connection",
+    "Cursor",
+    "Dialect",
+    "Tx",
+    "placeholders",
+]
 
 #: The schema this code writes. ``MIGRATIONS[v]`` takes a database from version ``v`` to ``v + 1``;
 #: add a tuple to migrate, never change what a released one renders to.
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 MIGRATIONS: tuple[tuple[str, ...], ...] = (
     (
@@ -71,7 +80,28 @@ MIGRATIONS: tuple[tuple[str, ...], ...] = (
         "ALTER TABLE faces ADD COLUMN view_pitch_delta {real}",
         "CREATE INDEX faces_by_source ON faces (source_face_id)",
     ),
+    # 2 -> 3: one real sample per (image, person), enforced by the database, so two replicas (or two
+    # threads) enrolling the same bytes at once store it once. Samples stored twice before this existed
+    # are kept, not deleted: the oldest keeps digest_rank 0 and each later copy gets the next rank, which
+    # keeps the index unique. A new real sample is always rank 0, so it clashes with the oldest copy.
+    # Digest first: the same index finds every person enrolled from given bytes.
+    (
+        "ALTER TABLE faces ADD COLUMN digest_rank integer NOT NULL DEFAULT 0",
+        """UPDATE faces SET digest_rank = (
+            SELECT count(*) FROM faces g WHERE g.person_id = faces.person_id
+            AND g.image_digest = faces.image_digest AND g.source_face_id IS NULL AND g.{pos} < faces.{pos}
+        ) WHERE source_face_id IS NULL AND EXISTS (
+            SELECT 1 FROM faces g WHERE g.person_id = faces.person_id
+            AND g.image_digest = faces.image_digest AND g.source_face_id IS NULL AND g.{pos} < faces.{pos}
+        )""",
+        "CREATE UNIQUE INDEX faces_real_digest ON faces (image_digest, person_id, digest_rank) "
+        "WHERE source_face_id IS NULL",
+    ),
 )
+
+#: The conflict target naming :data:`MIGRATIONS`' unique index of real samples (``ON CONFLICT`` needs the
+#: index's columns and its predicate, on both databases).
+REAL_DIGEST_CONFLICT = "(image_digest, person_id, digest_rank) WHERE source_face_id IS NULL"
 
 _CAST = re.compile(r"::[a-z]+(\[\])?")
 

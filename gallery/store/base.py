@@ -7,8 +7,9 @@ fingerprint. It does not search: :class:`gallery.index.FaceIndex` holds the vect
 every write is durable before the method returns.
 
 Errors: an unknown person raises ``IdentityNotFound``, an unknown face ``FaceNotFound``, a taken person id
-``IdentityExists``; a backend that cannot be reached or written raises ``BackendUnavailable`` (its driver
-error chained as ``__cause__``). Using a store after :meth:`close` raises ``RuntimeError``.
+``IdentityExists``, a second real sample of one image for one person ``DuplicateFace``; a backend that
+cannot be reached or written raises ``BackendUnavailable`` (its driver error chained as ``__cause__``).
+Using a store after :meth:`close` raises ``RuntimeError``.
 Every method is safe to call from several threads at once. ``repr(store)`` appears in logs and error
 messages, so it must never include credentials (a PostgreSQL store shows host and database only).
 
@@ -126,7 +127,10 @@ class GalleryStore(ABC):
     ) -> FaceSample:
         """Store a sample (and its image bytes, if given) under a new id; ``IdentityNotFound`` if no person.
 
-        The embedding is stored as given (the service has already made it unit length).
+        ``DuplicateFace`` if the person already has a real sample of ``image_digest``: checked by the
+        store itself, atomically with the insert, so concurrent uploads of one image (from any number of
+        threads or replicas) store it once. The embedding is stored as given (the service has already
+        made it unit length).
         """
         face = NewFace(
             id=new_id(),
@@ -137,6 +141,11 @@ class GalleryStore(ABC):
             image_bytes=None if image_bytes is None else bytes(image_bytes),
         )
         return self._add_face(face)
+
+    @abstractmethod
+    def faces_with_digest(self, *, image_digest: str) -> list[FaceSample]:
+        """Every real sample enrolled from exactly these bytes (SHA-256 hex), whoever it belongs to,
+        oldest first (empty if none)."""
 
     @abstractmethod
     def get_face(self, *, face_id: str) -> FaceSample:
@@ -219,6 +228,12 @@ class GalleryStore(ABC):
         views = {face_id: list(rendered) for face_id, rendered in (synthetic or {}).items()}
         return self._replace_embeddings(dict(embeddings), views, fingerprint)
 
+    # --- health -------------------------------------------------------------------------------------------
+    @abstractmethod
+    def check_writable(self) -> None:
+        """Return if a write could commit now, else raise ``BackendUnavailable`` (what readiness reports:
+        a store that answers reads but cannot write must not look healthy). Changes nothing."""
+
     # --- lifecycle ----------------------------------------------------------------------------------------
     @abstractmethod
     def close(self) -> None:
@@ -235,7 +250,8 @@ class GalleryStore(ABC):
 
     @abstractmethod
     def _add_face(self, face: NewFace) -> FaceSample:
-        """Insert a sample; ``IdentityNotFound`` if its person does not exist."""
+        """Insert a sample; ``IdentityNotFound`` if its person does not exist, ``DuplicateFace`` if it
+        already has a real sample of this digest."""
 
     @abstractmethod
     def _face_batches(self, batch_size: int) -> Iterator[FaceBatch]:

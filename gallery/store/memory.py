@@ -15,6 +15,7 @@ from gallery._checks import copy_metadata, frozen_vector
 from gallery.models import FaceBatch, FaceSample, Person, Pose, SyntheticView
 from gallery.store._common import (
     check_real_source,
+    duplicate_face,
     face_not_found,
     new_id,
     person_exists,
@@ -118,6 +119,9 @@ class MemoryStore(GalleryStore):
     def _add_face(self, face: NewFace) -> FaceSample:
         with self._lock:
             self._row(face.person_id)
+            existing = self._real_with_digest(face.image_digest, person_id=face.person_id)
+            if existing:
+                raise duplicate_face(existing[0])
             has_image = face.image_bytes is not None
             # Positional, in FaceSample's field order (id, person, vector, pose, digest, created_at, ...).
             sample = FaceSample(
@@ -131,6 +135,23 @@ class MemoryStore(GalleryStore):
     def get_face(self, *, face_id: str) -> FaceSample:
         with self._lock:
             return self._face(face_id)
+
+    def check_writable(self) -> None:
+        with self._lock:
+            self._check_open()
+
+    def faces_with_digest(self, *, image_digest: str) -> list[FaceSample]:
+        with self._lock:
+            self._check_open()
+            return self._real_with_digest(image_digest)
+
+    def _real_with_digest(self, image_digest: str, *, person_id: str | None = None) -> list[FaceSample]:
+        # Insertion order is age order (dicts keep it).
+        return [
+            f
+            for f in self._faces.values()
+            if f.image_digest == image_digest and not f.synthetic and person_id in (None, f.person_id)
+        ]
 
     def get_face_image(self, *, face_id: str) -> bytes | None:
         with self._lock:

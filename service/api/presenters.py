@@ -20,6 +20,7 @@ from service.active import Candidate, Identity, ViewScore
 from service.api.schemas import (
     CandidatePublic,
     FacePublic,
+    FaceRefPublic,
     FacesPublic,
     IdentityPublic,
     NextMoveResponse,
@@ -260,8 +261,10 @@ def face_public(
     box: list[float] | None = None,
     score: float | None = None,
     synthetic_samples: int | None = None,
+    same_image_elsewhere: Sequence[FaceSample] | None = None,
 ) -> FacePublic:
-    """A gallery sample; ``box``, ``score`` and ``synthetic_samples`` only in the answer to enrolling it."""
+    """A gallery sample; ``box``, ``score``, ``synthetic_samples`` and ``same_image_elsewhere`` only in the
+    answer to enrolling it."""
     return FacePublic(
         id=face.id,
         person_id=face.person_id,
@@ -274,6 +277,9 @@ def face_public(
         source_face_id=face.source_face_id,
         view_delta=list(face.view_delta) if face.view_delta is not None else None,
         synthetic_samples=synthetic_samples,
+        same_image_elsewhere=None
+        if same_image_elsewhere is None
+        else [FaceRefPublic(person_id=f.person_id, face_id=f.id) for f in same_image_elsewhere],
     )
 
 

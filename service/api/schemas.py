@@ -199,6 +199,11 @@ class PersonsPublic(BaseModel):
     limit: int
 
 
+class FaceRefPublic(BaseModel):
+    person_id: str
+    face_id: str
+
+
 class FacePublic(BaseModel):
     id: str
     person_id: str
@@ -214,6 +219,12 @@ class FacePublic(BaseModel):
     )
     synthetic_samples: int | None = Field(
         default=None, description="On enrollment: how many synthetic samples were rendered from this one."
+    )
+    same_image_elsewhere: list[FaceRefPublic] | None = Field(
+        default=None,
+        description="On enrollment, a warning: samples of OTHER persons enrolled from exactly these bytes "
+        "(one photo filed under two names is usually a mistake). The enrollment itself succeeded; empty "
+        "when there are none.",
     )
 
 

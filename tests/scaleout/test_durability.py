@@ -67,16 +67,28 @@ def test_the_check_sees_lost_and_torn_writes(tmp_path: Path) -> None:
     good = store.add_face(
         person_id=person.id, embedding=vector, pose=Pose(0, 0, 0), image_digest=digest, image_bytes=image
     )
+    # Another image: one person keeps one sample per image.
+    torn_image = b"other jpeg bytes"
+    torn_digest = hashlib.sha256(torn_image).hexdigest()
     torn = store.add_face(
-        person_id=person.id, embedding=vector, pose=Pose(0, 0, 0), image_digest=digest, image_bytes=image
+        person_id=person.id,
+        embedding=vector,
+        pose=Pose(0, 0, 0),
+        image_digest=torn_digest,
+        image_bytes=torn_image,
     )
     store.close()
     with sqlite3.connect(tmp_path / "r" / "gallery.db") as conn:
-        conn.execute("UPDATE face_images SET data = ? WHERE face_id = ?", (b"other bytes", torn.id))
+        conn.execute("UPDATE face_images SET data = ? WHERE face_id = ?", (b"torn bytes", torn.id))
     replica = types.SimpleNamespace(data_dir=tmp_path / "r")
-    acked = {good.id: (person.id, digest), torn.id: (person.id, digest), "never-stored": (person.id, digest)}
+    acked = {
+        good.id: (person.id, digest),
+        torn.id: (person.id, torn_digest),
+        "never-stored": (person.id, digest),
+    }
+    sent = {person.id: {digest, torn_digest}}
 
-    result = sc._check_store("sqlite", replica, None, acked, {person.id}, {person.id: {digest}}, set())  # type: ignore[arg-type]
+    result = sc._check_store("sqlite", replica, None, acked, {person.id}, sent, set())  # type: ignore[arg-type]
 
     assert (result.acknowledged, result.present, result.lost) == (3, 2, 1)
     assert result.half_written == 1

@@ -82,7 +82,9 @@ async def add_face(
 ) -> FacePublic:
     """The image must show exactly one face (else 422 `no_face` / `too_many_faces`, with the count).
     The same image bytes twice for one person are refused: 409 `duplicate_face`, with the existing sample
-    in `error.detail.existing_face`."""
+    in `error.detail.existing_face`; of concurrent identical uploads exactly one is stored (the store checks
+    atomically). Bytes already enrolled under *another* person are enrolled, with those samples listed in
+    `same_image_elsewhere` as a warning."""
     enrolled = await run_in_threadpool(
         enroll_face, core, person_id=person_id, data=frame.data, media_type=frame.media_type
     )
@@ -91,6 +93,7 @@ async def add_face(
         box=list(enrolled.detection.box),
         score=enrolled.detection.score,
         synthetic_samples=len(enrolled.synthetic),
+        same_image_elsewhere=enrolled.same_image_elsewhere,
     )
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import threading
 
 from fastapi.testclient import TestClient
 
@@ -118,15 +119,34 @@ def test_same_image_twice_is_409_with_the_existing_sample(client: TestClient) ->
     assert error["detail"]["existing_face"]["id"] == first["id"]
     assert error["detail"]["existing_face"]["image_digest"] == first["image_digest"]
     assert client.get(f"/v1/persons/{person}").json()["face_count"] == 1
-    # Another person may hold the same photo (the operator decides who is right), and new bytes are new.
+    # Another person may hold the same photo (the operator decides who is right), with a warning naming
+    # the samples that already have it; new bytes are new.
     other = client.post("/v1/persons", json={"name": "twin"}).json()["id"]
-    assert (
-        client.post(f"/v1/persons/{other}/faces", files={"image": ("a.jpg", P1, "image/jpeg")}).status_code
-        == 201
-    )
-    assert (
-        client.post(
-            f"/v1/persons/{person}/faces", files={"image": ("b.jpg", P1_TURNED, "image/jpeg")}
-        ).status_code
-        == 201
-    )
+    shared = client.post(f"/v1/persons/{other}/faces", files={"image": ("a.jpg", P1, "image/jpeg")})
+    assert shared.status_code == 201
+    assert shared.json()["same_image_elsewhere"] == [{"person_id": person, "face_id": first["id"]}]
+    fresh = client.post(f"/v1/persons/{person}/faces", files={"image": ("b.jpg", P1_TURNED, "image/jpeg")})
+    assert fresh.status_code == 201 and fresh.json()["same_image_elsewhere"] == []
+
+
+def test_concurrent_identical_uploads_give_one_201_and_409s(client: TestClient) -> None:
+    # Issue 20 (5): the early digest check passed for all three, and three identical samples were stored.
+    person: str = client.post("/v1/persons", json={"name": "person01"}).json()["id"]
+    barrier = threading.Barrier(3)
+    statuses: list[int] = []
+
+    def upload() -> None:
+        barrier.wait()
+        response = client.post(f"/v1/persons/{person}/faces", files={"image": ("a.jpg", P1, "image/jpeg")})
+        statuses.append(response.status_code)
+        if response.status_code == 409:
+            assert response.json()["error"]["code"] == "duplicate_face"
+
+    threads = [threading.Thread(target=upload) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+
+    assert sorted(statuses) == [201, 409, 409]
+    assert client.get(f"/v1/persons/{person}").json()["face_count"] == 1
