@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import secrets
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -40,8 +40,23 @@ __all__ = [
     "NextMoveResult",
     "NextMoveService",
     "calibrated_options",
+    "public_decision",
     "session_defaults",
 ]
+
+
+def public_decision(decision: Mapping[str, Any]) -> dict[str, Any]:
+    """A decision (``Decision.to_dict``) as the API may show it: ``identity`` only when it is named.
+
+    The policy's ``identity`` is the most likely person even for a stranger (``recognized`` false);
+    ``/v1/next-move`` answers ``identity: null`` then, and a session's ``last_decision`` (which a robot
+    reads after a failover as "the answer to my frame") must not name anyone that answer did not.
+    """
+    public = dict(decision)
+    if not public.get("recognized"):
+        public["identity"] = None
+    return public
+
 
 # Candidate persons kept per view: enough for fusion across frames without bloating session state.
 CANDIDATES_PER_VIEW = SCORED_PERSONS
@@ -170,7 +185,9 @@ class NextMoveService:
         if state.done:
             raise SessionDone(
                 f"session {record.id} has already answered; start a new session",
-                detail={"last_decision": record.last_decision},
+                detail={
+                    "last_decision": public_decision(record.last_decision) if record.last_decision else None
+                },
             )
         return record, policy, state
 
@@ -290,7 +307,7 @@ class NextMoveService:
             target_box=list(face.detection.box)
             if face is not None
             else (record.target_box if record else None),
-            last_decision=decision.to_dict(),
+            last_decision=public_decision(decision.to_dict()),
             owner=record.owner if record else request.owner,
             seq=seq,
             replies=replies,

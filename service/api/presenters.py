@@ -37,7 +37,7 @@ from service.api.schemas import (
     VerifyResponse,
     ViewFRCPublic,
 )
-from service.next_move import NextMoveResult
+from service.next_move import NextMoveResult, public_decision
 from service.recognition import OperatingPoint, RecognitionResult, Recognizer
 from service.sessions import SessionRecord
 from service.synthesize import SynthesisResult
@@ -239,7 +239,8 @@ def session_public(record: SessionRecord) -> SessionPublic:
         version=record.version,
         seq=record.seq,
         expires_in_s=max(0.0, record.expires_at - time.time()),
-        last_decision=record.last_decision,
+        # Sanitised again here: sessions stored before the stored decision was the public one.
+        last_decision=public_decision(record.last_decision) if record.last_decision is not None else None,
     )
 
 

@@ -126,15 +126,16 @@ class Step:
 
     @classmethod
     def from_decision(cls, d: Mapping[str, Any]) -> Step:
-        # The stored last_decision (Decision.to_dict): the API shows an identity only when its FRC > 0.
-        identity = d.get("identity")
+        # The session's last_decision: named exactly as /v1/next-move names (from_response), i.e. only
+        # when recognized (confidence at the operating point), not whenever the FRC is above 0.
+        identity = d.get("identity") if d.get("recognized") else None
         return cls(
             action=str(d["action"]),
             yaw_change_deg=float(d["yaw_change_deg"]),
             done=bool(d["done"]),
             reason=str(d["reason"]),
             step=int(d["step"]),
-            identity=str(identity["name"]) if identity and float(d["frc"]) > 0 else None,
+            identity=str(identity["name"]) if identity else None,
             frc=round(float(d["frc"]), 6),
         )
 

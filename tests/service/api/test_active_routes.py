@@ -163,3 +163,30 @@ def test_next_move_no_face_frame_keeps_session(client: TestClient, enrolled: dic
     assert body["real_frc"] is None and body["face"] is None and body["faces_in_frame"] == 0
     # The best real frame so far (the first one) still answers for the session.
     assert body["identity"]["person_id"] == enrolled["person03"]
+
+
+def test_session_view_never_names_a_stranger(
+    client: TestClient, enrolled: dict[str, str], astronaut: np.ndarray
+) -> None:
+    # Issue 25 (2): the session's last_decision carried the policy's most likely person (recognized
+    # false) while /v1/next-move answered identity null; a robot reading it after a failover would have
+    # greeted the stranger by that name.
+    jpeg = cv2.imencode(".jpg", astronaut)[1].tobytes()
+    answer = client.post(
+        "/v1/next-move", files={"image": ("a.jpg", jpeg, "image/jpeg")}, data={"max_steps": "0"}
+    )
+    assert answer.status_code == 200, answer.text
+    body = answer.json()
+    assert body["done"] and body["identity"] is None
+    session = client.get(f"/v1/sessions/{body['session_id']}").json()
+    assert session["last_decision"]["identity"] is None
+    assert session["last_decision"]["recognized"] is False
+    assert session["last_decision"]["frc"] == body["frc"]
+    # A robot finishing its session again sees the same public answer in the 409.
+    again = client.post(
+        "/v1/next-move",
+        files={"image": ("a.jpg", jpeg, "image/jpeg")},
+        data={"session_id": body["session_id"]},
+    )
+    assert again.status_code == 409
+    assert again.json()["error"]["detail"]["last_decision"]["identity"] is None
