@@ -12,6 +12,9 @@ connection of its own (:meth:`PostgresStore.open_change_feed`):
 * it applies each batch through :meth:`Gallery.apply_changes`, which reads and applies under the gallery's
   write lock; the batch carries the touched rows' *current* state, so re-applying is harmless and this
   replica's own writes (already indexed) come back as no-ops;
+* every ``prune_interval_s`` it deletes change rows older than ``changes_retention_s``
+  (:meth:`PostgresStore.prune_changes`; every replica may, it is idempotent), so the table stays small; a
+  follower that was away longer than that finds its position below the pruned seq and reloads the index;
 * a lost connection is retried with exponential backoff (``backoff_initial_s`` doubling to
   ``backoff_max_s``, with jitter so replicas do not reconnect in lockstep); a batch that fails to apply
   is rolled back (its transaction, and nothing of it reaches the index) and answered with a full reload.
@@ -38,7 +41,9 @@ __all__ = [
     "DEFAULT_BACKOFF_INITIAL_S",
     "DEFAULT_BACKOFF_MAX_S",
     "DEFAULT_BATCH_SIZE",
+    "DEFAULT_CHANGES_RETENTION_S",
     "DEFAULT_POLL_INTERVAL_S",
+    "DEFAULT_PRUNE_INTERVAL_S",
     "GallerySync",
     "SyncStatus",
 ]
@@ -52,6 +57,11 @@ DEFAULT_POLL_INTERVAL_S = 0.5
 DEFAULT_BATCH_SIZE = 1000
 DEFAULT_BACKOFF_INITIAL_S = 0.1
 DEFAULT_BACKOFF_MAX_S = 5.0
+#: Change rows older than this are pruned: a day, far longer than any follower should be away (one that
+#: is only reloads), while the table holds a day of writes instead of all of them.
+DEFAULT_CHANGES_RETENTION_S = 86_400.0
+#: How often each follower prunes (one small DELETE).
+DEFAULT_PRUNE_INTERVAL_S = 60.0
 
 # How often the thread checks for stop() while waiting for notifications.
 _STOP_CHECK_S = 0.1
@@ -66,8 +76,9 @@ class SyncStatus:
     ``position`` is the last change seq applied (``None`` before the first catch-up); ``lag_s`` how old the
     newest applied change was when applied (server clock against this host's, so approximate);
     ``reconnects`` counts reconnection attempts; ``last_error`` is the last failure's message (``None``
-    once connected and caught up again). Published when a catch-up finishes, so it may trail the index
-    by a moment.
+    once connected and caught up again); ``head`` the store's highest seq at the last read (so
+    ``head - position`` changes were not applied yet); ``pruned`` change rows this follower deleted.
+    Published when a catch-up finishes, so it may trail the index by a moment.
     """
 
     running: bool = False
@@ -81,6 +92,8 @@ class SyncStatus:
     reconnects: int = 0
     last_error: str | None = None
     listener_pid: int | None = None
+    head: int | None = None
+    pruned: int = 0
 
 
 class GallerySync:
@@ -105,6 +118,8 @@ class GallerySync:
     * ``poll_interval_s`` — read the feed at least this often even without notifications.
     * ``batch_size`` — changes per batch (one write-lock hold each).
     * ``backoff_initial_s`` / ``backoff_max_s`` — reconnect delays.
+    * ``changes_retention_s`` — prune change rows older than this (``None``: never prune);
+      ``prune_interval_s`` — how often.
 
     :meth:`start` returns at once; the first catch-up runs on the thread (use :meth:`wait_for` to wait).
     The follower never raises into the caller: failures are logged and shown in :attr:`status`.
@@ -120,6 +135,8 @@ class GallerySync:
         batch_size: int = DEFAULT_BATCH_SIZE,
         backoff_initial_s: float = DEFAULT_BACKOFF_INITIAL_S,
         backoff_max_s: float = DEFAULT_BACKOFF_MAX_S,
+        changes_retention_s: float | None = DEFAULT_CHANGES_RETENTION_S,
+        prune_interval_s: float = DEFAULT_PRUNE_INTERVAL_S,
     ) -> None:
         if poll_interval_s <= 0:
             raise ValueError(f"poll_interval_s must be positive, got {poll_interval_s}")
@@ -132,6 +149,11 @@ class GallerySync:
         self._poll_s = poll_interval_s
         self._batch = batch_size
         self._backoff = (backoff_initial_s, backoff_max_s)
+        if changes_retention_s is not None and changes_retention_s < 0:
+            raise ValueError(f"changes_retention_s must be >= 0, got {changes_retention_s}")
+        self._retention_s = changes_retention_s
+        self._prune_every_s = prune_interval_s
+        self._next_prune = 0.0  # monotonic; the first catch-up prunes
         self._position = since
         self._needs_reload = since is None
         # _position is the thread's; status.position is published only when a catch-up has finished.
@@ -160,6 +182,17 @@ class GallerySync:
     def status(self) -> SyncStatus:
         with self._progress:
             return self._status
+
+    @property
+    def alive(self) -> bool:
+        """Whether the follower thread is running: ``False`` before :meth:`start`, after :meth:`stop`, and
+        when it died (then this replica's index no longer follows the store)."""
+        return self._thread is not None and self._thread.is_alive() and not self._stop.is_set()
+
+    def store_head(self) -> int:
+        """The store's highest change seq, read now (one pooled query): with :attr:`status`'s position,
+        how far this replica's index is behind."""
+        return self._store.last_change_seq()
 
     def start(self) -> None:
         """Start the follower thread. A ``GallerySync`` starts once; make a new one to start again."""
@@ -227,6 +260,7 @@ class GallerySync:
                     if notified or time.monotonic() >= next_poll:
                         self._catch_up(feed)
                         next_poll = time.monotonic() + self._poll_s
+                    self._maybe_prune()
             except BackendUnavailable as exc:
                 if failing_since is None:
                     failing_since = time.monotonic()
@@ -265,6 +299,7 @@ class GallerySync:
         applied = 0
         reloaded = False
         lag_s: float | None = None
+        head: int | None = None
         while not self._stop.is_set():
             if self._needs_reload:
                 self._reload(feed)
@@ -273,12 +308,22 @@ class GallerySync:
             read: list[ChangeBatch] = []
             self._gallery.apply_changes(read=functools.partial(self._delta, feed, read))
             batch = read[0]
+            head = batch.head
             if batch.head < (self._position or 0):
                 logger.warning(
                     "gallery change sequence went back from %s to %d (database restored or recreated?); "
                     "reloading the index",
                     self._position,
                     batch.head,
+                )
+                self._needs_reload = True
+                continue
+            if batch.pruned_through > (self._position or 0):
+                logger.warning(
+                    "gallery changes up to seq %d were pruned before this replica (at seq %s) read them; "
+                    "reloading the index",
+                    batch.pruned_through,
+                    self._position,
                 )
                 self._needs_reload = True
                 continue
@@ -312,17 +357,35 @@ class GallerySync:
                 last_catch_up_at=time.time(),
                 last_catch_up_ms=elapsed_ms,
                 lag_s=lag_s if applied else s.lag_s,
+                head=head if head is not None else s.head,
                 applied=s.applied + applied,
                 reloads=s.reloads + int(reloaded),
             )
             self._progress.notify_all()
 
+    def _maybe_prune(self) -> None:
+        if self._retention_s is None or time.monotonic() < self._next_prune:
+            return
+        # Jittered, so replicas started together do not all prune at the same moment.
+        self._next_prune = time.monotonic() + self._prune_every_s * random.uniform(0.8, 1.2)
+        try:
+            pruned = self._store.prune_changes(older_than_s=self._retention_s)
+        except BackendUnavailable as exc:
+            # Only housekeeping: the next interval tries again; the feed's own failures reconnect.
+            logger.warning("gallery sync could not prune the change sequence: %s", exc)
+            return
+        if pruned:
+            logger.info("gallery sync pruned %d change rows older than %.0f s", pruned, self._retention_s)
+            self._update(pruned=self._status.pruned + pruned)
+
     def _delta(self, feed: ChangeFeed, out: list[ChangeBatch]) -> IndexDelta:
         # Runs under the gallery's write lock (see Gallery.apply_changes).
         batch = feed.read(after=self._position or 0, limit=self._batch)
         out.append(batch)
-        if batch.head < (self._position or 0):
-            return IndexDelta()  # the caller reloads; applying rows of another history would mix them
+        if batch.head < (self._position or 0) or batch.pruned_through > (self._position or 0):
+            # The caller reloads: applying rows of another history would mix them, and changes pruned
+            # before this replica read them are gone.
+            return IndexDelta()
         reload = any(c.kind in _RELOAD_KINDS for c in batch.changes)
         return IndexDelta(faces=batch.faces, names=batch.names, reload=reload)
 

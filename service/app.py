@@ -118,7 +118,9 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
             sessions = built.sessions
             app.state.readiness = Readiness(
                 {
-                    "gallery_store": built.gallery.count_faces,
+                    # A write probe, not a count: a store that reads fine but cannot write (another
+                    # replica frozen holding the changes lock, a read-only server) must not look ok.
+                    "gallery_store": built.gallery.check_writable,
                     # A ping where the store has one: counting Redis sessions walks every key.
                     "sessions": getattr(sessions, "ping", None) or sessions.count,
                 },
@@ -177,7 +179,16 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
         current: Core | None = app.state.core
         return current.sessions.count() if current else 0
 
-    app.state.metrics = Metrics(gallery_size=_gallery_size, active_sessions=_sessions)
+    def _indexed() -> int:
+        current: Core | None = app.state.core
+        return current.gallery.indexed_faces if current else 0
+
+    app.state.metrics = Metrics(
+        gallery_size=_gallery_size,
+        active_sessions=_sessions,
+        indexed_faces=_indexed,
+        gallery_sync=lambda: app.state.core.gallery_sync if app.state.core is not None else None,
+    )
     install_error_handlers(app)
 
     # Base64 inflates a frame by 4/3 and multipart adds headers: the frame routes' body limit allows both.

@@ -104,6 +104,11 @@ class Settings(BaseSettings):
     # Fleet-wide rate limit (issue 13): with sessions_url in Redis the buckets live there too, one budget
     # per key across every replica; this prefix names them.
     rate_limit_key_prefix: str = "activeface:ratelimit:"
+    # The fleet-wide limit waits at most this long for Redis per request (a script answers in < 1 ms).
+    rate_limit_redis_timeout_s: float = Field(0.1, gt=0.0, le=10.0)
+    # After a Redis failure the limit is kept by a bucket in this process (same rate and burst), and Redis
+    # is asked again only after this long: a stalled Redis delays one request per interval, not every one.
+    rate_limit_redis_retry_s: float = Field(5.0, gt=0.0, le=300.0)
 
     # --- Gallery scale (issue 13): index kind, saved index snapshot, serving while the gallery loads ---
     # "auto" = exact search below index_approximate_from faces, HNSW from there; or force one kind.
@@ -145,6 +150,15 @@ class Settings(BaseSettings):
     # server answers nothing) and every Redis command give up after this long with 503.
     gallery_timeout_s: float = Field(5.0, gt=0.0, le=300.0)
     sessions_timeout_s: float = Field(1.0, gt=0.0, le=60.0)
+    # PostgreSQL, set on the server for every connection (issue 25): a write waits at most this long for a
+    # lock (then 503). Every write transaction measured took <= 74 ms, even 8 writers on 2 replicas
+    # contending (python -m bench.pg_write_bounds).
+    gallery_lock_timeout_s: float = Field(2.0, gt=0.0, le=300.0)
+    # PostgreSQL: the server ends a session idle this long inside a transaction (a replica cut off, stopped
+    # or paused mid-write), releasing its locks, so a frozen replica blocks the others' writes this long.
+    gallery_idle_in_transaction_s: float = Field(3.0, gt=0.0, le=3600.0)
+    # PostgreSQL change sequence rows older than this are pruned (a replica away longer reloads its index).
+    gallery_changes_retention_s: float = Field(86_400.0, ge=0.0)
     # /readyz answers within this budget from cached backend checks (a probe's timeout is often 1-2 s).
     readiness_budget_s: float = Field(0.5, gt=0.0, le=10.0)
     # Bodies of JSON routes (persons); frame routes are bounded by max_upload_bytes (+ base64/multipart).

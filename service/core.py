@@ -130,7 +130,12 @@ def build_core(
         synthesizer = ViewSynthesizer(pose_estimator=pose)
     enrollment_views = ViewAugmenter.from_settings(settings, pose_estimator=pose)
     url = settings.resolved_gallery_url
-    store = open_store(url, timeout_s=settings.gallery_timeout_s)
+    store = open_store(
+        url,
+        timeout_s=settings.gallery_timeout_s,
+        lock_timeout_s=settings.gallery_lock_timeout_s,
+        idle_in_transaction_s=settings.gallery_idle_in_transaction_s,
+    )
     since: int | None = None
     if urllib.parse.urlsplit(url).scheme.startswith("postgres"):
         from gallery.store.postgres import PostgresStore
@@ -158,6 +163,7 @@ def build_core(
             store=store,  # type: ignore[arg-type]
             since=since,
             poll_interval_s=settings.gallery_sync_poll_s,
+            changes_retention_s=settings.gallery_changes_retention_s,
         )
         gallery_sync.start()
     recognizer = Recognizer.from_settings(settings, pipeline=pipeline, gallery=gallery)

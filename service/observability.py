@@ -5,10 +5,14 @@ from __future__ import annotations
 import json
 import logging
 import math
+import time
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+
+if TYPE_CHECKING:
+    from gallery.sync import GallerySync
 
 __all__ = ["JsonFormatter", "Metrics", "configure_logging"]
 
@@ -44,6 +48,8 @@ class Metrics:
         *,
         gallery_size: Callable[[], tuple[int, int]] | None = None,
         active_sessions: Callable[[], int] | None = None,
+        indexed_faces: Callable[[], int] | None = None,
+        gallery_sync: Callable[[], GallerySync | None] | None = None,
     ) -> None:
         self.registry = CollectorRegistry()
         self.requests = Counter(
@@ -79,6 +85,54 @@ class Metrics:
             faces.set_function(_guarded(lambda: gallery_size()[1]))
         if active_sessions is not None:
             sessions.set_function(_guarded(active_sessions))
+        # The store counts what is enrolled; this, what this replica can match (they differ while its
+        # follower lags or is dead).
+        indexed = Gauge(
+            "activeface_gallery_indexed_faces",
+            "Face samples in this replica's search index",
+            registry=self.registry,
+        )
+        if indexed_faces is not None:
+            indexed.set_function(_guarded(indexed_faces))
+        if gallery_sync is not None:
+            self._sync_gauges(gallery_sync)
+
+    def _sync_gauges(self, current: Callable[[], GallerySync | None]) -> None:
+        """The follower of the shared gallery (PostgreSQL): NaN on a replica that follows nothing."""
+
+        def read(field: Callable[[GallerySync], float | None]) -> Callable[[], float]:
+            def value() -> float:
+                sync = current()
+                got = field(sync) if sync is not None else None
+                return math.nan if got is None else float(got)
+
+            return value
+
+        def behind(sync: GallerySync) -> float | None:
+            # The store's head read now, not the follower's last view of it: a stuck or dead follower
+            # shows its true lag.
+            position = sync.status.position
+            return None if position is None else max(0, sync.store_head() - position)
+
+        def age(sync: GallerySync) -> float | None:
+            at = sync.status.last_catch_up_at
+            return None if at is None else max(0.0, time.time() - at)
+
+        gauges: dict[str, tuple[str, Callable[[GallerySync], float | None]]] = {
+            "running": ("1 while the follower thread runs (0: this replica's index no longer follows)",
+                        lambda s: float(s.alive)),
+            "connected": ("1 while the follower is connected to the change feed",
+                          lambda s: float(s.status.connected)),
+            "position": ("Last change seq applied to this replica's index", lambda s: s.status.position),
+            "behind": ("Changes in the store (read at scrape) not yet in this index", behind),
+            "lag_seconds": ("Age of the newest applied change when it was applied", lambda s: s.status.lag_s),
+            "last_catch_up_age_seconds": ("Seconds since the follower last read the feed", age),
+            "reconnects": ("Reconnection attempts of the follower", lambda s: s.status.reconnects),
+            "reloads": ("Full index reloads by the follower", lambda s: s.status.reloads),
+        }  # fmt: skip
+        for name, (doc, field) in gauges.items():
+            gauge = Gauge(f"activeface_gallery_sync_{name}", doc, registry=self.registry)
+            gauge.set_function(_guarded(read(field)))
 
     def observe_request(self, *, route: str, method: str, status: int, seconds: float) -> None:
         self.requests.labels(route=route, method=method, status=str(status)).inc()

@@ -28,6 +28,23 @@ Why it is built this way:
 * **Client-side deadlines.** The server's ``statement_timeout`` cannot fire in a server that stopped
   answering (SIGSTOP, a hung host, a partition where the kernel still acknowledges), so every transaction
   also runs under :class:`_Watchdog`, which shuts the connection's socket down at ``client_timeout``.
+* **Server-side bounds.** A client that vanishes mid-transaction (a partition, a replica stopped or paused
+  by its VM) never sends ROLLBACK, and the client-side deadline only closes the *local* socket: the server
+  would keep the session ``idle in transaction`` with its locks (the ``changes`` lock blocks every
+  replica's writes) for as long as the partition lasts. So every connection sets, on the server,
+  ``idle_in_transaction_session_timeout`` (the server ends a session idle that long inside a
+  transaction, releasing its locks), ``lock_timeout`` (a write waiting that long for a lock fails with
+  ``BackendUnavailable`` instead of queueing until ``statement_timeout``) and TCP keepalives plus
+  ``tcp_user_timeout`` (the server notices a dead peer in about 1 min even when idle or sending). The
+  defaults come from measured write latencies (``python -m bench.pg_write_bounds``, see the README): every
+  write transaction took at most 74 ms, even with 8 writers on 2 replicas queueing for the lock, so
+  :data:`DEFAULT_LOCK_TIMEOUT_S` (2 s) and :data:`DEFAULT_IDLE_IN_TRANSACTION_S` (3 s) leave a margin of
+  25-40x while bounding a frozen replica's hold on the lock to seconds.
+* **Readiness can ask "can I write?"**: :meth:`PostgresStore.check_writable` takes, and at once releases, the
+  lock a write needs on ``changes``, under the same ``lock_timeout``.
+* **The change sequence is pruned** (:meth:`PostgresStore.prune_changes`): rows older than a retention
+  are deleted (the newest always stays, so the head never goes back) and the highest pruned seq is
+  recorded; a follower whose position is below it cannot read what it missed and reloads instead.
 * **Errors.** Unknown ids raise ``IdentityNotFound`` / ``FaceNotFound``, a taken id ``IdentityExists``.
   A server that cannot be reached, is shutting down, times out or is read-only raises
   ``BackendUnavailable`` (the API answers 503 with Retry-After) whose message names host and database
@@ -69,6 +86,8 @@ from gallery.store._sql import SCHEMA_VERSION, Dialect, Tx
 
 __all__ = [
     "CHANNEL",
+    "DEFAULT_IDLE_IN_TRANSACTION_S",
+    "DEFAULT_LOCK_TIMEOUT_S",
     "POSTGRES",
     "SCHEMA_VERSION",
     "Change",
@@ -125,6 +144,13 @@ _CHANGES_MIGRATIONS: tuple[tuple[str, ...], ...] = (
     ),
 )
 _HEAD = "SELECT COALESCE(max(seq), 0) FROM changes"
+# Where the highest pruned seq is recorded (meta table): a follower behind it must reload.
+_PRUNED_KEY = "changes_pruned_through"
+
+#: Longest a write waits for a lock (the ``changes`` lock, a person's row) before ``BackendUnavailable``.
+DEFAULT_LOCK_TIMEOUT_S = 2.0
+#: Longest the server keeps a session idle inside a transaction before ending it (and its locks).
+DEFAULT_IDLE_IN_TRANSACTION_S = 3.0
 
 # Defaults for connection parameters the URL does not set. tcp_user_timeout and keepalives make a dead
 # network (not just a dead server) fail within seconds instead of the kernel's many minutes.
@@ -136,6 +162,14 @@ _CONNECT_DEFAULTS: dict[str, str] = {
     "keepalives_count": "3",
     "tcp_user_timeout": "10000",
 }
+# The same on the server's side of every connection (session settings, so no server configuration is
+# needed): a silent client is dropped after 30 + 3 x 10 s idle, or 10 s of unacknowledged sending.
+_SERVER_TCP: tuple[tuple[str, str], ...] = (
+    ("tcp_keepalives_idle", "30"),
+    ("tcp_keepalives_interval", "10"),
+    ("tcp_keepalives_count", "3"),
+    ("tcp_user_timeout", "10000"),
+)
 
 _BEGIN_WRITE = "BEGIN"
 _BEGIN_READ = "BEGIN READ ONLY"
@@ -144,8 +178,13 @@ _BEGIN_SNAPSHOT = "BEGIN ISOLATION LEVEL REPEATABLE READ READ ONLY"
 
 # Driver errors that mean "the database cannot be used right now" rather than "this module has a bug".
 # OperationalError covers lost connections, shutdowns, timeouts (QueryCanceled), disk full, too many
-# connections; a read-only server (a standby after failover) refuses writes with an InternalError.
-_UNAVAILABLE: tuple[type[Exception], ...] = (psycopg.OperationalError, psycopg.errors.ReadOnlySqlTransaction)
+# connections; a read-only server (a standby after failover) refuses writes with an InternalError. A
+# process paused past idle_in_transaction_session_timeout finds its session ended by the server (25P03).
+_UNAVAILABLE: tuple[type[Exception], ...] = (
+    psycopg.OperationalError,
+    psycopg.errors.ReadOnlySqlTransaction,
+    psycopg.errors.IdleInTransactionSessionTimeout,
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -167,7 +206,9 @@ class ChangeBatch:
     every touched person id to its name, or ``None``. Because the state is read in the same snapshot as the
     changes, applying it is idempotent and order-free: a face added then deleted within the batch is simply
     absent. ``head`` is the highest seq in the table (lower than the follower's position means the database
-    was recreated); ``fingerprint`` the embedder fingerprint the store records.
+    was recreated); ``fingerprint`` the embedder fingerprint the store records; ``pruned_through`` the
+    highest seq :meth:`PostgresStore.prune_changes` deleted (a follower whose position is below it has
+    missed changes it can no longer read, and must reload).
     """
 
     changes: tuple[Change, ...]
@@ -175,6 +216,7 @@ class ChangeBatch:
     names: Mapping[str, str | None]
     head: int
     fingerprint: str | None
+    pruned_through: int = 0
 
     @property
     def last_seq(self) -> int | None:
@@ -205,6 +247,10 @@ class PostgresStore(RelationalStore):
     * ``client_timeout`` — seconds a whole transaction may take, measured by this process (default
       ``statement_timeout`` + 0.5 s); past it the connection's socket is shut down and the caller gets
       ``BackendUnavailable`` — the one limit that holds when the server has stopped answering altogether.
+    * ``lock_timeout`` — seconds a statement may wait for a lock (server-side) before
+      ``BackendUnavailable``.
+    * ``idle_in_transaction_timeout`` — seconds the server lets a session sit idle inside a transaction
+      before ending it, so a client cut off mid-transaction releases its locks.
 
     The constructor connects and migrates the schema; it raises ``BackendUnavailable`` if the server is
     unreachable. :meth:`close` closes every connection. ``repr`` shows host, port, database and schema only.
@@ -222,6 +268,8 @@ class PostgresStore(RelationalStore):
         connect_timeout: float = 5.0,
         statement_timeout: float = 30.0,
         client_timeout: float | None = None,
+        lock_timeout: float = DEFAULT_LOCK_TIMEOUT_S,
+        idle_in_transaction_timeout: float = DEFAULT_IDLE_IN_TRANSACTION_S,
     ) -> None:
         if pool_size < 1:
             raise ValueError(f"pool_size must be >= 1, got {pool_size}")
@@ -237,6 +285,8 @@ class PostgresStore(RelationalStore):
         self._password = str(params.get("password") or "")
         self._conninfo = make_conninfo("", **params)
         self._statement_timeout_ms = max(1, round(statement_timeout * 1000))
+        self._lock_timeout_ms = max(1, round(lock_timeout * 1000))
+        self._idle_in_tx_ms = max(1, round(idle_in_transaction_timeout * 1000))
         # Just past the server's own limit, so a merely slow statement is cancelled cleanly by the server
         # first and only a server that stopped answering meets the client's deadline.
         self._client_timeout_s = client_timeout if client_timeout is not None else statement_timeout + 0.5
@@ -280,6 +330,50 @@ class PostgresStore(RelationalStore):
             )
         assert row is not None  # a SELECT without FROM returns one row
         return {"synchronous_commit": row[0], "timezone": row[1], "schema": row[2], "schema_version": row[3]}
+
+    def server_bounds(self) -> dict[str, str]:
+        """The server-side bounds in force on a pooled connection (see the module docstring)."""
+        names = (
+            "statement_timeout",
+            "lock_timeout",
+            "idle_in_transaction_session_timeout",
+            *(name for name, _ in _SERVER_TCP),
+        )
+        with self._transaction(_BEGIN_READ) as tx:
+            return {name: str(tx.value("SELECT current_setting(?)", (name,))) for name in names}
+
+    def check_writable(self) -> None:
+        """``BackendUnavailable`` unless a write could commit now: takes the lock every write takes on
+        ``changes`` (ROW EXCLUSIVE, what its insert needs; it conflicts with a committing writer's
+        EXCLUSIVE lock, and with nothing else) and releases it at once. Fails after ``lock_timeout`` when
+        another session holds the lock (a replica frozen mid-transaction), at once on a read-only server."""
+        with self._writing() as tx:
+            tx.run("LOCK TABLE changes IN ROW EXCLUSIVE MODE")
+
+    def prune_changes(self, *, older_than_s: float) -> int:
+        """Delete change rows older than ``older_than_s`` seconds (by the server's clock), always keeping the
+        newest, and record the highest seq deleted; returns how many were deleted.
+
+        A follower whose position is below that record has missed changes it can no longer read, and
+        reloads (:attr:`ChangeBatch.pruned_through`). Safe to run from every replica at once.
+        """
+        with self._writing() as tx:
+            row = tx.row(
+                "WITH gone AS (DELETE FROM changes WHERE at < clock_timestamp() - ? * interval '1 second' "
+                "AND seq < (SELECT max(seq) FROM changes) RETURNING seq) "
+                "SELECT count(*), max(seq) FROM gone",
+                (float(older_than_s),),
+            )
+            assert row is not None  # an aggregate returns one row
+            count, through = int(row[0]), row[1]
+            if through is not None:
+                # GREATEST: a concurrent prune by another replica may have recorded a higher seq already.
+                tx.run(
+                    "INSERT INTO meta (key, value) VALUES (?, ?) ON CONFLICT (key) DO UPDATE "
+                    "SET value = GREATEST(meta.value::bigint, excluded.value::bigint)::text",
+                    (_PRUNED_KEY, str(int(through))),
+                )
+            return count
 
     # --- change feed --------------------------------------------------------------------------------------
     def last_change_seq(self) -> int:
@@ -332,11 +426,16 @@ class PostgresStore(RelationalStore):
         """Session settings of every connection (the pool calls this on each one it opens)."""
         # synchronous_commit is forced on: a role or database default of "off" would make an acknowledged
         # write losable. UTC: returned datetimes are UTC whatever the server zone.
+        server = (
+            ("statement_timeout", f"{self._statement_timeout_ms}ms"),
+            ("lock_timeout", f"{self._lock_timeout_ms}ms"),
+            ("idle_in_transaction_session_timeout", f"{self._idle_in_tx_ms}ms"),
+            *_SERVER_TCP,
+        )
         conn.execute(
-            "SELECT set_config('synchronous_commit', 'on', false), "
-            "set_config('TimeZone', 'UTC', false), "
-            "set_config('statement_timeout', %s, false)",
-            (f"{self._statement_timeout_ms}ms",),
+            "SELECT set_config('synchronous_commit', 'on', false), set_config('TimeZone', 'UTC', false)"
+            + "".join(", set_config(%s, %s, false)" for _ in server),
+            [item for pair in server for item in pair],
         )
         if self._schema is not None:
             conn.execute(
@@ -484,6 +583,9 @@ class PostgresStore(RelationalStore):
             schema = self._schema if self._schema is not None else str(tx.value("SELECT current_schema()"))
             # Per schema, so tests (one schema each) and separate galleries in one database do not queue.
             key = zlib.crc32(f"activeface-gallery:{schema}".encode()) - 2**31
+            # Waiting for another replica's migration (an index build over every face) is no stuck lock:
+            # only statement_timeout bounds it.
+            tx.run("SET LOCAL lock_timeout = 0")
             tx.run("SELECT pg_advisory_xact_lock(?)", (key,))
             if self._schema is not None:
                 conn.execute(sql.SQL("CREATE SCHEMA IF NOT EXISTS {}").format(sql.Identifier(self._schema)))
@@ -582,7 +684,15 @@ def _read_changes(tx: Tx, after: int, limit: int) -> ChangeBatch:
         for row in tx.rows(f"SELECT {FACE_COLUMNS} FROM faces f WHERE f.id = ANY(?::text[])", (face_ids,)):
             face = face_of(row, POSTGRES)
             faces[face.id] = face
-    return ChangeBatch(changes=changes, faces=faces, names=names, head=head, fingerprint=fingerprint_of(tx))
+    pruned = tx.row("SELECT value FROM meta WHERE key = ?", (_PRUNED_KEY,))
+    return ChangeBatch(
+        changes=changes,
+        faces=faces,
+        names=names,
+        head=head,
+        fingerprint=fingerprint_of(tx),
+        pruned_through=int(pruned[0]) if pruned is not None else 0,
+    )
 
 
 @contextmanager

@@ -16,8 +16,17 @@ from collections.abc import Callable, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from concurrent.futures import wait as wait_for
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-__all__ = ["Readiness"]
+from common.errors import ServiceError
+
+if TYPE_CHECKING:
+    from gallery.sync import GallerySync
+
+__all__ = ["STOPPED", "Readiness", "sync_check"]
+
+#: How a check that makes the replica NOT ready starts (others starting "unavailable" make it degraded).
+STOPPED = "stopped"
 
 
 @dataclass(slots=True)
@@ -90,5 +99,30 @@ def _run(probe: Callable[[], object]) -> str:
     try:
         probe()
     except Exception as exc:  # readiness reports a backend failure instead of raising
-        return f"unavailable: {type(exc).__name__}"
+        # The SQLSTATE says why (55P03: a lock wait timed out, 25006: a read-only server) without
+        # naming hosts or databases: /readyz answers without a key.
+        sqlstate = exc.detail.get("sqlstate") if isinstance(exc, ServiceError) else None
+        return f"unavailable: {type(exc).__name__}" + (f" (sqlstate {sqlstate})" if sqlstate else "")
     return "ok"
+
+
+def sync_check(sync: GallerySync, *, stale_after_s: float, now: float | None = None) -> str:
+    """The follower of the shared gallery, as a readiness check (read from memory: no backend call).
+
+    ``stopped ...`` when its thread is gone: this replica's index no longer follows the store, so it must
+    not be ready. ``unavailable ...`` (degraded) while disconnected, or when it has not read the feed for
+    ``stale_after_s`` (a healthy follower reads at least every poll interval).
+    """
+    status = sync.status
+    if not sync.alive:
+        return f"{STOPPED}: the follower thread is not running" + (
+            f" ({status.last_error})" if status.last_error else ""
+        )
+    if not status.connected:
+        return "unavailable: disconnected from the change feed, retrying"
+    at = status.last_catch_up_at
+    age = float("inf") if at is None else (time.time() if now is None else now) - at
+    if age > stale_after_s:
+        return f"unavailable: no read of the change feed for {age:.1f} s"
+    behind = (status.head or 0) - (status.position or 0)
+    return f"ok (seq {status.position}, {max(0, behind)} behind)"

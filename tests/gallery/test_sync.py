@@ -406,3 +406,59 @@ def _pump(src: socket.socket, dst: socket.socket) -> None:
         for s in (src, dst):
             with contextlib.suppress(OSError):
                 s.shutdown(socket.SHUT_RDWR)
+
+
+# --- pruning and health (issue 25.5, 25.6) ----------------------------------------------------------------
+
+
+@pytest.mark.postgres
+def test_followers_prune_the_change_sequence(
+    replicas: Callable[..., Replica], rng: np.random.Generator
+) -> None:
+    a = replicas(changes_retention_s=0.0, prune_interval_s=0.05)
+    for _ in range(5):
+        enroll(a.gallery, rng, faces=1)
+    head = a.store.last_change_seq()
+
+    with a.store.open_change_feed() as feed:
+        assert eventually(lambda: len(feed.read(after=0).changes) == 1)
+        assert feed.read(after=0).changes[0].seq == head  # the newest stays
+    assert a.follower.status.pruned >= head - 1
+    assert a.follower.status.reloads == 0  # it had read everything it pruned
+
+
+@pytest.mark.postgres
+def test_a_follower_back_after_its_changes_were_pruned_reloads(
+    replicas: Callable[..., Replica], postgres_url: str, postgres_schema: str, rng: np.random.Generator
+) -> None:
+    a = replicas(changes_retention_s=None)
+    away_store = PostgresStore(postgres_url, schema=postgres_schema)
+    away = Gallery.open(store=away_store, embedder_fingerprint=FP)
+    position = away_store.last_change_seq()
+    # While it is away (paused longer than the retention), others write and prune what it never read.
+    e = enroll(a.gallery, rng, faces=2)
+    a.gallery.delete_face(person_id=e.person.id, face_id=e.faces[1].id)
+    assert a.store.prune_changes(older_than_s=0) > 0
+
+    back = GallerySync(gallery=away, store=away_store, since=position, poll_interval_s=0.1)
+    try:
+        back.start()
+        assert back.wait_for(a.store.last_change_seq(), timeout=5)
+        assert back.status.reloads == 1
+        hits = away.search(embeddings=np.stack([f.embedding for f in e.faces]), k=1)
+        assert hits[0][0].face_id == e.faces[0].id
+        assert not hits[1] or hits[1][0].face_id != e.faces[1].id  # the deleted face stays deleted
+    finally:
+        back.stop()
+        away.close()
+
+
+@pytest.mark.postgres
+def test_a_dead_follower_is_not_alive(
+    replicas: Callable[..., Replica], caplog: pytest.LogCaptureFixture
+) -> None:
+    b = replicas()
+    assert b.follower.alive
+    b.gallery.close()  # a shutdown-order mistake: the thread ends (RuntimeError) instead of following
+    assert eventually(lambda: not b.follower.alive)
+    assert b.follower.status.running is False and b.follower.status.last_error

@@ -356,3 +356,94 @@ def test_malformed_url_does_not_echo_the_password() -> None:
     with pytest.raises(ValueError) as err:
         PostgresStore("postgresql://u:hunter2@127.0.0.1:5432/db?no_such_option=1")
     assert "hunter2" not in str(err.value)
+
+
+# --- server-side bounds (issue 25.1) --------------------------------------------------------------------
+
+
+def test_server_side_bounds_hold_on_every_connection(postgres_url: str, postgres_schema: str) -> None:
+    with PostgresStore(
+        postgres_url, schema=postgres_schema, lock_timeout=1.5, idle_in_transaction_timeout=4
+    ) as s:
+        assert s.server_bounds() == {
+            "statement_timeout": "30s",
+            "lock_timeout": "1500ms",
+            "idle_in_transaction_session_timeout": "4s",
+            "tcp_keepalives_idle": "30",
+            "tcp_keepalives_interval": "10",
+            "tcp_keepalives_count": "3",
+            "tcp_user_timeout": "10000",
+        }
+
+
+def test_a_session_frozen_holding_the_changes_lock_is_ended_by_the_server(
+    postgres_url: str, postgres_schema: str
+) -> None:
+    """A replica cut off right after ``LOCK TABLE changes`` never sends ROLLBACK. Other writers fail fast
+    (lock_timeout) instead of hanging, readiness's write probe says so, and the server ends the frozen
+    session after idle_in_transaction_timeout, so writes succeed again within seconds."""
+    bounds = {"lock_timeout": 0.5, "idle_in_transaction_timeout": 1.5}
+    frozen_store = PostgresStore(postgres_url, schema=postgres_schema, **bounds)
+    other = PostgresStore(postgres_url, schema=postgres_schema, **bounds)
+    try:
+        # A connection configured like the store's, left idle inside a write holding the lock: from the
+        # server's side exactly what a partitioned replica leaves behind.
+        frozen = frozen_store._connect()
+        frozen.execute("BEGIN")
+        frozen.execute("LOCK TABLE changes IN EXCLUSIVE MODE")
+        frozen_at = time.monotonic()
+
+        started = time.monotonic()
+        with pytest.raises(BackendUnavailable) as caught:
+            other.create_person(name="blocked", metadata={})
+        assert time.monotonic() - started < 1.2  # lock_timeout, not statement_timeout (30 s)
+        assert caught.value.detail == {"sqlstate": "55P03"}
+        with pytest.raises(BackendUnavailable):
+            other.check_writable()
+
+        while True:
+            try:
+                other.create_person(name="after", metadata={})
+                break
+            except BackendUnavailable:
+                assert time.monotonic() - frozen_at < 5.0, "writes still blocked"
+        assert time.monotonic() - frozen_at < 1.5 + 1.0
+        other.check_writable()
+        assert [p.name for p in other.iter_all_persons()] == ["after"]
+        with pytest.raises(psycopg.errors.IdleInTransactionSessionTimeout):  # the server ended it
+            frozen.execute("SELECT 1")
+        frozen.close()
+    finally:
+        frozen_store.close()
+        other.close()
+
+
+def test_prune_changes_keeps_the_newest_and_records_the_horizon(
+    store: PostgresStore, admin: psycopg.Connection[tuple[object, ...]], rng: np.random.Generator
+) -> None:
+    enroll(store, rng, faces=3)  # create_person + 3 add_face
+    head = store.last_change_seq()
+    admin.execute("UPDATE changes SET at = at - interval '2 hours' WHERE seq < %s", (head - 1,))
+
+    assert store.prune_changes(older_than_s=3600) == head - 2
+    with store.open_change_feed() as feed:
+        batch = feed.read(after=0)
+    assert [c.seq for c in batch.changes] == [head - 1, head]
+    assert batch.pruned_through == head - 2
+    # Pruning everything still leaves the newest row: the head never goes back.
+    assert store.prune_changes(older_than_s=0) == 1
+    assert store.last_change_seq() == head
+    with store.open_change_feed() as feed:
+        assert feed.read(after=0).pruned_through == head - 1
+
+
+def test_a_transaction_paused_past_the_idle_bound_is_backend_unavailable(
+    postgres_url: str, postgres_schema: str
+) -> None:
+    # A replica paused by its VM (SIGSTOP) mid-write resumes to find its session ended: a 503, not a 500.
+    with PostgresStore(postgres_url, schema=postgres_schema, idle_in_transaction_timeout=0.3) as s:
+        with pytest.raises(BackendUnavailable), s._writing() as tx:
+            tx.run("SELECT 1")
+            time.sleep(0.8)
+            tx.run("SELECT 1")
+        assert s.create_person(name="later", metadata={}).name == "later"
