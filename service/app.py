@@ -88,7 +88,8 @@ def _limiter(settings: Settings) -> Limiter:
             rate=settings.rate_limit_per_s,
             burst=settings.rate_limit_burst,
             key_prefix=settings.rate_limit_key_prefix,
-            socket_timeout=settings.sessions_timeout_s,
+            socket_timeout=settings.rate_limit_redis_timeout_s,
+            retry_after_failure_s=settings.rate_limit_redis_retry_s,
         )
     return RateLimiter(rate=settings.rate_limit_per_s, burst=settings.rate_limit_burst)
 

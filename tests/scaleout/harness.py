@@ -273,6 +273,16 @@ class RedisServer:
         finally:
             client.close()
 
+    def pause(self) -> None:
+        """SIGSTOP: a stalled server. Connections stay open and commands are never answered."""
+        if self._proc is not None and self._proc.poll() is None:
+            os.kill(self._proc.pid, signal.SIGSTOP)
+
+    def resume(self) -> None:
+        """SIGCONT after :meth:`pause`: the server answers again (what was queued, then the rest)."""
+        if self._proc is not None and self._proc.poll() is None:
+            os.kill(self._proc.pid, signal.SIGCONT)
+
     def kill(self) -> None:
         """SIGKILL: every connection drops, every key is gone (no persistence)."""
         if self._proc is not None and self._proc.poll() is None:
@@ -281,14 +291,16 @@ class RedisServer:
 
 
 class TcpProxy:
-    """A loopback TCP forwarder ``127.0.0.1:port -> target`` whose link can be cut and restored.
+    """A loopback TCP forwarder ``127.0.0.1:port -> target`` whose link can be cut, frozen and restored.
 
     :meth:`cut` stops listening and aborts every open connection (the peers see a reset, new connections
-    are refused): from the client's side this is the server stopping. :meth:`restore` listens again on the
-    same port. It runs an asyncio loop on a thread of its own.
-
-    This models a server that is *down* (connections reset or refused). It cannot model a black-holed
-    network: the proxy's own socket keeps acknowledging what the client sends.
+    are refused): from the client's side this is the server stopping. :meth:`freeze_after` arms a
+    partition instead: once a client sends bytes containing a pattern (say ``LOCK TABLE changes``), those
+    are forwarded and then nothing more, in either direction, on any connection; closes are not passed on
+    either, and new connections are accepted and black-holed. The server is left holding a session that
+    never hears from its client again, as in a network partition or a replica paused by its VM.
+    :meth:`restore` ends a freeze (aborting what it held) and listens again. It runs an asyncio loop on a
+    thread of its own.
     """
 
     def __init__(self, *, target_host: str, target_port: int, port: int | None = None) -> None:
@@ -299,6 +311,10 @@ class TcpProxy:
         self._server: asyncio.AbstractServer | None = None
         self._writers: set[asyncio.StreamWriter] = set()
         self.connections = 0
+        self._freeze_on: bytes | None = None
+        self._frozen = threading.Event()
+        #: time.monotonic() when the freeze began (None: not frozen).
+        self.frozen_at: float | None = None
 
     def __enter__(self) -> TcpProxy:
         self.start()
@@ -317,7 +333,15 @@ class TcpProxy:
         self._call(self._cut())
 
     def restore(self) -> None:
+        self._call(self._unfreeze())
         self._call(self._listen())
+
+    def freeze_after(self, pattern: bytes) -> None:
+        """Freeze every connection right after the next client bytes containing ``pattern`` are forwarded."""
+        self._freeze_on = pattern
+
+    def wait_frozen(self, timeout: float) -> bool:
+        return self._frozen.wait(timeout)
 
     def close(self) -> None:
         if self._thread.is_alive():
@@ -345,7 +369,22 @@ class TcpProxy:
             writer.transport.abort()  # RST, not FIN: like a server process that died
         self._writers.clear()
 
+    async def _unfreeze(self) -> None:
+        if self._frozen.is_set():
+            for writer in list(self._writers):
+                writer.transport.abort()
+            self._writers.clear()
+            self._frozen.clear()
+            self.frozen_at = None
+
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        if self._frozen.is_set():
+            # Partitioned: the connection is accepted (the kernel did) and then hears nothing, ever.
+            self._writers.add(writer)
+            with contextlib.suppress(ConnectionError, OSError):
+                while await reader.read(65536):
+                    pass
+            return
         try:
             up_reader, up_writer = await asyncio.open_connection(*self._target)
         except OSError:
@@ -354,20 +393,29 @@ class TcpProxy:
         self.connections += 1
         self._writers.update((writer, up_writer))
 
-        async def pipe(src: asyncio.StreamReader, dst: asyncio.StreamWriter) -> None:
+        async def pipe(src: asyncio.StreamReader, dst: asyncio.StreamWriter, *, upstream: bool) -> None:
             try:
                 while data := await src.read(65536):
+                    if self._frozen.is_set():
+                        continue  # read and dropped: neither side hears the other again
+                    if upstream and self._freeze_on is not None and self._freeze_on in data:
+                        # Frozen before forwarding, so the server's answer to these bytes is dropped too.
+                        self._freeze_on = None
+                        self.frozen_at = time.monotonic()
+                        self._frozen.set()
                     dst.write(data)
                     await dst.drain()
             except (ConnectionError, OSError):
                 pass
             finally:
-                with contextlib.suppress(Exception):
-                    dst.close()
+                if not self._frozen.is_set():  # a partition passes no close on
+                    with contextlib.suppress(Exception):
+                        dst.close()
 
-        await asyncio.gather(pipe(reader, up_writer), pipe(up_reader, writer))
-        self._writers.discard(writer)
-        self._writers.discard(up_writer)
+        await asyncio.gather(pipe(reader, up_writer, upstream=True), pipe(up_reader, writer, upstream=False))
+        if not self._frozen.is_set():
+            self._writers.discard(writer)
+            self._writers.discard(up_writer)
 
 
 class PostgresSchema:

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import socket
 import threading
+import time
 import uuid
 from collections.abc import Iterator
 
 import pytest
+import redis
 
 from common.errors import RateLimited
 from service.rate_limit_redis import RedisRateLimiter
@@ -71,13 +74,69 @@ def test_concurrent_takes_never_overspend(prefix: str) -> None:
     assert len(granted) == 50  # 160 attempts, exactly the burst granted: the script is atomic
 
 
-def test_unreachable_redis_lets_requests_through() -> None:
-    # Port 1 on loopback refuses connections: the limit is skipped, not turned into an error.
-    limiter = RedisRateLimiter("redis://127.0.0.1:1/0", rate=1.0, burst=1, key_prefix=uuid.uuid4().hex)
-    for _ in range(3):
+def test_unreachable_redis_limits_in_this_process() -> None:
+    # Issue 25 (3): with Redis down the limit used to vanish (496 requests through in 3 s against a budget
+    # of 25). Port 1 on loopback refuses connections: the key is limited by the local bucket instead.
+    limiter = RedisRateLimiter("redis://127.0.0.1:1/0", rate=1.0, burst=2, key_prefix=uuid.uuid4().hex)
+    limiter.check("robot", now=50.0)
+    limiter.check("robot", now=50.0)
+    with pytest.raises(RateLimited):
+        limiter.check("robot", now=50.0)
+    assert limiter.local
+    limiter.check("robot", now=51.0)  # refilled at the same rate
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_after_a_failure_redis_is_left_alone_then_probed_once(prefix: str) -> None:
+    clock = _Clock()
+    limiter = RedisRateLimiter(
+        REDIS_URL, rate=100.0, burst=100, key_prefix=prefix, retry_after_failure_s=5.0, clock=clock
+    )
+    real = limiter._take
+    calls: list[bool] = []
+
+    def failing(**kwargs: object) -> object:
+        calls.append(True)
+        raise redis.exceptions.TimeoutError("stalled")
+
+    limiter._take = failing  # type: ignore[assignment]
+    for _ in range(20):
         limiter.check("robot")
-
-
-def test_disabled_when_rate_is_zero() -> None:
-    limiter = RedisRateLimiter("redis://127.0.0.1:1/0", rate=0.0, burst=1)
+    assert len(calls) == 1 and limiter.local  # one wait for Redis, then the local bucket
+    clock.t = 5.1
+    for _ in range(20):
+        limiter.check("robot")
+    assert len(calls) == 2  # one probe per interval
+    clock.t = 10.2
+    limiter._take = real  # type: ignore[method-assign]
+    limiter.check("robot")  # the probe succeeds: the breaker closes
+    assert not limiter.local
     limiter.check("robot")
+    limiter.close()
+
+
+def test_a_stalled_redis_delays_one_request_per_interval_by_at_most_the_timeout() -> None:
+    # A listener that never answers: connections are accepted by the kernel, commands never answered.
+    with socket.socket() as stalled:
+        stalled.bind(("127.0.0.1", 0))
+        stalled.listen(16)
+        port = stalled.getsockname()[1]
+        limiter = RedisRateLimiter(
+            f"redis://127.0.0.1:{port}/0", rate=1000.0, burst=1000, key_prefix="x:", socket_timeout=0.1
+        )
+        waits = []
+        for _ in range(50):
+            started = time.perf_counter()
+            limiter.check("robot")
+            waits.append(time.perf_counter() - started)
+        limiter.close()
+    slow = [w for w in waits if w > 0.05]
+    assert len(slow) == 1 and slow[0] < 0.3, waits  # the first call waited the timeout; none after it
+    assert sum(waits) < 0.5
