@@ -8,6 +8,8 @@ asserts on the records).
 * :func:`replica_kill` — ``kill -9`` one replica under load: failover, no session lost, then restart.
 * :func:`redis_outage` — session endpoints 503 + Retry-After while recognition keeps answering.
 * :func:`postgres_outage` — recognition from the in-memory index, enrollment 503, catch-up after.
+* :func:`postgres_freeze` — one replica's connection frozen mid-write holding the ``changes`` lock: the
+  others' writes come back within the server-side bound, the frozen replica's readiness says so.
 * :func:`durability` — ``kill -9`` during an enrollment burst, restart: every acknowledged write present.
 * :func:`throughput` — frames/s with the same robots on 1 and on N replicas.
 
@@ -61,6 +63,7 @@ __all__ = [
     "ConsistencyResult",
     "DurabilityResult",
     "KillResult",
+    "PostgresFreezeResult",
     "PostgresOutageResult",
     "Probe",
     "PropagationResult",
@@ -70,6 +73,7 @@ __all__ = [
     "baseline",
     "consistency",
     "durability",
+    "postgres_freeze",
     "postgres_outage",
     "propagation",
     "redis_outage",
@@ -627,6 +631,100 @@ def postgres_outage(cluster: Cluster, dataset: Dataset, *, outage_s: float = 2.0
         enroll_after_restore=after.status_code,
         readyz_during=tuple(readyz),
         metrics_during=tuple(metrics),
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class Attempt:
+    """One write during a freeze: when it started (seconds after the freeze), its status, how long it took."""
+
+    at_s: float
+    status: int
+    took_s: float
+    code: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class PostgresFreezeResult:
+    froze: bool  # the proxy saw the frozen replica's LOCK TABLE changes and froze
+    others: tuple[Attempt, ...]  # the other replica's writes from the freeze to the first 201
+    writes_back_after_s: float  # freeze -> the first 201 through the other replica
+    frozen_write: Probe  # the write that froze (answered by the client-side deadline)
+    frozen_write_s: float
+    frozen_readyz: dict[str, object]  # the frozen replica's /readyz while frozen
+    frozen_readyz_after_s: float  # freeze -> its gallery_store check says unavailable
+    other_readyz_after: dict[str, object]  # the other replica's /readyz once its writes are back
+    frozen_back_after_s: float  # restore -> the frozen replica writes again
+
+
+def postgres_freeze(cluster: Cluster, *, timeout: float = 20.0) -> PostgresFreezeResult:
+    """Freeze replica 1's link to PostgreSQL right after it sends ``LOCK TABLE changes IN EXCLUSIVE MODE``
+    (its session is left idle in transaction, holding the lock every write needs), write through replica
+    2 until it succeeds, read both replicas' readiness, then restore the link."""
+    if len(cluster.proxies) < 2:
+        raise ValueError("postgres_freeze needs >= 2 replicas started with pg_proxies=True")
+    frozen_url, other_url = cluster.urls[0], cluster.urls[1]
+    created: list[tuple[str, str]] = []
+    with httpx.Client(timeout=_TIMEOUT) as http:
+        cluster.proxies[0].freeze_after(b"LOCK TABLE changes IN EXCLUSIVE MODE")
+        victim: list[tuple[Probe, float]] = []
+
+        def write_frozen() -> None:
+            started = time.monotonic()
+            answer = http.post(f"{frozen_url}/v1/persons", json={"name": "frozen-write"})
+            victim.append((_probe("r1 POST /v1/persons (frozen)", answer), time.monotonic() - started))
+
+        writer = threading.Thread(target=write_frozen)
+        writer.start()
+        froze = cluster.proxies[0].wait_frozen(10.0)
+        frozen_at = cluster.proxies[0].frozen_at or time.monotonic()
+        attempts: list[Attempt] = []
+        back_s = float("inf")
+        while time.monotonic() - frozen_at < timeout:
+            started = time.monotonic()
+            answer = http.post(f"{other_url}/v1/persons", json={"name": f"during-freeze-{len(attempts)}"})
+            probe = _probe("r2 POST /v1/persons", answer)
+            attempts.append(
+                Attempt(started - frozen_at, answer.status_code, time.monotonic() - started, probe.code)
+            )
+            if answer.status_code == 201:
+                created.append((other_url, answer.json()["id"]))
+                back_s = time.monotonic() - frozen_at
+                break
+            time.sleep(0.05)
+        other_ready = http.get(f"{other_url}/readyz").json()
+        frozen_ready: dict[str, object] = {}
+        ready_s = float("inf")
+        while froze and time.monotonic() - frozen_at < timeout:
+            frozen_ready = http.get(f"{frozen_url}/readyz").json()
+            if str(frozen_ready.get("checks", {}).get("gallery_store", "")).startswith("unavailable"):
+                ready_s = time.monotonic() - frozen_at
+                break
+            time.sleep(0.1)
+        writer.join(timeout)
+        cluster.proxies[0].restore()
+        restored = time.monotonic()
+        frozen_back = float("inf")
+        while time.monotonic() - restored < timeout:
+            answer = http.post(f"{frozen_url}/v1/persons", json={"name": "after-freeze"})
+            if answer.status_code == 201:
+                created.append((frozen_url, answer.json()["id"]))
+                frozen_back = time.monotonic() - restored
+                break
+            time.sleep(0.1)
+        for url, person_id in created:
+            http.delete(f"{url}/v1/persons/{person_id}")
+    probe, took = victim[0] if victim else (Probe("r1 POST /v1/persons (frozen)", 0, None), float("inf"))
+    return PostgresFreezeResult(
+        froze=froze,
+        others=tuple(attempts),
+        writes_back_after_s=back_s,
+        frozen_write=probe,
+        frozen_write_s=took,
+        frozen_readyz=frozen_ready,
+        frozen_readyz_after_s=ready_s,
+        other_readyz_after=other_ready,
+        frozen_back_after_s=frozen_back,
     )
 
 

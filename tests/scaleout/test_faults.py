@@ -1,5 +1,6 @@
-"""Backend outages on two replicas: Redis stopped (a private redis-server, killed) and PostgreSQL stopped
-(each replica's link cut at a TCP proxy: the shared server itself is never stopped).
+"""Backend outages on two replicas: Redis stopped (a private redis-server, killed), PostgreSQL stopped
+(each replica's link cut at a TCP proxy: the shared server itself is never stopped), and one replica's
+PostgreSQL link frozen mid-write (the proxy stops forwarding: a partition).
 
 Each outage runs once per module (``redis_outage`` / ``pg_outage`` fixtures); the tests read its record.
 """
@@ -13,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from clients.datasets import Dataset
+from service.config import Settings
 from tests.scaleout import scenarios as sc
 
 pytestmark = [pytest.mark.postgres, pytest.mark.redis]
@@ -52,6 +54,12 @@ def pg_outage(
 ) -> sc.PostgresOutageResult:
     # After the Redis outage (the fixture dependency orders them): both share the cluster.
     return sc.postgres_outage(fault_cluster, fixture_dataset, outage_s=1.0)
+
+
+@pytest.fixture(scope="module")
+def pg_freeze(fault_cluster: sc.Cluster, pg_outage: sc.PostgresOutageResult) -> sc.PostgresFreezeResult:
+    # After the outage (the fixture dependency orders them): both share the cluster.
+    return sc.postgres_freeze(fault_cluster)
 
 
 def test_redis_down_session_endpoints_answer_503_with_retry_after(redis_outage: sc.RedisOutageResult) -> None:
@@ -107,3 +115,34 @@ def test_redis_down_metrics_still_scrape(redis_outage: sc.RedisOutageResult) -> 
 
 def test_postgres_down_metrics_still_scrape(pg_outage: sc.PostgresOutageResult) -> None:
     assert pg_outage.metrics_during == (200, 200)
+
+
+# --- one replica frozen mid-write (issue 25.1) --------------------------------------------------------------
+
+# The server-side bounds every replica runs with (Settings defaults; README "Fleet mode under faults").
+IDLE_IN_TRANSACTION_S = float(Settings.model_fields["gallery_idle_in_transaction_s"].default)
+LOCK_TIMEOUT_S = float(Settings.model_fields["gallery_lock_timeout_s"].default)
+# Scheduling slack on a loaded 2-core machine.
+SLACK_S = 2.0
+
+
+def test_frozen_replica_does_not_block_the_others_writes_for_long(pg_freeze: sc.PostgresFreezeResult) -> None:
+    assert pg_freeze.froze
+    print(f"freeze: {pg_freeze}")
+    # Before the bounds: 503 after 5 s, every time, for as long as the partition lasted.
+    assert pg_freeze.writes_back_after_s < IDLE_IN_TRANSACTION_S + SLACK_S, pg_freeze.others
+    for attempt in pg_freeze.others[:-1]:  # refused quickly (lock_timeout), with a retryable 503
+        assert (attempt.status, attempt.code) == (503, "backend_unavailable"), attempt
+        assert attempt.took_s < LOCK_TIMEOUT_S + SLACK_S, attempt
+    assert pg_freeze.other_readyz_after["checks"]["gallery_store"] == "ok"  # type: ignore[index]
+
+
+def test_frozen_replica_readiness_says_it_cannot_write(pg_freeze: sc.PostgresFreezeResult) -> None:
+    assert pg_freeze.frozen_readyz["status"] == "degraded", pg_freeze.frozen_readyz
+    assert str(pg_freeze.frozen_readyz["checks"]["gallery_store"]).startswith("unavailable")  # type: ignore[index]
+    # Its own write got a 503 from the client-side deadline (gallery_timeout_s + 0.5 s), never a 500.
+    assert (pg_freeze.frozen_write.status, pg_freeze.frozen_write.code) == (503, "backend_unavailable")
+
+
+def test_frozen_replica_writes_again_once_restored(pg_freeze: sc.PostgresFreezeResult) -> None:
+    assert pg_freeze.frozen_back_after_s < 10.0
