@@ -61,6 +61,7 @@ from tests.scaleout.harness import (
 __all__ = [
     "Cluster",
     "ConsistencyResult",
+    "DuplicateResult",
     "DurabilityResult",
     "KillResult",
     "PostgresFreezeResult",
@@ -72,6 +73,7 @@ __all__ = [
     "astronaut_jpeg",
     "baseline",
     "consistency",
+    "duplicate_enrolment",
     "durability",
     "postgres_freeze",
     "postgres_outage",
@@ -726,6 +728,51 @@ def postgres_freeze(cluster: Cluster, *, timeout: float = 20.0) -> PostgresFreez
         other_readyz_after=other_ready,
         frozen_back_after_s=frozen_back,
     )
+
+
+@dataclass(frozen=True, slots=True)
+class DuplicateResult:
+    pairs: tuple[tuple[int, int], ...]  # (status via replica 1, status via replica 2) per image
+    stored: int  # new samples of the person afterwards
+    elsewhere_warned: bool  # the same bytes enrolled under another person came with same_image_elsewhere
+
+
+def duplicate_enrolment(cluster: Cluster, dataset: Dataset, *, pairs: int = 10) -> DuplicateResult:
+    """Send each of ``pairs`` new images of one person to two replicas at the same moment (issue 25:
+    9 of 10 pairs were stored twice), count what was stored, then enrol one of them under another
+    person; every sample added is deleted again."""
+    pixels = cv2.imread(str(dataset.root / GALLERY_IMAGES["person01"]))
+    # The same face at different JPEG qualities: different bytes, so each pair is a new image.
+    images = [
+        cv2.imencode(".jpg", pixels, [cv2.IMWRITE_JPEG_QUALITY, 70 + q])[1].tobytes() for q in range(pairs)
+    ]
+    person = cluster.person_ids["person01"]
+    other = cluster.person_ids["person02"]
+    a, b = cluster.urls[0], cluster.urls[1]
+    results: list[tuple[int, int]] = []
+    with httpx.Client(timeout=_TIMEOUT) as http, ThreadPoolExecutor(2) as pool:
+        before = {f["id"] for f in http.get(f"{a}/v1/persons/{person}/faces").json()["items"]}
+        for image in images:
+            barrier = threading.Barrier(2)
+
+            def send(url: str, data: bytes = image, gate: threading.Barrier = barrier) -> int:
+                gate.wait()
+                return http.post(f"{url}/v1/persons/{person}/faces", files=_upload(data=data)).status_code
+
+            first, second = pool.submit(send, a), pool.submit(send, b)
+            results.append((first.result(), second.result()))
+        added = [
+            f for f in http.get(f"{b}/v1/persons/{person}/faces").json()["items"] if f["id"] not in before
+        ]
+        shared = http.post(f"{b}/v1/persons/{other}/faces", files=_upload(data=images[0]))
+        warned = shared.status_code == 201 and [
+            s["person_id"] for s in shared.json()["same_image_elsewhere"]
+        ] == [person]
+        if shared.status_code == 201:
+            http.delete(f"{b}/v1/persons/{other}/faces/{shared.json()['id']}")
+        for face in added:
+            http.delete(f"{a}/v1/persons/{person}/faces/{face['id']}")
+    return DuplicateResult(pairs=tuple(results), stored=len(added), elsewhere_warned=warned)
 
 
 # --- durability -------------------------------------------------------------------------------------------

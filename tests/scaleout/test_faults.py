@@ -146,3 +146,16 @@ def test_frozen_replica_readiness_says_it_cannot_write(pg_freeze: sc.PostgresFre
 
 def test_frozen_replica_writes_again_once_restored(pg_freeze: sc.PostgresFreezeResult) -> None:
     assert pg_freeze.frozen_back_after_s < 10.0
+
+
+# --- the same image to two replicas at once (issue 25.4) ----------------------------------------------------
+
+
+def test_the_same_image_sent_to_two_replicas_at_once_is_stored_once(
+    fault_cluster: sc.Cluster, fixture_dataset: Dataset, pg_freeze: sc.PostgresFreezeResult
+) -> None:
+    # After the freeze (fixture order): every link is restored by then.
+    result = sc.duplicate_enrolment(fault_cluster, fixture_dataset, pairs=10)
+    assert [sorted(pair) for pair in result.pairs] == [[201, 409]] * 10, result.pairs
+    assert result.stored == 10
+    assert result.elsewhere_warned
