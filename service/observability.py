@@ -10,10 +10,18 @@ from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
-__all__ = ["JsonFormatter", "Metrics", "configure_logging"]
+__all__ = ["JsonFormatter", "Metrics", "configure_logging", "method_label"]
 
 _LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
 _STAGE_BUCKETS = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0)
+# Any token is a valid HTTP method name, so the method label keeps only the standard ones: one keyless
+# client sending made-up methods must not add series (and scrape cost) without bound.
+_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS", "TRACE", "CONNECT"})
+
+
+def method_label(method: str) -> str:
+    """``method`` if it is a standard HTTP method, else ``other`` (bounded label and log values)."""
+    return method if method in _METHODS else "other"
 
 
 def _guarded(read: Callable[[], float]) -> Callable[[], float]:
@@ -27,7 +35,7 @@ def _guarded(read: Callable[[], float]) -> Callable[[], float]:
 
 
 class Metrics:
-    """The service's metrics. Labels are bounded: route *templates*, not raw paths.
+    """The service's metrics. Labels are bounded: route *templates*, not raw paths, and standard methods.
 
     Usage::
 
@@ -81,6 +89,7 @@ class Metrics:
             sessions.set_function(_guarded(active_sessions))
 
     def observe_request(self, *, route: str, method: str, status: int, seconds: float) -> None:
+        method = method_label(method)
         self.requests.labels(route=route, method=method, status=str(status)).inc()
         self.latency.labels(route=route, method=method).observe(seconds)
 

@@ -41,7 +41,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from common.errors import Forbidden, PayloadTooLarge, ServiceError
 from service.api.errors import error_body
 from service.api.security import Security, presented_key, requires_role
-from service.observability import Metrics
+from service.observability import Metrics, method_label
 
 __all__ = ["REQUEST_ID_PATTERN", "BodyLimits", "RequestGuard", "RouteRule"]
 
@@ -141,7 +141,7 @@ class RequestGuard:
                     "unhandled error",
                     extra={
                         "request_id": request_id,
-                        "method": scope.get("method"),
+                        "method": method_label(str(scope.get("method"))),
                         "path": scope.get("path"),
                     },
                 )
@@ -160,7 +160,7 @@ class RequestGuard:
             "request",
             extra={
                 "request_id": request_id,
-                "method": scope["method"],
+                "method": method_label(scope["method"]),
                 "route": template,
                 "status": exchange.status,
                 "latency_ms": round(elapsed * 1e3, 2),
