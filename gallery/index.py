@@ -26,6 +26,7 @@ faces from a snapshot takes seconds where building the graph takes minutes.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -33,7 +34,7 @@ import shutil
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -57,7 +58,9 @@ _PERSON_OVERFETCH = 8
 # Faces added to faiss per call while rebuilding from samples: bounds the temporary float32 batch.
 _REBUILD_BATCH = 4096
 # Snapshot layout version; a snapshot of another version is ignored (and rebuilt).
-_SNAPSHOT_FORMAT = 2  # 2: synthetic.npy (labels of synthetic samples)
+_SNAPSHOT_FORMAT = 3  # 2: synthetic.npy (labels of synthetic samples); 3: the files' digest in meta.json
+# The snapshot's data files, in the order their digest covers them.
+_SNAPSHOT_FILES = ("index.faiss", "faces.npy", "persons.npy", "synthetic.npy")
 
 #: Called while a build loads faces: ``(faces loaded so far, faces expected)``.
 LoadProgress = Callable[[int, int], None]
@@ -382,7 +385,7 @@ class FaceIndex:
                 np.save(work / "faces.npy", np.asarray([f or "" for f in state.face_of], dtype=np.str_))
                 np.save(work / "persons.npy", np.asarray(state.person_of, dtype=np.str_))
                 np.save(work / "synthetic.npy", np.asarray(sorted(state.synthetic), dtype=np.int64))
-                meta = {
+                meta: dict[str, Any] = {
                     "format": _SNAPSHOT_FORMAT,
                     "kind": state.kind,
                     "dim": self._dim,
@@ -390,6 +393,9 @@ class FaceIndex:
                     "faces": len(state.label_of),
                     "config": asdict(self._config),
                 }
+            # Written with the files, checked before any is used: a file replaced or edited on its own
+            # (another snapshot's index, a truncated vector set, swapped ids) is detected at load.
+            meta["digest"] = _digest(work)
             (work / "meta.json").write_text(json.dumps(meta), encoding="utf-8")
             old = path.with_name(path.name + ".old")
             shutil.rmtree(old, ignore_errors=True)
@@ -405,8 +411,14 @@ class FaceIndex:
     def load(
         cls, path: Path, *, dim: int, fingerprint: str, config: IndexConfig | None = None
     ) -> FaceIndex | None:
-        """The index saved at ``path``, or ``None`` (logged) if absent, unreadable, or made for another
-        embedder, dimension or index configuration. The caller reconciles it with the store."""
+        """The index saved at ``path``, or ``None`` (logged, naming the bad file) if absent, unreadable,
+        inconsistent, or made for another embedder, dimension or index configuration.
+
+        Nothing in the folder is trusted: the files must match the digest written with them, and the
+        faiss index, face ids, person ids and synthetic labels must agree in kind, dimension and count,
+        so a damaged or edited snapshot costs a rebuild, never a crash or a silent wrong answer. The
+        caller then reconciles the faces and their persons with the store (:meth:`misattributed`).
+        """
         config = config or IndexConfig()
         path = Path(path)
         meta_path = path / "meta.json"
@@ -414,52 +426,45 @@ class FaceIndex:
             return None
         try:
             meta = json.loads(meta_path.read_text(encoding="utf-8"))
+            if not isinstance(meta, dict):
+                raise _BadSnapshot(meta_path, f"holds a JSON {type(meta).__name__}, not an object")
             expected = {"format": _SNAPSHOT_FORMAT, "dim": dim, "fingerprint": fingerprint}
             stale = [key for key, value in expected.items() if meta.get(key) != value]
-            saved_config = IndexConfig(**meta["config"])
-            if saved_config.kind != config.kind or (
-                meta["kind"] == "hnsw"
-                and (saved_config.hnsw_m, saved_config.ef_construction)
-                != (config.hnsw_m, config.ef_construction)
+            saved = meta.get("config")
+            saved_config = IndexConfig(**saved) if isinstance(saved, dict) else None
+            if (
+                saved_config is None
+                or saved_config.kind != config.kind
+                or (
+                    meta.get("kind") == "hnsw"
+                    and (saved_config.hnsw_m, saved_config.ef_construction)
+                    != (config.hnsw_m, config.ef_construction)
+                )
             ):
                 stale.append("config")
             if stale:
                 logger.info("index snapshot %s ignored: its %s differ from this run's", path, stale)
                 return None
-            raw = faiss.read_index(str(path / "index.faiss"))
-            faces = np.load(path / "faces.npy").tolist()
-            # One string per person, not per face (np.unique's inverse maps every face to its person).
-            persons, person_index = np.unique(np.load(path / "persons.npy"), return_inverse=True)
-            synthetic = set(np.load(path / "synthetic.npy").tolist())
+            state = _read_snapshot(path, meta, dim=dim)
         except (OSError, ValueError, KeyError, TypeError, RuntimeError) as exc:
             # faiss raises RuntimeError for a truncated file. A bad snapshot only costs a rebuild.
-            logger.warning("index snapshot %s unreadable (%s); rebuilding", path, exc)
+            logger.warning("index snapshot %s unusable (%s); rebuilding", path, exc)
             return None
-        index = cls(dim=dim, config=config)
-        state = _State(kind=meta["kind"], index=raw)
-        names = persons.tolist()
-        state.persons = {name: name for name in names}
-        state.person_of = [names[i] for i in person_index.tolist()]
-        if len(state.person_of) != len(faces):
-            logger.warning("index snapshot %s is inconsistent; rebuilding", path)
-            return None
-        for label, face_id in enumerate(faces):
-            if face_id and state.kind == "hnsw":
-                state.labels_of_person.setdefault(state.person_of[label], []).append(label)
-            if face_id:
-                state.face_of.append(face_id)
-                state.label_of[face_id] = label
-            else:
-                state.face_of.append(None)
-                if state.kind == "hnsw":
-                    state.tombstones.add(label)
-        if raw.ntotal != len(state.face_of) and state.kind == "hnsw":
-            logger.warning("index snapshot %s is inconsistent; rebuilding", path)
-            return None
-        state.synthetic = {label for label in synthetic if label < len(faces) and faces[label]}
         _refresh_filter(state, config)
+        index = cls(dim=dim, config=config)
         index._state = state
         return index
+
+    def misattributed(self, owners: Mapping[str, str]) -> int:
+        """How many indexed faces that ``owners`` (face id -> person id, the store's) also lists are
+        indexed under another person: a loaded snapshot must name no face's owner wrongly."""
+        with self._lock:
+            state = self._state
+            return sum(
+                1
+                for face_id, label in state.label_of.items()
+                if face_id in owners and owners[face_id] != state.person_of[label]
+            )
 
     # --- internals ----------------------------------------------------------------------------------------
     def _empty_state(self, kind: IndexKind) -> _State:
@@ -509,6 +514,88 @@ class FaceIndex:
             state.params.efSearch = max(self._config.ef_search, k)
             distances, labels = state.index.search(q, k, params=state.params)
         return distances, labels
+
+
+class _BadSnapshot(ValueError):
+    """A snapshot file that cannot be what :meth:`FaceIndex.save` wrote; the message names the file."""
+
+    def __init__(self, file: Path, problem: str) -> None:
+        super().__init__(f"{file} {problem}")
+
+
+def _digest(folder: Path) -> str:
+    """SHA-256 over the snapshot's data files (about a second per GB, next to seconds of loading)."""
+    digest = hashlib.sha256()
+    for name in _SNAPSHOT_FILES:
+        with open(folder / name, "rb") as file:
+            digest.update(hashlib.file_digest(file, "sha256").digest())
+    return digest.hexdigest()
+
+
+def _vector_of(file: Path, kinds: str, what: str) -> npt.NDArray[Any]:
+    """The 1-d array saved in ``file`` whose dtype kind is one of ``kinds`` (any, when empty)."""
+    array = np.load(file)  # allow_pickle stays False: a pickled array is refused (ValueError)
+    if not isinstance(array, np.ndarray) or array.ndim != 1 or (array.dtype.kind not in kinds and len(array)):
+        shape = getattr(array, "shape", None)
+        raise _BadSnapshot(file, f"holds {type(array).__name__} {shape}, not a list of {what}")
+    return array
+
+
+def _read_snapshot(path: Path, meta: dict[str, Any], *, dim: int) -> _State:
+    """The state saved in ``path`` (described by ``meta``, already checked for format and fingerprint),
+    after checking that its files are the ones written together and agree with each other."""
+    meta_path = path / "meta.json"
+    kind = meta.get("kind")
+    if kind not in ("exact", "hnsw"):
+        raise _BadSnapshot(meta_path, f"names index kind {kind!r}")
+    if meta.get("digest") != _digest(path):
+        raise _BadSnapshot(path, f"files {list(_SNAPSHOT_FILES)} do not match the digest in meta.json")
+    index_path = path / "index.faiss"
+    raw: Any = faiss.read_index(str(index_path))
+    wanted: Any = faiss.IndexIDMap2 if kind == "exact" else faiss.IndexHNSWFlat
+    if not isinstance(raw, wanted):
+        raise _BadSnapshot(index_path, f"holds a {type(raw).__name__}, not a {kind} index")
+    if raw.d != dim:
+        raise _BadSnapshot(index_path, f"holds {raw.d}-d vectors, not {dim}-d")
+    faces = [str(f) for f in _vector_of(path / "faces.npy", "U", "face ids").tolist()]
+    person_of = [str(p) for p in _vector_of(path / "persons.npy", "U", "person ids").tolist()]
+    if len(person_of) != len(faces):
+        raise _BadSnapshot(path / "persons.npy", f"lists {len(person_of)} persons for {len(faces)} faces")
+    live = [label for label, face_id in enumerate(faces) if face_id]
+    if len({faces[label] for label in live}) != len(live):
+        raise _BadSnapshot(path / "faces.npy", "lists a face id twice")
+    if meta.get("faces") != len(live):
+        raise _BadSnapshot(meta_path, f"counts {meta.get('faces')!r} faces; faces.npy lists {len(live)}")
+    # Every label must have its vector: an exact index holds the live ones (removed ones are gone from
+    # faiss), a graph holds every label ever added (removed ones are tombstones).
+    if kind == "exact":
+        stored = faiss.vector_to_array(raw.id_map).tolist()
+        if sorted(stored) != live:
+            raise _BadSnapshot(index_path, f"holds {raw.ntotal} vectors for the {len(live)} faces listed")
+    elif raw.ntotal != len(faces):
+        raise _BadSnapshot(index_path, f"holds {raw.ntotal} vectors for the {len(faces)} labels listed")
+    synthetic_path = path / "synthetic.npy"
+    flagged = set(_vector_of(synthetic_path, "iu", "face labels").astype(np.int64).tolist())
+    if not flagged <= set(live):
+        raise _BadSnapshot(synthetic_path, "flags labels that are not live faces")
+
+    state = _State(kind=kind, index=raw)
+    for label, person_id in enumerate(person_of):
+        # One string per person, not per face: a million faces of 200k persons hold 200k strings.
+        person_of[label] = state.persons.setdefault(person_id, person_id)
+    state.person_of = person_of
+    for label, face_id in enumerate(faces):
+        if face_id:
+            state.face_of.append(face_id)
+            state.label_of[face_id] = label
+            if kind == "hnsw":
+                state.labels_of_person.setdefault(person_of[label], []).append(label)
+        else:
+            state.face_of.append(None)
+            if kind == "hnsw":
+                state.tombstones.add(label)
+    state.synthetic = flagged
+    return state
 
 
 def _refresh_filter(state: _State, config: IndexConfig) -> None:

@@ -669,8 +669,9 @@ def _open_index(
 ) -> tuple[FaceIndex, bool, int]:
     """The index of ``store``'s faces: the snapshot reconciled with the store, or a fresh build.
 
-    Reconciling compares face ids only: ids never change meaning (a face's vector changes only with a
-    re-embedding, which changes the fingerprint and so discards the snapshot). Faces deleted since the
+    Reconciling compares face ids and their persons: ids never change meaning (a face's vector changes
+    only with a re-embedding, which changes the fingerprint and so discards the snapshot), so a snapshot
+    that names another person for a face is damaged and rebuilt. Faces deleted since the
     snapshot are removed, faces added since are read one by one, unless they are so many that a bulk
     rebuild is cheaper. Returns the index, whether it came from the snapshot, and the index version the
     snapshot on disk matches (so :meth:`Gallery.close` saves again only if something changed since).
@@ -689,28 +690,38 @@ def _open_index(
             index = None
     if index is not None:
         loaded_version = index.version
-        stored = store.all_face_ids()
+        owners = store.face_persons()
         indexed = index.face_ids()
-        added = stored - indexed
-        if len(added) <= max(_RECONCILE_ONE_BY_ONE, total // 10):
-            index.remove(face_ids=indexed - stored)
+        added = owners.keys() - indexed
+        wrong = index.misattributed(owners)
+        if wrong:
+            # Face ids never change person, so the snapshot was damaged or made from another gallery: one
+            # such face would name the wrong person at full confidence. Rebuild from the store.
+            logger.warning(
+                "index snapshot %s names the wrong person for %d faces; rebuilding from the store",
+                snapshot,
+                wrong,
+            )
+        elif len(added) <= max(_RECONCILE_ONE_BY_ONE, total // 10):
+            index.remove(face_ids=indexed - owners.keys())
             faces = []
             for face_id in added:
                 try:
                     faces.append(store.get_face(face_id=face_id))
                 except FaceNotFound:
-                    continue  # deleted since all_face_ids read it
+                    continue  # deleted since face_persons read it
             index.add(faces=faces)
             logger.info(
                 "index snapshot loaded: %d faces, %d removed and %d added since it was saved",
                 len(index),
-                len(indexed - stored),
+                len(indexed - owners.keys()),
                 len(faces),
             )
             if progress is not None:
                 progress(len(index), len(index))
             return index, True, loaded_version
-        logger.info("index snapshot is %d faces behind the store; rebuilding", len(added))
+        else:
+            logger.info("index snapshot is %d faces behind the store; rebuilding", len(added))
     index = FaceIndex(dim=dim, config=config)
     index.rebuild_batches(batches=store.iter_face_batches(), total=total, progress=progress)
     if snapshot is not None:

@@ -299,9 +299,9 @@ class RelationalStore(GalleryStore):
         for rows in self._pages(query, batch_size):
             yield batch_of(rows)
 
-    def all_face_ids(self) -> set[str]:
+    def face_persons(self) -> dict[str, str]:
         with self._reading() as tx:
-            return set(tx.column("SELECT id FROM faces"))
+            return {face_id: person_id for face_id, person_id in tx.rows("SELECT id, person_id FROM faces")}
 
     def person_names(self) -> dict[str, str]:
         with self._reading() as tx:

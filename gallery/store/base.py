@@ -182,8 +182,9 @@ class GalleryStore(ABC):
         return self._face_batches(batch_size)
 
     @abstractmethod
-    def all_face_ids(self) -> set[str]:
-        """The id of every stored face (to reconcile a saved index snapshot with the store)."""
+    def face_persons(self) -> dict[str, str]:
+        """Every stored face's id and the id of its person (to reconcile a saved index snapshot with the
+        store: which faces it lacks or has too many, and whether it names each face's person rightly)."""
 
     @abstractmethod
     def person_names(self) -> dict[str, str]:

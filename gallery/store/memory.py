@@ -190,10 +190,10 @@ class MemoryStore(GalleryStore):
                 synthetic=[f.synthetic for f in chunk],
             )
 
-    def all_face_ids(self) -> set[str]:
+    def face_persons(self) -> dict[str, str]:
         with self._lock:
             self._check_open()
-            return set(self._faces)
+            return {face_id: face.person_id for face_id, face in self._faces.items()}
 
     def person_names(self) -> dict[str, str]:
         return {p.id: p.name for p in self.iter_all_persons()}

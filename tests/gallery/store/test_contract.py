@@ -345,7 +345,7 @@ def test_pose_round_trips_floats(store: GalleryStore, rng: np.random.Generator) 
 
 
 def test_bulk_reads_match_the_per_face_reads(store: GalleryStore, rng: np.random.Generator) -> None:
-    # The index's bulk load (iter_face_batches), the snapshot reconcile (all_face_ids) and the names
+    # The index's bulk load (iter_face_batches), the snapshot reconcile (face_persons) and the names
     # (person_names) must describe exactly what iter_all_faces / iter_all_persons do.
     people = [enroll(store, rng, faces=n) for n in (1, 3, 2)]
     store.delete_face(person_id=people[1].person.id, face_id=people[1].faces[0].id)
@@ -359,7 +359,8 @@ def test_bulk_reads_match_the_per_face_reads(store: GalleryStore, rng: np.random
         for b in batches
         for face_id, person_id, vector in zip(b.face_ids, b.person_ids, b.vectors, strict=True)
     }
-    assert set(rows) == set(faces) == store.all_face_ids()
+    assert set(rows) == set(faces) == set(store.face_persons())
+    assert store.face_persons() == {face_id: person_id for face_id, (person_id, _) in rows.items()}
     for face_id, (person_id, vector) in rows.items():
         assert person_id == faces[face_id].person_id
         np.testing.assert_array_equal(vector, faces[face_id].embedding)
