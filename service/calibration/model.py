@@ -154,6 +154,12 @@ class ConfidenceModel:
     fitted_on: str = ""
 
     def __post_init__(self) -> None:
+        # A NaN weight or an out-of-range table would load and then fail or mislead every request
+        # (NaN confidences answer 500; a cut of -1 names strangers), so the model refuses them here.
+        numbers = [*self.yaw_edges, *(v for w in self.weights for v in w)]
+        numbers += [v for table in (self.far_table, self.session_table) for pair in table for v in pair]
+        if not all(math.isfinite(v) for v in numbers):
+            raise ValueError("yaw_edges, weights and the tables must be finite numbers")
         if len(self.weights) != len(self.yaw_edges) + 1:
             raise ValueError("weights need one row per yaw bin (len(yaw_edges) + 1)")
         if any(len(w) != len(FEATURE_NAMES) + 1 for w in self.weights):
@@ -167,6 +173,12 @@ class ConfidenceModel:
             raise ValueError("far_table FARs must increase within (0, 1)")
         if [f for f, _ in self.session_table] != fars:
             raise ValueError("session_table must hold far_table's FARs")
+        for name, table in (("far_table", self.far_table), ("session_table", self.session_table)):
+            confidences = [c for _, c in table]
+            if not all(0.0 <= c <= 1.0 for c in confidences):
+                raise ValueError(f"{name} confidences must be within [0, 1]")
+            if confidences != sorted(confidences, reverse=True):
+                raise ValueError(f"{name} confidences must not increase with the FAR")
         if any(s < c for (_, c), (_, s) in zip(self.far_table, self.session_table, strict=True)):
             raise ValueError("session_table confidences must be at least far_table's")
         if not 0.0 < self.evidence_weight <= 1.0:
@@ -229,6 +241,8 @@ class ConfidenceModel:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> ConfidenceModel:
+        if not isinstance(data, Mapping):
+            raise ValueError(f"a confidence model is a JSON object, not a {type(data).__name__}")
         if data.get("format") != MODEL_FORMAT:
             raise ValueError(f"confidence model format {data.get('format')!r} is not {MODEL_FORMAT}")
         if list(data.get("features", ())) != list(FEATURE_NAMES):
@@ -262,6 +276,13 @@ def _interpolate(table: Sequence[tuple[float, float]], target_far: float) -> flo
 
 
 def load_model(path: Path | None = None) -> ConfidenceModel:
-    """Load a model asset (default: the shipped :data:`DEFAULT_ASSET`)."""
+    """Load a model asset (default: the shipped :data:`DEFAULT_ASSET`).
+
+    ``ValueError`` naming the file for one that is not valid JSON or not a valid model (the service then
+    refuses to start: it cannot answer a recognition without one)."""
     source = path or DEFAULT_ASSET
-    return ConfidenceModel.from_dict(json.loads(source.read_text(encoding="utf-8")))
+    text = source.read_text(encoding="utf-8")
+    try:
+        return ConfidenceModel.from_dict(json.loads(text))
+    except ValueError as exc:  # json.JSONDecodeError is one
+        raise ValueError(f"confidence model {source} is unusable: {exc}") from exc

@@ -2,6 +2,13 @@
 
 from __future__ import annotations
 
+import copy
+import json
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -93,6 +100,47 @@ def test_bad_models_are_refused() -> None:
         ConfidenceModel.from_dict({**good, "weights": good["weights"][:1]})
     with pytest.raises(ValueError):
         load_model().min_confidence(0.0)
+
+
+def _with(good: dict[str, Any], key: str, edit: Callable[[Any], None]) -> dict[str, Any]:
+    data = copy.deepcopy(good)
+    edit(data[key])
+    return data
+
+
+def _set(row: int, col: int, value: float) -> Callable[[Any], None]:
+    def edit(table: Any) -> None:
+        table[row][col] = value
+
+    return edit
+
+
+BAD_ASSETS = {
+    # A model with bad values used to load: NaN answered 500 on every request, a cut of -1 named strangers.
+    "nan-weight": lambda good: json.dumps(_with(good, "weights", _set(0, 0, math.nan))),
+    "inf-weight": lambda good: json.dumps(_with(good, "weights", _set(1, 8, math.inf))),
+    "negative-far-confidence": lambda good: json.dumps(
+        _with(_with(good, "far_table", _set(-1, 1, -1.0)), "session_table", _set(-1, 1, -1.0))
+    ),
+    "confidence-above-one": lambda good: json.dumps(
+        _with(_with(good, "far_table", _set(0, 1, 1.5)), "session_table", _set(0, 1, 1.5))
+    ),
+    "rising-session-table": lambda good: json.dumps(_with(good, "session_table", _set(-1, 1, 0.99999))),
+    "truncated-json": lambda good: json.dumps(good)[:100],
+    "list": lambda good: "[]",
+    "string": lambda good: '"x"',
+}
+
+
+@pytest.mark.parametrize("asset", BAD_ASSETS.values(), ids=BAD_ASSETS.keys())
+def test_a_bad_model_file_is_refused_naming_the_file(
+    asset: Callable[[dict[str, Any]], str], tmp_path: Path
+) -> None:
+    path = tmp_path / "model.json"
+    path.write_text(asset(load_model().to_dict()), encoding="utf-8")
+    with pytest.raises(ValueError, match="confidence model") as refused:
+        load_model(path)
+    assert str(path) in str(refused.value)
 
 
 def _episode(identity: str | None, *views: tuple[float, float]) -> Episode:
