@@ -15,7 +15,9 @@ In order, before the route runs (and so before anyone reads the body):
    FastAPI parses as a model get ``max_json_body_bytes``; frame routes get the upload limit.
 
 Around the route: one JSON log line and the request metrics per request, ``X-Request-ID`` on every
-answer, and the catch-all for bugs: an unexpected exception is logged (one JSON line, traceback
+answer, a client that disconnects before its body is complete counted as :data:`CLIENT_CLOSED_REQUEST`
+(499, whatever the route then raised or answered: nobody is listening, and it is not a server error), and
+the catch-all for bugs: an unexpected exception is logged (one JSON line, traceback
 included as a field) and answered 500 in the error shape with ``Connection: close``, and does not
 propagate to the server, which would print a plain-text traceback and drop the connection without
 telling the client.
@@ -43,7 +45,7 @@ from service.api.errors import error_body
 from service.api.security import Security, presented_key, requires_role
 from service.observability import Metrics, method_label
 
-__all__ = ["REQUEST_ID_PATTERN", "BodyLimits", "RequestGuard", "RouteRule"]
+__all__ = ["CLIENT_CLOSED_REQUEST", "REQUEST_ID_PATTERN", "BodyLimits", "RequestGuard", "RouteRule"]
 
 logger = logging.getLogger("service.access")
 error_logger = logging.getLogger("service.api.errors")
@@ -51,6 +53,9 @@ error_logger = logging.getLogger("service.api.errors")
 #: Client request ids kept as given; anything else is replaced (bounded logs, no header injection).
 REQUEST_ID_PATTERN = r"[A-Za-z0-9._:+=/-]{1,128}"
 _REQUEST_ID_RE = re.compile(REQUEST_ID_PATTERN)
+#: Status recorded (metrics, log) for a request whose client left before sending its whole body (nginx's
+#: convention): any robot key could otherwise inflate the 5xx count by hanging up mid-upload.
+CLIENT_CLOSED_REQUEST = 499
 
 
 @dataclass(frozen=True, slots=True)
@@ -136,6 +141,8 @@ class RequestGuard:
         except Exception as exc:
             if exchange.overflowed is not None:
                 await exchange.refuse(_too_large(exchange.overflowed, self._limit(route)))
+            elif exchange.disconnected:
+                pass  # the route failed reading a body that will never come (ClientDisconnect)
             else:
                 error_logger.exception(
                     "unhandled error",
@@ -153,16 +160,15 @@ class RequestGuard:
         elapsed = time.perf_counter() - start
         # Route templates keep metric labels bounded (no ids from paths).
         template = route.route.path if route is not None else "unmatched"
-        self._metrics.observe_request(
-            route=template, method=scope["method"], status=exchange.status, seconds=elapsed
-        )
+        status = CLIENT_CLOSED_REQUEST if exchange.disconnected else exchange.status
+        self._metrics.observe_request(route=template, method=scope["method"], status=status, seconds=elapsed)
         logger.info(
             "request",
             extra={
                 "request_id": request_id,
                 "method": method_label(scope["method"]),
                 "route": template,
-                "status": exchange.status,
+                "status": status,
                 "latency_ms": round(elapsed * 1e3, 2),
                 "key_id": state.get("key_id"),
             },
@@ -241,6 +247,9 @@ def _counted(receive: Receive, limit: int, exchange: _Exchange) -> Receive:
             if seen > limit:
                 exchange.overflowed = seen
                 raise _BodyTooLarge
+            exchange.body_complete = not message.get("more_body", False)
+        elif message["type"] == "http.disconnect" and not exchange.body_complete:
+            exchange.disconnected = True
         return message
 
     return wrapped
@@ -255,6 +264,9 @@ class _Exchange:
         self.status = 500
         self.started = False
         self.overflowed: int | None = None
+        # The whole body arrived; or the client hung up before it did (see CLIENT_CLOSED_REQUEST).
+        self.body_complete = False
+        self.disconnected = False
         self._refused = False
 
     async def send(self, message: Message) -> None:

@@ -8,15 +8,15 @@ console is plain HTML/JS/CSS in ``service/console/`` with no build step.
 
 from __future__ import annotations
 
-from collections.abc import Awaitable, Callable
 from importlib.resources import files
 from pathlib import Path
 
-from fastapi import APIRouter, FastAPI, Request, Response
+from fastapi import APIRouter, FastAPI, Request
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
 from fastapi.responses import HTMLResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 __all__ = ["CONSOLE_DIR", "DOCS_ASSETS_DIR", "install_web"]
 
@@ -59,6 +59,31 @@ def root(request: Request) -> RootPublic:
     )
 
 
+class _PageHeaders:
+    """Adds the pages' Content-Security-Policy. Plain ASGI, not ``@app.middleware("http")``: that wrapper
+    fails ("No response returned") when a request ends without an answer, as one whose client hung up
+    mid-body does (service.api.middleware counts those as 499)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self._app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or not str(scope.get("path", "")).startswith(_PAGES):
+            await self._app(scope, receive, send)
+            return
+
+        async def send_with_policy(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                headers = [
+                    (k, v) for k, v in message.get("headers", []) if k.lower() != b"content-security-policy"
+                ]
+                headers.append((b"content-security-policy", _CSP.encode()))
+                message = {**message, "headers": headers}
+            await send(message)
+
+        await self._app(scope, receive, send_with_policy)
+
+
 class PlotsPublic(BaseModel):
     plots: list[str]
 
@@ -72,14 +97,7 @@ def install_web(app: FastAPI, *, eval_dir: Path | None = None) -> None:
     app.include_router(router)
     oauth_redirect = "/docs/oauth2-redirect"
 
-    @app.middleware("http")
-    async def same_origin_only(
-        request: Request, call_next: Callable[[Request], Awaitable[Response]]
-    ) -> Response:
-        response = await call_next(request)
-        if request.url.path.startswith(_PAGES):
-            response.headers["Content-Security-Policy"] = _CSP
-        return response
+    app.add_middleware(_PageHeaders)
 
     @app.get("/console", include_in_schema=False)
     def console_slash() -> RedirectResponse:
