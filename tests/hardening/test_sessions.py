@@ -26,7 +26,7 @@ from tests.conftest import fixture_image
 from tests.hardening.conftest import SESSION_BACKENDS
 
 FRAMES = ("person02143+0-45.jpg", "person02144+0-30.jpg", "person02145+0-15.jpg")
-KEYS = {name: generate_key() for name in ("robot-a", "robot-b", "operator")}
+KEYS = {name: generate_key() for name in ("robot-a", "robot-b", "operator", "admin")}
 
 
 def _frame(name: str) -> dict[str, tuple[str, bytes, str]]:
@@ -41,7 +41,7 @@ def auth(key_id: str) -> dict[str, str]:
 def settings(tmp_path: Path, model_cache: Path, sessions_url: tuple[str | None, str]) -> Settings:
     url, prefix = sessions_url
     lines = [
-        hash_key_line(key_id=k, role="operator" if k == "operator" else "robot", key=v)
+        hash_key_line(key_id=k, role=k if k in ("operator", "admin") else "robot", key=v)
         for k, v in KEYS.items()
     ]
     return Settings(
@@ -101,6 +101,30 @@ def test_another_key_can_neither_read_drive_nor_delete_a_session(keyed: TestClie
 
     mine = keyed.get(f"/v1/sessions/{sid}", headers=auth("robot-a"))
     assert mine.status_code == 200 and mine.json()["frames"] == 1 and mine.json()["seq"] == 1
+
+
+@pytest.mark.parametrize("sessions_url", SESSION_BACKENDS, indirect=True)
+@pytest.mark.parametrize("watcher", ["operator", "admin"])
+def test_an_operator_reads_any_live_session_but_never_drives_it(keyed: TestClient, watcher: str) -> None:
+    # The console's Watch button: an id from GET /v1/sessions, read with the operator's key.
+    started = _move(keyed, "robot-a", FRAMES[0], seq=1)
+    assert started.status_code == 200, started.text
+    sid = started.json()["session_id"]
+    listed = keyed.get("/v1/sessions", headers=auth(watcher))
+    assert sid in [item["session_id"] for item in listed.json()["items"]], listed.text
+
+    watched = keyed.get(f"/v1/sessions/{sid}", headers=auth(watcher))
+    assert watched.status_code == 200, watched.text
+    assert watched.json()["frames"] == 1 and watched.json()["session_id"] == sid
+
+    for response in (
+        _move(keyed, watcher, FRAMES[1], session_id=sid, seq=2, moved_deg=15),
+        keyed.delete(f"/v1/sessions/{sid}", headers=auth(watcher)),
+    ):
+        assert response.status_code == 404, response.text
+        assert response.json()["error"]["code"] == "session_expired"
+    mine = keyed.get(f"/v1/sessions/{sid}", headers=auth("robot-a"))
+    assert mine.status_code == 200 and mine.json()["frames"] == 1, mine.text
 
 
 @pytest.mark.parametrize("sessions_url", SESSION_BACKENDS, indirect=True)

@@ -86,8 +86,13 @@ async def next_move(
 @router.get("/sessions/{session_id}", summary="A session's state")
 def get_session(session_id: str, core: CoreDep, principal: Caller) -> SessionPublic:
     """Frames and moves so far, the last decision, and how long until it expires (404 `session_expired`;
-    also 404 for a session another key started)."""
-    return session_public(owned(core.sessions.get(session_id=session_id), key_id=principal.key_id))
+    also 404 to a robot key for a session another key started). Operator and admin keys read any live
+    session (the console's Watch, for an id from `GET /v1/sessions`), but only its owner drives or ends it."""
+    record = core.sessions.get(session_id=session_id)
+    # Reading is what GET /v1/sessions already shows an operator; driving stays with the owner.
+    return session_public(
+        record if principal.role >= Role.operator else owned(record, key_id=principal.key_id)
+    )
 
 
 @router.delete("/sessions/{session_id}", status_code=status.HTTP_204_NO_CONTENT, summary="End a session")
