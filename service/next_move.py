@@ -159,6 +159,16 @@ class NextMoveService:
                 raise FrameOutOfOrder(
                     f"a session's first frame is seq 1, got {request.seq}", detail={"applied": 0}
                 )
+            # Nothing was asked yet, so a reported move is a client bug; counted, it would show up in
+            # the session's totals (a first frame with moved_deg=90 answered total_yaw_change_deg=90).
+            reported = [
+                name for name in ("moved_deg", "moved_pitch_deg") if getattr(request, name) is not None
+            ]
+            if reported:
+                raise Unprocessable(
+                    f"a session's first frame reports no move, but {' and '.join(reported)} was given",
+                    detail={"fields": reported},
+                )
             name, config = self._new_config(request)
             policy = policy_from_config(name, config)
             return None, policy, policy.start(seed=secrets.randbits(32))
@@ -166,6 +176,12 @@ class NextMoveService:
         if request.policy is not None or request.options:
             raise Unprocessable("policy settings can only be given on a session's first frame")
         policy = policy_from_config(record.policy, PolicyConfig.from_dict(record.config))
+        if request.moved_pitch_deg is not None and not policy.config.moves_pitch:
+            # A yaw-only session never asks a pitch move; "axes=yaw answers exactly as before".
+            raise Unprocessable(
+                "moved_pitch_deg is only for a session started with axes=yaw,pitch",
+                detail={"fields": ["moved_pitch_deg"], "axes": policy.config.axes},
+            )
         state = SessionState.from_dict(record.state)
         if state.done:
             raise SessionDone(

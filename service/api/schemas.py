@@ -92,7 +92,8 @@ class NextMoveFields(FrameFields):
         "one beyond the next answers 409 frame_out_of_order. Omitted: the frame is applied.",
     )
     moved_deg: Angle | None = Field(
-        None, description="Observed-yaw change actually made since the last frame."
+        None,
+        description="Observed-yaw change actually made since the last frame (not on a first frame: 422).",
     )
     moved: bool = Field(
         True,
@@ -120,7 +121,9 @@ class NextMoveFields(FrameFields):
         None, gt=0, le=90, description="First frame only: pitch step θp in degrees (axes=yaw,pitch)."
     )
     moved_pitch_deg: Angle | None = Field(
-        None, description="Observed-pitch change actually made since the last frame (pose.pitch sign)."
+        None,
+        description="Observed-pitch change actually made since the last frame (pose.pitch sign); only on "
+        "a session started with axes=yaw,pitch, never on a first frame (otherwise 422).",
     )
     k: Candidates = DEFAULT_CANDIDATES
 
