@@ -8,10 +8,9 @@ import os
 import sys
 
 import uvicorn
-from pydantic import ValidationError
 
 from service.app import create_app
-from service.config import Settings
+from service.config import SettingsError, get_settings
 from service.observability import configure_logging
 
 _M_ARENA_MAX = -8  # glibc's mallopt parameter number
@@ -47,11 +46,10 @@ def main(argv: list[str] | None = None) -> None:
         k: v for k, v in {"host": args.host, "port": args.port, "data_dir": args.data_dir}.items() if v
     }
     try:
-        settings = Settings(**overrides)
-    except ValidationError as exc:
+        settings = get_settings(**overrides)
+    except SettingsError as exc:
         # Configuration mistakes (e.g. a public bind without API keys) end the process with the reason.
-        messages = "; ".join(str(e.get("msg", "")) for e in exc.errors())
-        print(f"activeface: invalid settings: {messages}", file=sys.stderr)
+        print(f"activeface: invalid settings: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
     configure_logging(level=settings.log_level, json_lines=settings.log_json)
     limit_malloc_arenas(settings.malloc_arenas)

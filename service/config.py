@@ -10,22 +10,25 @@ from __future__ import annotations
 import hashlib
 import ipaddress
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import Field, field_validator, model_validator
+import pydantic_settings
+from pydantic import Field, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from common.recognition import SFACE_L2_THRESHOLD
 from gallery.index_config import DEFAULT_APPROXIMATE_FROM, IndexConfig
 from service.active.config import DEFAULT_PITCH_THETA
 
-__all__ = ["Settings", "get_settings"]
+__all__ = ["Settings", "SettingsError", "get_settings"]
+
+_ENV_PREFIX = "ACTIVEFACE_"
 
 
 class Settings(BaseSettings):
     """Service configuration; every field can be set as ``ACTIVEFACE_<FIELD>`` in the environment."""
 
-    model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
+    model_config = SettingsConfigDict(env_prefix=_ENV_PREFIX, extra="ignore")
 
     # production refuses unsafe combinations (e.g. an in-memory gallery).
     environment: Literal["development", "production"] = "development"
@@ -238,6 +241,38 @@ class Settings(BaseSettings):
             return False
 
 
-def get_settings() -> Settings:
-    """Read settings from the environment (``ACTIVEFACE_*``)."""
-    return Settings()
+class SettingsError(ValueError):
+    """Invalid configuration: one line per problem, each naming its ``ACTIVEFACE_*`` variable."""
+
+
+def get_settings(**overrides: Any) -> Settings:
+    """Read settings from the environment (``ACTIVEFACE_*``), ``overrides`` (field names) winning.
+
+    ``SettingsError`` when a value is refused: pydantic's own message names neither the variable nor
+    the field ("Input should be less than 1"), which leaves an operator guessing which of a dozen
+    variables to fix. Values are not repeated (one may be a key or a database password).
+    """
+    try:
+        return Settings(**overrides)
+    except ValidationError as exc:
+        raise SettingsError("; ".join(_problems(exc))) from None
+    except pydantic_settings.SettingsError as exc:
+        # A list or mapping setting that is not JSON: 'error parsing value for field "x" from source ...'.
+        field = str(exc).split('"')[1] if str(exc).count('"') >= 2 else ""
+        where = f"{_ENV_PREFIX}{field.upper()}" if field else "a setting"
+        raise SettingsError(f"{where}: not valid JSON (a list is written [1, 2])") from None
+
+
+def _problems(exc: ValidationError) -> list[str]:
+    out = []
+    for error in exc.errors(include_url=False, include_input=False):
+        loc = error.get("loc", ())
+        message = str(error.get("msg", "invalid")).removeprefix("Value error, ")
+        if not loc:  # a rule over several settings: its message names the variables itself
+            out.append(message)
+            continue
+        where = f"{_ENV_PREFIX}{str(loc[0]).upper()}"
+        if len(loc) > 1:  # an item of a list setting
+            where += f" (item {'.'.join(map(str, loc[1:]))})"
+        out.append(f"{where}: {message}")
+    return out
