@@ -37,6 +37,7 @@ Anything that is not a ``ServiceError`` is a bug: it is logged with the request 
 
 from __future__ import annotations
 
+import re
 from typing import Any, ClassVar
 
 __all__ = [
@@ -67,6 +68,22 @@ __all__ = [
     "UnsupportedMediaType",
 ]
 
+#: Longest run of client input an error repeats: messages and details quote ids, and a 5,000-character
+#: id used to come back in full, twice. Anything longer is cut, marked with "…".
+ECHO_MAX_CHARS = 256
+_LONG_RUN = re.compile(rf"\S{{{ECHO_MAX_CHARS + 1},}}")
+
+
+def _capped(value: Any) -> Any:
+    """``value`` with every string (in dicts and lists, too) cut to :data:`ECHO_MAX_CHARS`."""
+    if isinstance(value, str):
+        return value if len(value) <= ECHO_MAX_CHARS else value[:ECHO_MAX_CHARS] + "…"
+    if isinstance(value, dict):
+        return {_capped(k): _capped(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_capped(v) for v in value]
+    return value
+
 
 class ServiceError(Exception):
     """Root of every error the service reports to a client."""
@@ -75,9 +92,11 @@ class ServiceError(Exception):
     code: ClassVar[str] = "internal_error"
 
     def __init__(self, message: str, *, detail: dict[str, Any] | None = None) -> None:
+        # Capped here, so no raise site can echo unbounded input (the text around an id stays whole).
+        message = _LONG_RUN.sub(lambda run: run.group()[:ECHO_MAX_CHARS] + "…", message)
         super().__init__(message)
         self.message = message
-        self.detail: dict[str, Any] = detail or {}
+        self.detail: dict[str, Any] = _capped(detail or {})
 
 
 class InvalidImage(ServiceError):

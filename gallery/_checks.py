@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import unicodedata
 from collections.abc import Mapping
 from typing import Any
 
@@ -61,10 +62,30 @@ def check_text(value: str, what: str) -> str:
     return check_unicode(value, what)
 
 
+#: Bidirectional embeddings, overrides and isolates (and the marks): in a name they make the console
+#: show it reversed or reordered ("\u202egnp.exe" reads "exe.png"), so what an operator reads is not
+#: what is stored.
+_BIDI_CONTROLS = frozenset("\u061c\u200e\u200f\u202a\u202b\u202c\u202d\u202e\u2066\u2067\u2068\u2069")
+
+
+def _visible(char: str) -> bool:
+    # Whitespace, controls, format characters (U+200B zero-width space, U+2060 word joiner, ...) and
+    # lone combining marks draw nothing by themselves.
+    return not char.isspace() and unicodedata.category(char)[0] not in "CMZ"
+
+
 def check_name(name: str) -> str:
     check_text(name, "person name")
     if not name.strip():
         raise Unprocessable("person name must not be empty")
+    if not any(_visible(char) for char in name):
+        raise Unprocessable("person name must contain a visible character (it would look blank)")
+    bidi = sorted({f"U+{ord(char):04X}" for char in name if char in _BIDI_CONTROLS})
+    if bidi:
+        raise Unprocessable(
+            "person name must not contain bidirectional control characters (they make it read reordered)",
+            detail={"characters": bidi},
+        )
     if len(name) > NAME_MAX_LENGTH:
         raise Unprocessable(
             f"person name must be at most {NAME_MAX_LENGTH} characters", detail={"length": len(name)}

@@ -26,6 +26,32 @@ router = APIRouter(
 _BODY = FrameBody(SynthesizeFields)
 
 
+def _quality(accept: str, media_types: tuple[str, ...]) -> float:
+    """The highest ``q`` that ``accept`` gives any of ``media_types`` (0 when none is listed)."""
+    best = 0.0
+    for item in accept.split(","):
+        name, *params = (part.strip() for part in item.split(";"))
+        if name.lower() not in media_types:
+            continue
+        q = 1.0
+        for param in params:
+            key, _, value = param.partition("=")
+            if key.strip().lower() == "q":
+                try:
+                    q = min(1.0, max(0.0, float(value)))  # max(0.0, nan) is 0.0: refused
+                except ValueError:
+                    q = 0.0
+        best = max(best, q)
+    return best
+
+
+def _wants_png(accept: str) -> bool:
+    """A PNG only when ``Accept`` names image/png with q > 0 and no lower than JSON (an explicit
+    ``image/png;q=0`` refuses it; ``*/*`` or no header keeps JSON, the documented default)."""
+    png = _quality(accept, ("image/png",))
+    return png > 0.0 and png >= _quality(accept, ("application/json", "application/*", "*/*"))
+
+
 @router.post(
     "/synthesize",
     openapi_extra=_BODY.openapi,
@@ -45,7 +71,7 @@ async def synthesize(
     fields = frame.fields
     theta = core.settings.theta_deg
     deltas = fields.yaw_deltas or [-theta, theta]
-    want_png = "image/png" in request.headers.get("accept", "")
+    want_png = _wants_png(request.headers.get("accept", ""))
     if want_png and len(deltas) != 1:
         raise Unprocessable("Accept: image/png returns a single view; give exactly one yaw delta")
     result = await run_in_threadpool(
