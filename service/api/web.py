@@ -13,25 +13,35 @@ from pathlib import Path
 
 from fastapi import APIRouter, FastAPI, Request
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
-from fastapi.responses import HTMLResponse, RedirectResponse
+from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from common.errors import NotFound
 
 __all__ = ["CONSOLE_DIR", "DOCS_ASSETS_DIR", "install_web"]
 
 CONSOLE_DIR = Path(__file__).resolve().parents[1] / "console"
 DOCS_ASSETS_DIR = Path(str(files("fastapi_offline") / "static"))
 _ASSETS = "/docs-assets"
-_PAGES = ("/docs", "/redoc", "/console")
 # The browser may load nothing from another host. ReDoc's bundle hard-codes a footer logo from its CDN;
 # this policy blocks it before any request leaves. Swagger UI's and ReDoc's pages use inline scripts and
-# styles (FastAPI's HTML), ReDoc a blob: worker; the console needs none of that but blob: images.
-_CSP = (
-    "default-src 'self'; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; "
-    "img-src 'self' data: blob:; worker-src 'self' blob:; connect-src 'self'; media-src 'self' blob:; "
-    "frame-ancestors 'self'; base-uri 'self'; form-action 'self'"
+# styles (FastAPI's HTML), ReDoc a blob: worker; the console needs none of that but blob: images (camera
+# frames, enrolled photos), so an injected inline script or style cannot run there.
+_COMMON_CSP = (
+    "default-src 'self'; img-src 'self' data: blob:; connect-src 'self'; media-src 'self' blob:; "
+    "frame-ancestors 'self'; base-uri 'self'; form-action 'self'; object-src 'none'"
 )
+_DOCS_CSP = (
+    f"{_COMMON_CSP}; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; "
+    "worker-src 'self' blob:"
+)
+_CONSOLE_CSP = f"{_COMMON_CSP}; script-src 'self'; style-src 'self'"
+_PAGE_CSP = (("/console", _CONSOLE_CSP), ("/docs", _DOCS_CSP), ("/redoc", _DOCS_CSP))
+# On every answer: no content sniffing (a JSON error or an uploaded image is never run as a script), and
+# no Referer, so a console URL (with a person or session id in its fragment or path) never leaves.
+_EVERY_ANSWER = ((b"x-content-type-options", b"nosniff"), (b"referrer-policy", b"no-referrer"))
 
 router = APIRouter(tags=["meta"])
 
@@ -59,29 +69,40 @@ def root(request: Request) -> RootPublic:
     )
 
 
-class _PageHeaders:
-    """Adds the pages' Content-Security-Policy. Plain ASGI, not ``@app.middleware("http")``: that wrapper
-    fails ("No response returned") when a request ends without an answer, as one whose client hung up
-    mid-body does (service.api.middleware counts those as 499)."""
+class _BrowserHeaders:
+    """Adds :data:`_EVERY_ANSWER` to every response and each page's Content-Security-Policy. Plain ASGI,
+    not ``@app.middleware("http")``: that wrapper fails ("No response returned") when a request ends
+    without an answer, as one whose client hung up mid-body does (service.api.middleware: 499)."""
 
     def __init__(self, app: ASGIApp) -> None:
         self._app = app
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or not str(scope.get("path", "")).startswith(_PAGES):
+        if scope["type"] != "http":
             await self._app(scope, receive, send)
             return
+        path = str(scope.get("path", ""))
+        added = list(_EVERY_ANSWER)
+        added += [
+            (b"content-security-policy", csp.encode()) for page, csp in _PAGE_CSP if path.startswith(page)
+        ]
+        replaced = {name for name, _ in added}
 
-        async def send_with_policy(message: Message) -> None:
+        async def send_with_headers(message: Message) -> None:
             if message["type"] == "http.response.start":
-                headers = [
-                    (k, v) for k, v in message.get("headers", []) if k.lower() != b"content-security-policy"
-                ]
-                headers.append((b"content-security-policy", _CSP.encode()))
-                message = {**message, "headers": headers}
+                kept = [(k, v) for k, v in message.get("headers", []) if k.lower() not in replaced]
+                message = {**message, "headers": kept + added}
             await send(message)
 
-        await self._app(scope, receive, send_with_policy)
+        await self._app(scope, receive, send_with_headers)
+
+
+def _plots(eval_dir: Path | None) -> dict[str, Path]:
+    """The plots served from ``eval_dir``: PNG files directly in it. Only those: its reports (JSON,
+    Markdown) are not the console's to publish without a key, and a symlink could point anywhere."""
+    if eval_dir is None or not eval_dir.is_dir():
+        return {}
+    return {p.name: p for p in sorted(eval_dir.glob("*.png")) if p.is_file() and not p.is_symlink()}
 
 
 class PlotsPublic(BaseModel):
@@ -97,7 +118,7 @@ def install_web(app: FastAPI, *, eval_dir: Path | None = None) -> None:
     app.include_router(router)
     oauth_redirect = "/docs/oauth2-redirect"
 
-    app.add_middleware(_PageHeaders)
+    app.add_middleware(_BrowserHeaders)
 
     @app.get("/console", include_in_schema=False)
     def console_slash() -> RedirectResponse:
@@ -105,11 +126,15 @@ def install_web(app: FastAPI, *, eval_dir: Path | None = None) -> None:
 
     @app.get("/console/eval/index.json", include_in_schema=False)
     def plots() -> PlotsPublic:
-        found = sorted(p.name for p in eval_dir.glob("*.png")) if eval_dir and eval_dir.is_dir() else []
-        return PlotsPublic(plots=found)
+        return PlotsPublic(plots=list(_plots(eval_dir)))
 
-    if eval_dir is not None:
-        app.mount("/console/eval", StaticFiles(directory=eval_dir, check_dir=False), name="console-eval")
+    @app.get("/console/eval/{name}", include_in_schema=False)
+    def plot(name: str) -> FileResponse:
+        path = _plots(eval_dir).get(name)
+        if path is None:  # what index.json lists is exactly what is served
+            raise NotFound(f"no evaluation plot named {name!r}")
+        return FileResponse(path, media_type="image/png")
+
     app.mount(_ASSETS, StaticFiles(directory=DOCS_ASSETS_DIR), name="docs-assets")
     app.mount("/console", StaticFiles(directory=CONSOLE_DIR, html=True), name="console")
 
@@ -123,10 +148,12 @@ def install_web(app: FastAPI, *, eval_dir: Path | None = None) -> None:
             swagger_js_url=f"{prefix}{_ASSETS}/swagger-ui-bundle.js",
             swagger_css_url=f"{prefix}{_ASSETS}/swagger-ui.css",
             swagger_favicon_url=f"{prefix}{_ASSETS}/favicon.png",
-            # The key typed into "Authorize" survives a reload of the page (browser storage only).
-            # No validator badge: it would send the document to validator.swagger.io.
+            # The key typed into "Authorize" is not persisted: Swagger UI would keep it in localStorage
+            # on the console's origin, readable long after the tab is closed (the console itself keeps
+            # its key in sessionStorage). No validator badge: it would send the document to
+            # validator.swagger.io.
             swagger_ui_parameters={
-                "persistAuthorization": True,
+                "persistAuthorization": False,
                 "displayRequestDuration": True,
                 "validatorUrl": None,
             },
