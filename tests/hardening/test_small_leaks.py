@@ -94,7 +94,7 @@ def test_every_answer_forbids_sniffing_and_referrers(api: TestClient, path: str)
 def test_the_console_allows_no_inline_script_and_swagger_keeps_no_key(api: TestClient) -> None:
     console = api.get("/console/").headers["content-security-policy"]
     directives = dict(d.strip().split(" ", 1) for d in console.split(";"))
-    assert "'unsafe-inline'" not in directives["script-src"] and "'unsafe-inline'" not in directives["style-src"]
+    assert "'unsafe-inline'" not in directives["script-src"] + directives["style-src"]
     assert "frame-ancestors 'self'" in console
     docs = api.get("/docs")
     assert "'unsafe-inline'" in docs.headers["content-security-policy"]  # FastAPI's Swagger page needs it
