@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -60,7 +61,7 @@ def test_synthesize_honours_accept_quality(api: TestClient, accept: str, png: bo
 
 
 @pytest.fixture
-def eval_api(settings: Settings, pipeline: VisionPipeline, tmp_path: Path) -> TestClient:
+def eval_api(settings: Settings, pipeline: VisionPipeline, tmp_path: Path) -> Iterator[TestClient]:
     folder = tmp_path / "eval"
     folder.mkdir()
     (folder / "accuracy.png").write_bytes(b"\x89PNG\r\n\x1a\nplot")
@@ -70,7 +71,7 @@ def eval_api(settings: Settings, pipeline: VisionPipeline, tmp_path: Path) -> Te
     outside.write_bytes(b"\x89PNG\r\n\x1a\nsecret")
     (folder / "linked.png").symlink_to(outside)
     with app_client(settings.model_copy(update={"console_eval_dir": folder}), pipeline) as (api, _):
-        yield api  # type: ignore[misc]
+        yield api
 
 
 def test_the_eval_folder_publishes_only_its_plots(eval_api: TestClient) -> None:
