@@ -38,6 +38,7 @@ from gallery._checks import (
     check_paging,
     check_person_id,
     check_pose,
+    check_text,
     copy_metadata,
     unit_rows,
     unit_vector,
@@ -362,11 +363,16 @@ class Gallery:
         self._check_open()
         return self._store.get_person(person_id=person_id)
 
-    def list_persons(self, *, offset: int = 0, limit: int = 50) -> tuple[list[Person], int]:
-        """A page of persons, oldest first, and the total count."""
+    def list_persons(
+        self, *, offset: int = 0, limit: int = 50, name_contains: str | None = None
+    ) -> tuple[list[Person], int]:
+        """A page of persons, oldest first, and the total count; ``name_contains`` keeps (and counts)
+        only the persons whose name contains it, ignoring case."""
         check_paging(offset=offset, limit=limit)
+        if name_contains is not None:
+            check_text(name_contains, "name search")
         self._check_open()
-        return self._store.list_persons(offset=offset, limit=limit)
+        return self._store.list_persons(offset=offset, limit=limit, name_contains=name_contains)
 
     def update_person(
         self, *, person_id: str, name: str | None = None, metadata: Mapping[str, Any] | None = None

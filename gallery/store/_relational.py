@@ -39,7 +39,7 @@ from gallery.store._common import (
     person_exists,
     person_not_found,
 )
-from gallery.store._sql import MIGRATIONS, SCHEMA_VERSION, Dialect, Tx, placeholders
+from gallery.store._sql import MIGRATIONS, SCHEMA_VERSION, Dialect, Tx, like_pattern, placeholders
 from gallery.store.base import GalleryStore, NewFace, Vectors, Views
 
 __all__ = ["FACE_COLUMNS", "ChangeKind", "RelationalStore", "face_of"]
@@ -128,12 +128,19 @@ class RelationalStore(GalleryStore):
         with self._reading() as tx:
             return self._fetch_person(tx, person_id)
 
-    def list_persons(self, *, offset: int = 0, limit: int = 50) -> tuple[list[Person], int]:
+    def list_persons(
+        self, *, offset: int = 0, limit: int = 50, name_contains: str | None = None
+    ) -> tuple[list[Person], int]:
+        where = ""
+        params: tuple[str, ...] = ()
+        if name_contains:
+            where = "WHERE {lower}(p.name) LIKE ? ESCAPE '!'"
+            params = (f"%{like_pattern(name_contains.lower())}%",)
         with self._reading(snapshot=True) as tx:
-            total = tx.value("SELECT count(*) FROM persons")
+            total = tx.value(f"SELECT count(*) FROM persons p {where}", params)
+            order = "ORDER BY p.created_at, p.id LIMIT ? OFFSET ?"
             rows = tx.rows(
-                f"SELECT {_PERSON_COLUMNS} FROM persons p ORDER BY p.created_at, p.id LIMIT ? OFFSET ?",
-                (limit, offset),
+                f"SELECT {_PERSON_COLUMNS} FROM persons p {where} {order}", (*params, limit, offset)
             )
         return [self._person(row) for row in rows], int(total)
 

@@ -6,8 +6,9 @@ Statements are written in one house style and rendered per :class:`Dialect`:
   (and doubles any literal ``%``).
 * ``?::json``, ``?::text[]``: casts PostgreSQL needs to type a parameter; SQLite has no such casts and
   its rendering drops them.
-* ``{now}``, ``{pos}``, ``{for_update}``, ``{for_share}`` and the column types in :data:`MIGRATIONS` are
-  filled from the dialect: where the clock is, which column is insertion order, which row locks exist.
+* ``{now}``, ``{pos}``, ``{for_update}``, ``{for_share}``, ``{lower}`` and the column types in
+  :data:`MIGRATIONS` are filled from the dialect: where the clock is, which column is insertion order,
+  which row locks exist, which function lower-cases any letter (SQLite's ``lower`` knows only ASCII).
 
 What differs beyond that (connections, pragmas, the PostgreSQL change sequence) stays in ``sqlite.py`` and
 ``postgres.py``; the logic that runs these statements is :class:`gallery.store._relational.RelationalStore`.
@@ -23,7 +24,16 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any, Protocol
 
-__all__ = ["MIGRATIONS", "SCHEMA_VERSION", "Connection", "Cursor", "Dialect", "Tx", "placeholders"]
+__all__ = [
+    "MIGRATIONS",
+    "SCHEMA_VERSION",
+    "Connection",
+    "Cursor",
+    "Dialect",
+    "Tx",
+    "like_pattern",
+    "placeholders",
+]
 
 #: The schema this code writes. ``MIGRATIONS[v]`` takes a database from version ``v`` to ``v + 1``;
 #: add a tuple to migrate, never change what a released one renders to.
@@ -98,6 +108,8 @@ class Dialect:
     casts: bool = False
     #: Whether text may hold NUL (PostgreSQL text cannot, so no stored id there has one).
     nul_in_text: bool = True
+    #: The SQL function that lower-cases text as Python's ``str.lower`` does (the name search).
+    lower: str = "lower"
     #: Row locks (none where a write transaction excludes every other writer anyway).
     for_update: str = ""
     for_share: str = ""
@@ -122,6 +134,7 @@ class Dialect:
             pos=self.pos,
             for_update=self.for_update,
             for_share=self.for_share,
+            lower=self.lower,
             **dict(self.ddl),
         )
         if self.placeholder != "?":
@@ -201,3 +214,8 @@ class Tx:
 def placeholders(count: int) -> str:
     """``?, ?, ...`` for an ``IN (...)`` list of ``count`` values."""
     return ", ".join("?" * count)
+
+
+def like_pattern(text: str) -> str:
+    """``text`` matched literally by ``LIKE ? ESCAPE '!'``: its ``%``, ``_`` and ``!`` escaped."""
+    return text.replace("!", "!!").replace("%", "!%").replace("_", "!_")

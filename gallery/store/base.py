@@ -91,8 +91,11 @@ class GalleryStore(ABC):
         """The person with ``face_count`` filled; ``IdentityNotFound`` if absent."""
 
     @abstractmethod
-    def list_persons(self, *, offset: int = 0, limit: int = 50) -> tuple[list[Person], int]:
-        """One page of persons (oldest first) and the total number of persons."""
+    def list_persons(
+        self, *, offset: int = 0, limit: int = 50, name_contains: str | None = None
+    ) -> tuple[list[Person], int]:
+        """One page of persons (oldest first) and how many there are; with ``name_contains``, only the
+        persons whose name contains it, ignoring case (and the total counts only those)."""
 
     @abstractmethod
     def iter_all_persons(self) -> Iterator[Person]:

@@ -76,10 +76,15 @@ class MemoryStore(GalleryStore):
         with self._lock:
             return self._person(self._row(person_id))
 
-    def list_persons(self, *, offset: int = 0, limit: int = 50) -> tuple[list[Person], int]:
+    def list_persons(
+        self, *, offset: int = 0, limit: int = 50, name_contains: str | None = None
+    ) -> tuple[list[Person], int]:
         with self._lock:
             self._check_open()
             rows = self._ordered_rows()
+            if name_contains:
+                wanted = name_contains.lower()
+                rows = [r for r in rows if wanted in r.name.lower()]
             return [self._person(r) for r in rows[offset : offset + limit]], len(rows)
 
     def iter_all_persons(self) -> Iterator[Person]:

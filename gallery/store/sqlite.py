@@ -53,6 +53,7 @@ logger = logging.getLogger(__name__)
 SQLITE = Dialect(
     now="activeface_now()",
     pos="rowid",
+    lower="activeface_lower",
     timestamp=datetime.fromisoformat,
     # With foreign_keys on, the only constraint a new face (a fresh random id) can break is its person's.
     foreign_key_violation=sqlite3.IntegrityError,
@@ -144,6 +145,7 @@ class SqliteStore(RelationalStore):
                 )
                 try:
                     conn.create_function("activeface_now", 0, _now)
+                    conn.create_function("activeface_lower", 1, _lower, deterministic=True)
                     conn.execute("PRAGMA foreign_keys = ON")
                     conn.execute("PRAGMA synchronous = FULL")
                     conn.execute(f"PRAGMA busy_timeout = {int(self._busy_timeout * 1000)}")
@@ -212,6 +214,10 @@ def _translated(path: Path) -> Iterator[None]:
         if type(exc) is not sqlite3.DatabaseError:
             raise
         raise BackendUnavailable(f"gallery database {path} is unreadable: {exc}") from exc
+
+
+def _lower(text: str | None) -> str | None:
+    return text.lower() if text is not None else None
 
 
 def _now() -> str:

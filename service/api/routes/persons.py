@@ -46,9 +46,13 @@ def list_persons(
     # Bounded so a storage backend never sees an integer it cannot represent (SQLite: 64-bit).
     offset: int = Query(0, ge=0, le=1_000_000_000),
     limit: int = Query(50, ge=1, le=500),
+    name: str | None = Query(
+        None, max_length=200, description="Only persons whose name contains this, ignoring case."
+    ),
 ) -> PersonsPublic:
-    """`items` of one page and the `total`; page with `offset` and `limit` (≤ 500)."""
-    items, total = gallery.list_persons(offset=offset, limit=limit)
+    """`items` of one page and the `total`; page with `offset` and `limit` (≤ 500). With `name`, only
+    (and `total` counts only) the persons whose name contains it: the console searches on the server."""
+    items, total = gallery.list_persons(offset=offset, limit=limit, name_contains=name or None)
     return persons_public(items, total=total, offset=offset, limit=limit)
 
 

@@ -131,6 +131,25 @@ def test_list_persons_pages_oldest_first(store: GalleryStore) -> None:
     assert store.list_persons(offset=0, limit=0) == ([], 7)
 
 
+def test_list_persons_filters_by_name_on_every_backend(store: GalleryStore) -> None:
+    # The console searches on the server (issue 20, item 9): one page of matches and how many match.
+    names = ["Ada Lovelace", "ada byron", "Grace Hopper", "ÅSA Öberg", "100%_real", "1000 real"]
+    for name in names:
+        store.create_person(name=name, metadata={})
+
+    def found(text: str, **page: int) -> tuple[list[str], int]:
+        items, total = store.list_persons(name_contains=text, **page)
+        return [p.name for p in items], total
+
+    assert found("ADA") == (["Ada Lovelace", "ada byron"], 2)
+    assert found("ada", offset=1, limit=1) == (["ada byron"], 2)
+    assert found("åsa") == (["ÅSA Öberg"], 1)  # not only ASCII letters ignore case
+    assert found("%_") == (["100%_real"], 1)  # LIKE wildcards are matched literally
+    assert found("0%") == (["100%_real"], 1)
+    assert found("nobody") == ([], 0)
+    assert store.list_persons(name_contains=None, limit=100)[1] == len(names)
+
+
 def test_list_persons_reports_face_counts(store: GalleryStore, rng: np.random.Generator) -> None:
     two = enroll(store, rng, faces=2)
     none = enroll(store, rng, faces=0)

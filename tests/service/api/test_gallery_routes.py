@@ -44,6 +44,15 @@ def test_person_crud_and_paging(client: TestClient) -> None:
     assert client.delete(f"/v1/persons/{ids[0]}").status_code == 404
 
 
+def test_persons_are_searched_by_name_on_the_server(client: TestClient) -> None:
+    for name in ("Ada Lovelace", "Grace Hopper", "ada byron"):
+        _create(client, name)
+    page = client.get("/v1/persons", params={"name": "ADA", "limit": 1}).json()
+    assert [p["name"] for p in page["items"]] == ["Ada Lovelace"] and page["total"] == 2
+    assert client.get("/v1/persons", params={"name": ""}).json()["total"] == 3
+    assert client.get("/v1/persons", params={"name": "x" * 201}).status_code == 422
+
+
 def test_person_schema_errors(client: TestClient) -> None:
     for bad in ({}, {"name": ""}, {"name": 3}, {"name": "a", "extra": 1}):
         response = client.post("/v1/persons", json=bad)
