@@ -109,34 +109,69 @@ function route() {
 window.addEventListener("hashchange", route);
 
 // ---- persons --------------------------------------------------------------------------------------------
+// A gallery can hold thousands of persons. The console shows one page of them (searched on the server,
+// after the typing pauses), loads a card's samples and thumbnails only once the card scrolls into view, and
+// sends at most MAX_PARALLEL of those requests at once: opening the page or typing a search costs a few
+// requests, not one per person and photo (which a rate-limited service answers with 429).
+const PAGE_SIZE = 24;
+const MAX_PARALLEL = 4;
+const SEARCH_DELAY_MS = 300;
 const thumbnails = new Map(); // face id -> object URL (faces never change content)
+let personOffset = 0;
+let personsShown = 0; // bumped by every load, so a slower earlier answer never replaces a newer one
 
-async function allPersons() {
-  const persons = [];
-  for (let offset = 0; ; offset += 500) {
-    const page = await api("GET", `v1/persons?offset=${offset}&limit=500`);
-    persons.push(...page.items);
-    if (persons.length >= page.total || page.items.length === 0) return persons;
+let running = 0;
+const waiting = [];
+// Runs `task` when fewer than MAX_PARALLEL limited tasks are running; a finishing task hands its slot on.
+async function limited(task) {
+  if (running < MAX_PARALLEL) running += 1;
+  else await new Promise((resolve) => waiting.push(resolve));
+  try {
+    return await task();
+  } finally {
+    const next = waiting.shift();
+    if (next) next();
+    else running -= 1;
   }
 }
 
 async function thumbnail(personId, face) {
   if (!thumbnails.has(face.id)) {
-    const response = await api("GET", `v1/persons/${personId}/faces/${face.id}/image`, { raw: true });
+    const response = await limited(() => api("GET", `v1/persons/${personId}/faces/${face.id}/image`, { raw: true }));
     thumbnails.set(face.id, URL.createObjectURL(await response.blob()));
   }
   return thumbnails.get(face.id);
 }
 
+const cardsInView = new IntersectionObserver((entries) => {
+  for (const entry of entries) {
+    if (!entry.isIntersecting) continue;
+    cardsInView.unobserve(entry.target);
+    guarded(() => fillFaces(entry.target.person, entry.target), false);
+  }
+}, { rootMargin: "200px" });
+
 async function loadPersons() {
+  const shown = ++personsShown;
   await guarded(async () => {
-    const persons = await allPersons();
-    const query = $("#person-search").value.trim().toLowerCase();
-    const shown = persons.filter((p) => !query || p.name.toLowerCase().includes(query));
-    $("#person-count").textContent = `${shown.length} of ${persons.length} person(s)`;
-    const list = $("#person-list");
-    list.replaceChildren(...shown.map(personCard));
-    await Promise.all(shown.map((p) => fillFaces(p)));
+    const query = $("#person-search").value.trim();
+    const search = query ? `&name=${encodeURIComponent(query)}` : "";
+    const page = await api("GET", `v1/persons?offset=${personOffset}&limit=${PAGE_SIZE}${search}`);
+    if (shown !== personsShown) return;
+    if (page.items.length === 0 && personOffset > 0) { // the last page emptied (a deletion): show the one before
+      personOffset = Math.max(0, Math.floor((page.total - 1) / PAGE_SIZE) * PAGE_SIZE);
+      return loadPersons();
+    }
+    const everyone = query ? (await api("GET", "v1/persons?limit=1")).total : page.total;
+    if (shown !== personsShown) return;
+    $("#person-count").textContent = `${page.total} of ${everyone} person(s)`;
+    const last = personOffset + page.items.length;
+    $("#person-range").textContent = page.total ? `${personOffset + 1}–${last} of ${page.total}` : "";
+    $("#person-prev").disabled = personOffset === 0;
+    $("#person-next").disabled = last >= page.total;
+    const cards = page.items.map(personCard);
+    $("#person-list").replaceChildren(...cards);
+    for (const card of cards) cardsInView.observe(card);
   }, false);
 }
 
@@ -157,13 +192,13 @@ function personCard(person) {
         nameInput, el("button", { type: "submit", class: "secondary" }, "Rename")),
       el("button", { type: "button", class: "danger", onclick: () => removePerson(person) }, "Delete")),
   );
+  card.person = person;
   return card;
 }
 
-async function fillFaces(person) {
-  const box = document.querySelector(`li[data-person-id="${person.id}"] .faces`);
-  if (!box) return;
-  const faces = (await api("GET", `v1/persons/${person.id}/faces`)).items;
+async function fillFaces(person, card) {
+  const box = card.querySelector(".faces");
+  const faces = (await limited(() => api("GET", `v1/persons/${person.id}/faces`))).items;
   const items = await Promise.all(
     faces.map(async (face) => {
       const img = el("img", { class: "thumb", alt: `sample of ${person.name}`, title: `yaw ${face.pose.yaw.toFixed(0)}°` });
@@ -226,7 +261,13 @@ $("#create-person").addEventListener("submit", (event) => {
     await loadPersons();
   });
 });
-$("#person-search").addEventListener("input", () => loadPersons());
+let searchTimer = null;
+$("#person-search").addEventListener("input", () => {
+  clearTimeout(searchTimer);
+  searchTimer = setTimeout(() => { personOffset = 0; loadPersons(); }, SEARCH_DELAY_MS);
+});
+$("#person-prev").addEventListener("click", () => { personOffset = Math.max(0, personOffset - PAGE_SIZE); loadPersons(); });
+$("#person-next").addEventListener("click", () => { personOffset += PAGE_SIZE; loadPersons(); });
 
 // Camera enrolment (getUserMedia works on localhost and https origins).
 let cameraPerson = null;
