@@ -68,7 +68,8 @@ ROUTE_ERRORS: Mapping[str, Errors] = {
     "health-readyz": (),  # its 503 is a HealthPublic body, declared on the route
     "meta-root": (),
     "gallery-create_person": (*_OPERATOR, *_JSON_BODY, *_STARTING, *_STORE),
-    "gallery-list_persons": (*_OPERATOR, RequestInvalid, *_STARTING, *_STORE),
+    # Unprocessable: a ?name= search holding NUL (gallery._checks.check_text).
+    "gallery-list_persons": (*_OPERATOR, RequestInvalid, Unprocessable, *_STARTING, *_STORE),
     "gallery-get_person": (*_OPERATOR, IdentityNotFound, *_STARTING, *_STORE),
     "gallery-update_person": (*_OPERATOR, *_JSON_BODY, IdentityNotFound, *_STARTING, *_STORE),
     "gallery-delete_person": (*_OPERATOR, IdentityNotFound, *_STARTING, *_STORE),
