@@ -118,6 +118,7 @@ const MAX_PARALLEL = 4;
 const SEARCH_DELAY_MS = 300;
 const thumbnails = new Map(); // face id -> object URL (faces never change content)
 let personOffset = 0;
+let personQuery = ""; // the search the list shows (the box may hold newer typing, applied once it pauses)
 let personsShown = 0; // bumped by every load, so a slower earlier answer never replaces a newer one
 
 let running = 0;
@@ -154,7 +155,7 @@ const cardsInView = new IntersectionObserver((entries) => {
 async function loadPersons() {
   const shown = ++personsShown;
   await guarded(async () => {
-    const query = $("#person-search").value.trim();
+    const query = personQuery;
     const search = query ? `&name=${encodeURIComponent(query)}` : "";
     const page = await api("GET", `v1/persons?offset=${personOffset}&limit=${PAGE_SIZE}${search}`);
     if (shown !== personsShown) return;
@@ -264,7 +265,13 @@ $("#create-person").addEventListener("submit", (event) => {
 let searchTimer = null;
 $("#person-search").addEventListener("input", () => {
   clearTimeout(searchTimer);
-  searchTimer = setTimeout(() => { personOffset = 0; loadPersons(); }, SEARCH_DELAY_MS);
+  searchTimer = setTimeout(() => {
+    const query = $("#person-search").value.trim();
+    if (query === personQuery) return; // e.g. a space typed: same search, keep the page
+    personQuery = query;
+    personOffset = 0;
+    loadPersons();
+  }, SEARCH_DELAY_MS);
 });
 $("#person-prev").addEventListener("click", () => { personOffset = Math.max(0, personOffset - PAGE_SIZE); loadPersons(); });
 $("#person-next").addEventListener("click", () => { personOffset += PAGE_SIZE; loadPersons(); });

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import time
+
 import pytest
 
 from service.app import create_app
@@ -68,6 +70,7 @@ class Traffic:
     statuses: list[int] = field(default_factory=list)
     in_flight: int = 0
     most: int = 0
+    last: float = 0.0
 
     def watch(self, page: Any) -> None:
         def started(request: Any) -> None:
@@ -75,16 +78,26 @@ class Traffic:
                 self.sent.append(request.url)
                 self.in_flight += 1
                 self.most = max(self.most, self.in_flight)
+                self.last = time.monotonic()
 
         def ended(request: Any) -> None:
             if "/v1/" in request.url:
                 self.in_flight -= 1
+                self.last = time.monotonic()
                 response = request.response()
                 self.statuses.append(response.status if response else 0)
 
         page.on("request", started)
         page.on("requestfinished", ended)
         page.on("requestfailed", ended)
+
+    def settle(self, page: Any, quiet_s: float = 0.8) -> None:
+        """Wait until no API request has started or ended for ``quiet_s`` (past the search's 300 ms
+        debounce); Playwright's "networkidle" is a load state, reached once per page load."""
+        deadline = time.monotonic() + 30
+        while self.in_flight or time.monotonic() - self.last < quiet_s:
+            assert time.monotonic() < deadline, "the console never went quiet"
+            page.wait_for_timeout(100)
 
 
 def test_persons_page_costs_a_page_of_requests_not_one_per_person(page: Page, live: LiveServer) -> None:
@@ -98,7 +111,7 @@ def test_persons_page_costs_a_page_of_requests_not_one_per_person(page: Page, li
     p.click("nav a[data-page=persons]")
     p.wait_for_selector("#person-count:has-text('210 of 210')")
     p.wait_for_function("() => document.querySelectorAll('li.person img.thumb').length === 3")
-    p.wait_for_load_state("networkidle")
+    traffic.settle(p)
     assert len(p.locator("li.person").all()) == 24
     assert p.inner_text("#person-range") == "1–24 of 210"
     opened = len(traffic.sent)
@@ -108,13 +121,14 @@ def test_persons_page_costs_a_page_of_requests_not_one_per_person(page: Page, li
     before = len(traffic.sent)
     p.locator("#person-search").press_sequentially("n 20", delay=40)
     p.wait_for_selector("#person-count:has-text('10 of 210')")
-    p.wait_for_load_state("networkidle")
+    traffic.settle(p)
     searches = [u for u in traffic.sent[before:] if "/v1/persons?" in u]
     assert len(searches) <= 2, searches  # debounced: one search and one count, not one per letter
     assert len(traffic.sent) - before <= 15, traffic.sent[before:]
 
     p.fill("#person-search", "")
     p.wait_for_selector("#person-count:has-text('210 of 210')")
+    traffic.settle(p)
     p.click("#person-next")
     p.wait_for_selector("#person-range:has-text('25–48 of 210')")
     assert "Person 024" in p.locator("li.person").first.inner_text()
