@@ -8,12 +8,11 @@ four of those requests in flight.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-
-import time
 
 import pytest
 
