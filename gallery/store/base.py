@@ -92,8 +92,11 @@ class GalleryStore(ABC):
         """The person with ``face_count`` filled; ``IdentityNotFound`` if absent."""
 
     @abstractmethod
-    def list_persons(self, *, offset: int = 0, limit: int = 50) -> tuple[list[Person], int]:
-        """One page of persons (oldest first) and the total number of persons."""
+    def list_persons(
+        self, *, offset: int = 0, limit: int = 50, name_contains: str | None = None
+    ) -> tuple[list[Person], int]:
+        """One page of persons (oldest first) and how many there are; with ``name_contains``, only the
+        persons whose name contains it, ignoring case (and the total counts only those)."""
 
     @abstractmethod
     def iter_all_persons(self) -> Iterator[Person]:
@@ -191,8 +194,9 @@ class GalleryStore(ABC):
         return self._face_batches(batch_size)
 
     @abstractmethod
-    def all_face_ids(self) -> set[str]:
-        """The id of every stored face (to reconcile a saved index snapshot with the store)."""
+    def face_persons(self) -> dict[str, str]:
+        """Every stored face's id and the id of its person (to reconcile a saved index snapshot with the
+        store: which faces it lacks or has too many, and whether it names each face's person rightly)."""
 
     @abstractmethod
     def person_names(self) -> dict[str, str]:

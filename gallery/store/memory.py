@@ -77,10 +77,15 @@ class MemoryStore(GalleryStore):
         with self._lock:
             return self._person(self._row(person_id))
 
-    def list_persons(self, *, offset: int = 0, limit: int = 50) -> tuple[list[Person], int]:
+    def list_persons(
+        self, *, offset: int = 0, limit: int = 50, name_contains: str | None = None
+    ) -> tuple[list[Person], int]:
         with self._lock:
             self._check_open()
             rows = self._ordered_rows()
+            if name_contains:
+                wanted = name_contains.lower()
+                rows = [r for r in rows if wanted in r.name.lower()]
             return [self._person(r) for r in rows[offset : offset + limit]], len(rows)
 
     def iter_all_persons(self) -> Iterator[Person]:
@@ -211,10 +216,10 @@ class MemoryStore(GalleryStore):
                 synthetic=[f.synthetic for f in chunk],
             )
 
-    def all_face_ids(self) -> set[str]:
+    def face_persons(self) -> dict[str, str]:
         with self._lock:
             self._check_open()
-            return set(self._faces)
+            return {face_id: face.person_id for face_id, face in self._faces.items()}
 
     def person_names(self) -> dict[str, str]:
         return {p.id: p.name for p in self.iter_all_persons()}

@@ -131,6 +131,25 @@ def test_list_persons_pages_oldest_first(store: GalleryStore) -> None:
     assert store.list_persons(offset=0, limit=0) == ([], 7)
 
 
+def test_list_persons_filters_by_name_on_every_backend(store: GalleryStore) -> None:
+    # The console searches on the server (issue 20, item 9): one page of matches and how many match.
+    names = ["Ada Lovelace", "ada byron", "Grace Hopper", "ÅSA Öberg", "100%_real", "1000 real"]
+    for name in names:
+        store.create_person(name=name, metadata={})
+
+    def found(text: str, **page: int) -> tuple[list[str], int]:
+        items, total = store.list_persons(name_contains=text, **page)
+        return [p.name for p in items], total
+
+    assert found("ADA") == (["Ada Lovelace", "ada byron"], 2)
+    assert found("ada", offset=1, limit=1) == (["ada byron"], 2)
+    assert found("åsa") == (["ÅSA Öberg"], 1)  # not only ASCII letters ignore case
+    assert found("%_") == (["100%_real"], 1)  # LIKE wildcards are matched literally
+    assert found("0%") == (["100%_real"], 1)
+    assert found("nobody") == ([], 0)
+    assert store.list_persons(name_contains=None, limit=100)[1] == len(names)
+
+
 def test_list_persons_reports_face_counts(store: GalleryStore, rng: np.random.Generator) -> None:
     two = enroll(store, rng, faces=2)
     none = enroll(store, rng, faces=0)
@@ -345,7 +364,7 @@ def test_pose_round_trips_floats(store: GalleryStore, rng: np.random.Generator) 
 
 
 def test_bulk_reads_match_the_per_face_reads(store: GalleryStore, rng: np.random.Generator) -> None:
-    # The index's bulk load (iter_face_batches), the snapshot reconcile (all_face_ids) and the names
+    # The index's bulk load (iter_face_batches), the snapshot reconcile (face_persons) and the names
     # (person_names) must describe exactly what iter_all_faces / iter_all_persons do.
     people = [enroll(store, rng, faces=n) for n in (1, 3, 2)]
     store.delete_face(person_id=people[1].person.id, face_id=people[1].faces[0].id)
@@ -359,7 +378,8 @@ def test_bulk_reads_match_the_per_face_reads(store: GalleryStore, rng: np.random
         for b in batches
         for face_id, person_id, vector in zip(b.face_ids, b.person_ids, b.vectors, strict=True)
     }
-    assert set(rows) == set(faces) == store.all_face_ids()
+    assert set(rows) == set(faces) == set(store.face_persons())
+    assert store.face_persons() == {face_id: person_id for face_id, (person_id, _) in rows.items()}
     for face_id, (person_id, vector) in rows.items():
         assert person_id == faces[face_id].person_id
         np.testing.assert_array_equal(vector, faces[face_id].embedding)
