@@ -12,10 +12,15 @@ Conventions used everywhere in ActiveFace:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
-__all__ = ["Detection"]
+__all__ = ["Detection", "DetectorView"]
+
+#: An extra way the detector can see a frame when the plain frame shows no face (``YuNetDetector``):
+#: mirrored left to right, padded with a black border, or upscaled.
+DetectorView = Literal["mirror", "pad", "upscale"]
 
 
 @dataclass(frozen=True, slots=True)
