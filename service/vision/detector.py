@@ -248,6 +248,26 @@ class YuNetDetector:
             raise ValueError(f"unknown view {view!r}")
         return self._faces(boxes / scale, lms / scale, scores)
 
+    def _consensus_pass(
+        self, image: np.ndarray, plain: list[Detection], floor: float
+    ) -> tuple[Detection, ...]:
+        """:func:`consensus` over the plain frame and every extra view, stopping as soon as no face can
+        reach the threshold any more: views still to run add at most 1 each to a face's score sum, and
+        a view run adds at most its best score. Exact, and it spares most face-free frames the larger
+        (padded, upscaled) views."""
+        n = 1 + len(self.extra_views)
+        needed = n * self.fallback_threshold - 1e-9  # the mean is compared, not this sum: allow rounding
+        views = [plain]
+        best = max((f.score for f in plain), default=0.0)
+        for k, view in enumerate(self.extra_views, start=1):
+            if best + (n - k) < needed:
+                return ()
+            views.append(self.view_faces(image, view, floor=floor))
+            best += max((f.score for f in views[-1]), default=0.0)
+        if best < needed:
+            return ()
+        return consensus(views, threshold=self.fallback_threshold, nms_threshold=self.nms_threshold)
+
     def infer(self, image: np.ndarray) -> tuple[Detection, ...]:
         """Detect faces in a BGR uint8 image; returns faces sorted by box area, largest first."""
         if image.ndim != 3 or image.shape[2] != 3:
@@ -261,9 +281,6 @@ class YuNetDetector:
         if not faces:
             faces = [f for f in plain if f.score >= self.fallback_threshold]
         if not faces and self.extra_views:
-            views = [plain, *(self.view_faces(image, v, floor=floor) for v in self.extra_views)]
-            faces = list(
-                consensus(views, threshold=self.fallback_threshold, nms_threshold=self.nms_threshold)
-            )
+            faces = list(self._consensus_pass(image, plain, floor))
         faces.sort(key=lambda f: f.area, reverse=True)
         return tuple(faces[: self.max_faces])
