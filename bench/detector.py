@@ -3,6 +3,7 @@
     python bench/detector.py                 # tables; the operating point is chosen on series 1
     python bench/detector.py --json          # the same numbers as JSON
     python bench/detector.py --tilt 30       # recall over |tilt| ≤ 30 only (the evaluation's range)
+    python bench/detector.py --hard-views    # issue 19: recall per |pan| bin, before/after the extra views
 
 What it measures, with the service's own detector (``YuNetDetector`` on the shipped model, default
 ``max_side`` and ``min_face_size``):
@@ -29,6 +30,15 @@ off the labelled head (ties: the lower one). The printed choice is compared with
 defaults.
 Scans are cached in ``out/bench/`` keyed by a digest of the vision code, the degradations and this file.
 Dataset: ``$ACTIVEFACE_DATASETS/pointing04`` (default ``../shared/datasets``).
+
+``--hard-views`` (issue 19) measures the detector's consensus pass for hard views
+(``Settings.detector_extra_views``: in a frame where nothing reaches the fallback, the frame is also run
+mirrored / padded / upscaled and the faces whose score averaged over all views reaches the fallback are
+kept) at the shipped thresholds, on every degradation of Pointing'04 (recall per |pan| bin over
+|tilt| ≤ 60, plus the tilt ±90 frames), ``LFW_SAMPLE`` LFW photos (the face is the centred one:
+``LFW_BOX``) and the face-free frames. The view set is chosen on series 1: the most labelled heads
+found with no more face-free frames with a detection than without the pass (ties: fewer views).
+Series 2 and LFW are reported. ms/frame is timed on a subsample, with and without the pass.
 """
 
 from __future__ import annotations
@@ -36,8 +46,10 @@ from __future__ import annotations
 import argparse
 import csv
 import hashlib
+import itertools
 import json
 import os
+import pickle
 import sys
 import time
 import zlib
@@ -57,8 +69,9 @@ from clients.evaluation.degradations import (
     Box,
 )
 from service.config import Settings
-from service.vision.detector import YuNetDetector
+from service.vision.detector import VIEW_FLOOR, VIEWS, View, YuNetDetector, consensus
 from service.vision.models import DETECTOR, prepare_model
+from service.vision.types import Detection
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -101,7 +114,7 @@ def expected_face(condition: str, box: Box) -> tuple[float, float, float]:
     """Centre and size (longer side) of the labelled head after ``condition``."""
     x, y, w, h = box
     cx, cy, size = x + w / 2.0, y + h / 2.0, float(max(w, h))
-    if condition in ("tight_crop", HELD_OUT_LIKE):
+    if condition in ("tight_crop", "grey_tight", HELD_OUT_LIKE):
         up = TIGHT_CROP_SIDE * TIGHT_CROP_UPSCALE
         centre = round(TIGHT_CROP_PAD * up) + up / 2.0
         return centre, centre, float(up)
@@ -351,6 +364,321 @@ def sweep(frames: Sequence[Frame], max_tilt: int) -> str:
     return "\n".join(lines)
 
 
+# -- issue 19: hard views --------------------------------------------------------------------------
+
+PAN_BINS = (0, 15, 30, 45, 60, 75, 90)
+HARD = 75  # |pan| from which a view counts as a profile
+LFW_SAMPLE = 300
+# Deep-funneled LFW frames are 250 × 250 with the labelled face centred: the median detection on a sample
+# is centred at (124, 128) with a longer side of 123 px.
+LFW_BOX: Box = (64.0, 66.0, 122.0, 122.0)
+# Timing: one Pointing'04 series-2 frame in TIMING_EVERY and one face-free frame in 4, every degradation.
+TIMING_EVERY = 20
+
+
+@dataclass(frozen=True, slots=True)
+class HardFrame:
+    """One frame of the hard-view scan: the plain pass at ``VIEW_FLOOR`` and, when it found nothing at
+    the fallback, every extra view; ``face`` is the labelled head (None for face-free frames)."""
+
+    dataset: str  # "p04", "lfw" or "free"
+    series: int
+    pan: int
+    tilt: int
+    condition: str
+    face: tuple[float, float, float] | None
+    plain: tuple[Detection, ...]
+    views: dict[str, tuple[Detection, ...]]
+
+
+def _lfw_rows() -> list[dict[str, str]]:
+    root = dataset_root().parent / "lfw_deepfunneled"
+    if not (root / "manifest.csv").is_file():
+        return []
+    with (root / "manifest.csv").open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    rng = np.random.default_rng(19)
+    return [rows[i] for i in sorted(rng.choice(len(rows), size=min(LFW_SAMPLE, len(rows)), replace=False))]
+
+
+def _hard_frame(
+    detector: YuNetDetector,
+    *,
+    dataset: str,
+    series: int,
+    pan: int,
+    tilt: int,
+    condition: str,
+    frame: np.ndarray,
+    face: tuple[float, float, float] | None,
+) -> HardFrame:
+    plain = tuple(detector.view_faces(frame, None, floor=VIEW_FLOOR))
+    found = any(f.score >= detector.fallback_threshold for f in plain)
+    views = {} if found else {v: tuple(detector.view_faces(frame, v, floor=VIEW_FLOOR)) for v in VIEWS}
+    return HardFrame(dataset, series, pan, tilt, condition, face, plain, views)
+
+
+def hard_scan(detector: YuNetDetector, root: Path, *, progress: Callable[[str], None]) -> list[HardFrame]:
+    frames: list[HardFrame] = []
+    with (root / "manifest.csv").open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    for n, row in enumerate(rows):
+        image = cv2.imread(str(root / row["path"]), cv2.IMREAD_COLOR)
+        assert image is not None, row["path"]
+        w, h = float(row["face_width"]), float(row["face_height"])
+        box: Box = (float(row["face_center_x"]) - w / 2, float(row["face_center_y"]) - h / 2, w, h)
+        for condition in DEGRADATIONS:
+            frame = degrade(condition, image, _rng(row["path"], condition), box)
+            frames.append(
+                _hard_frame(
+                    detector,
+                    dataset="p04",
+                    series=int(row["series"]),
+                    pan=int(row["pan_deg"]),
+                    tilt=int(row["tilt_deg"]),
+                    condition=condition,
+                    frame=frame,
+                    face=expected_face(condition, box),
+                )
+            )
+        if n % 200 == 0:
+            progress(f"pointing04 {n}/{len(rows)}")
+    lfw_root = root.parent / "lfw_deepfunneled"
+    for row in _lfw_rows():
+        image = cv2.imread(str(lfw_root / row["path"]), cv2.IMREAD_COLOR)
+        assert image is not None, row["path"]
+        for condition in DEGRADATIONS:
+            frame = degrade(condition, image, _rng(row["path"], condition), LFW_BOX)
+            frames.append(
+                _hard_frame(
+                    detector,
+                    dataset="lfw",
+                    series=0,
+                    pan=0,
+                    tilt=0,
+                    condition=condition,
+                    frame=frame,
+                    face=expected_face(condition, LFW_BOX),
+                )
+            )
+    progress("lfw done")
+    for key, image in face_free_frames():
+        for condition in DEGRADATIONS:
+            frame = degrade(condition, image, _rng(key, condition), None)
+            frames.append(
+                _hard_frame(
+                    detector,
+                    dataset="free",
+                    series=0,
+                    pan=0,
+                    tilt=0,
+                    condition=condition,
+                    frame=frame,
+                    face=None,
+                )
+            )
+    return frames
+
+
+def _hard_detector(extra_views: Sequence[View] = ()) -> YuNetDetector:
+    settings = Settings()
+    return YuNetDetector(
+        prepare_model(DETECTOR, cache_dir=settings.models_dir),
+        score_threshold=settings.detector_score_threshold,
+        fallback_threshold=settings.detector_fallback,
+        max_side=settings.detector_max_side,
+        min_face_size=settings.min_face_size,
+        max_faces=256,
+        extra_views=extra_views,
+        threads=1,
+    )
+
+
+def load_or_hard_scan(root: Path, cache_dir: Path) -> list[HardFrame]:
+    settings = Settings()
+    key = f"{_digest()}-{settings.detector_score_threshold}-{settings.detector_fallback}-{LFW_SAMPLE}"
+    cache = cache_dir / f"detector-hard-{hashlib.sha256(key.encode()).hexdigest()[:12]}.pickle"
+    if cache.is_file():
+        with cache.open("rb") as fh:
+            frames: list[HardFrame] = pickle.load(fh)  # our own cache file, written below
+        return frames
+    t0 = time.perf_counter()
+    frames = hard_scan(
+        _hard_detector(),
+        root,
+        progress=lambda msg: print(f"[hard] {msg} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr),
+    )
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    with cache.open("wb") as fh:
+        pickle.dump(frames, fh)
+    return frames
+
+
+def returned(frame: HardFrame, views: Sequence[str], primary: float, fallback: float) -> list[Detection]:
+    """What the detector returns for ``frame`` with ``views`` as its extra views (as ``infer`` does)."""
+    faces = [f for f in frame.plain if f.score >= primary] or [f for f in frame.plain if f.score >= fallback]
+    if faces or not views:
+        return faces
+    return list(consensus([frame.plain, *(frame.views[v] for v in views)], threshold=fallback))
+
+
+def found(frame: HardFrame, views: Sequence[str], primary: float, fallback: float) -> bool:
+    """Face frames: a returned detection lies on the labelled head. Face-free frames: any detection."""
+    faces = returned(frame, views, primary, fallback)
+    if frame.face is None:
+        return bool(faces)
+    return bool(on_face([f.box for f in faces], frame.face).any())
+
+
+def _share(frames: Sequence[HardFrame], views: Sequence[str], policy: tuple[float, float]) -> tuple[int, int]:
+    return sum(found(f, views, *policy) for f in frames), len(frames)
+
+
+def choose_views(frames: Sequence[HardFrame], policy: tuple[float, float]) -> tuple[tuple[str, ...], str]:
+    """The view set chosen on series 1 (see the module docstring) and its table."""
+    train = [f for f in frames if f.dataset == "p04" and f.series == 1]
+    free = [f for f in frames if f.dataset == "free"]
+    hard = [f for f in train if abs(f.pan) >= HARD and abs(f.tilt) <= 60]
+    fp_before = _share(free, (), policy)[0]
+    lines = [
+        f"View sets on Pointing'04 series 1 (all {len(DEGRADATIONS)} degradations; used for the choice) at "
+        f"{policy[0]:.2f} → {policy[1]:.2f}",
+        "",
+        f"| extra views | heads found (of {len(train)}) | at \\|pan\\| ≥ {HARD} (of {len(hard)}) "
+        f"| face-free frames with a detection (of {len(free)}) |",
+        "|---|---:|---:|---:|",
+    ]
+    best: tuple[tuple[str, ...], tuple[int, int]] = ((), (_share(train, (), policy)[0], 0))
+    for k in range(len(VIEWS) + 1):
+        for views in itertools.combinations(VIEWS, k):
+            heads = _share(train, views, policy)[0]
+            fp = _share(free, views, policy)[0]
+            profiles = _share(hard, views, policy)[0]
+            lines.append(f"| {' + '.join(views) or 'none (before)'} | {heads} | {profiles} | {fp} |")
+            if fp <= fp_before and (heads, -len(views)) > (best[1][0], -len(best[0])):
+                best = (views, (heads, fp))
+    return best[0], "\n".join(lines)
+
+
+def _ratio(frames: Sequence[HardFrame], views: Sequence[str], policy: tuple[float, float]) -> str:
+    hit, n = _share(frames, views, policy)
+    return f"{_pct(hit / n) if n else '—'}"
+
+
+def hard_tables(frames: Sequence[HardFrame], after: Sequence[str], policy: tuple[float, float]) -> str:
+    def cell(sel: Sequence[HardFrame]) -> str:
+        return f"{_ratio(sel, (), policy)} → {_ratio(sel, after, policy)}"
+
+    lines: list[str] = []
+    s2 = [f for f in frames if f.dataset == "p04" and f.series == 2]
+    hard = [f for f in s2 if abs(f.pan) >= HARD and abs(f.tilt) <= 60]
+    name = " + ".join(after) or "none"
+    lines += [
+        f"Recall at |pan| ≥ {HARD} (|tilt| ≤ 60), Pointing'04 series 2 (held out), before → after "
+        f"(extra views: {name}): clean {cell([f for f in hard if f.condition == 'clean'])}, "
+        f"grey_tight {cell([f for f in hard if f.condition == 'grey_tight'])}",
+        "",
+        f"Recall (labelled head found), % — Pointing'04 series 2 (held out), before → after; |pan| bins over "
+        f"|tilt| ≤ 60 ({sum(1 for f in s2 if f.condition == 'clean' and f.pan == 0 and abs(f.tilt) <= 60)} "
+        f"frames at 0, {sum(1 for f in s2 if f.condition == 'clean' and abs(f.pan) == 15)} per other bin), "
+        f"tilt ±90 apart ({sum(1 for f in s2 if f.condition == 'clean' and abs(f.tilt) == 90)})",
+        "",
+        "| condition | " + " | ".join(str(b) for b in PAN_BINS) + f" | ≥ {HARD} | tilt ±90 | all |",
+        "|---|" + "---:|" * (len(PAN_BINS) + 3),
+    ]
+    for condition in DEGRADATIONS:
+        cond = [f for f in s2 if f.condition == condition]
+        cells = [cell([f for f in cond if abs(f.pan) == b and abs(f.tilt) <= 60]) for b in PAN_BINS]
+        cells += [cell([f for f in cond if abs(f.pan) >= HARD and abs(f.tilt) <= 60])]
+        cells += [cell([f for f in cond if abs(f.tilt) == 90]), cell(cond)]
+        lines.append(f"| {condition} | " + " | ".join(cells) + " |")
+    missed = [len(s2) - _share(s2, v, policy)[0] for v in ((), after)]
+    lines += [f"| **frames missed (of {len(s2)})** | {missed[0]} → {missed[1]} |", ""]
+    lfw = [f for f in frames if f.dataset == "lfw"]
+    free = [f for f in frames if f.dataset == "free"]
+    n_lfw = sum(1 for f in lfw if f.condition == "clean")
+    n_free = sum(1 for f in free if f.condition == "clean")
+    lines += [
+        f"LFW ({n_lfw} photos sampled, the centred face) recall % and face-free frames with any detection "
+        f"(of {n_free} per condition), before → after",
+        "",
+        "| condition | LFW recall | face-free FP frames |",
+        "|---|---:|---:|",
+    ]
+    for condition in DEGRADATIONS:
+        ff = [f for f in free if f.condition == condition]
+        fp = [_share(ff, v, policy)[0] for v in ((), after)]
+        lines.append(
+            f"| {condition} | {cell([f for f in lfw if f.condition == condition])} | {fp[0]} → {fp[1]} |"
+        )
+    fp = [_share(free, v, policy)[0] for v in ((), after)]
+    rate = " → ".join(_pct(x / len(free)) for x in fp)
+    lines.append(f"| **all** | {cell(lfw)} | **{fp[0]} → {fp[1]}** ({rate} %) |")
+    return "\n".join(lines)
+
+
+def time_hard_views(root: Path, after: Sequence[View]) -> str:
+    """CPU ms per ``infer`` call with and without the extra views, on frames with and without a face.
+
+    CPU time of this process (one onnxruntime thread), not wall time: the machine is shared, and the
+    two detectors run frame by frame in turn so that both see the same conditions.
+    """
+    with (root / "manifest.csv").open(newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["series"] == "2"][::TIMING_EVERY]
+    face_frames, free_frames = [], []
+    for row in rows:
+        image = cv2.imread(str(root / row["path"]), cv2.IMREAD_COLOR)
+        assert image is not None
+        w, h = float(row["face_width"]), float(row["face_height"])
+        box: Box = (float(row["face_center_x"]) - w / 2, float(row["face_center_y"]) - h / 2, w, h)
+        face_frames += [degrade(c, image, _rng(row["path"], c), box) for c in DEGRADATIONS]
+    for i, (key, image) in enumerate(face_free_frames()):
+        if i % 4 == 0:
+            free_frames += [degrade(c, image, _rng(key, c), None) for c in DEGRADATIONS]
+    detectors = {"none (before)": _hard_detector(), " + ".join(after): _hard_detector(after)}
+    spent = {name: [0.0, 0.0] for name in detectors}
+    for k, sel in enumerate((face_frames, free_frames)):
+        for detector in detectors.values():
+            for frame in sel[:5]:
+                detector.infer(frame)
+        for frame in sel:
+            for name, detector in detectors.items():
+                t0 = time.process_time()
+                detector.infer(frame)
+                spent[name][k] += time.process_time() - t0
+    lines = [
+        f"CPU ms per frame (one thread; {len(face_frames)} Pointing'04 series-2 frames, {len(free_frames)} "
+        "face-free frames, every degradation)",
+        "",
+        "| extra views | Pointing'04 frames | face-free frames |",
+        "|---|---:|---:|",
+    ]
+    for name, (faces, free) in spent.items():
+        lines.append(
+            f"| {name} | {faces * 1e3 / len(face_frames):.1f} | {free * 1e3 / len(free_frames):.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def hard_views_main(root: Path, cache_dir: Path) -> None:
+    frames = load_or_hard_scan(root, cache_dir)
+    settings = Settings()
+    policy = (settings.detector_score_threshold, settings.detector_fallback)
+    chosen, table = choose_views(frames, policy)
+    shipped = tuple(settings.detector_extra_views)
+    print(
+        f"Extra views chosen on series 1 + face-free frames: {' + '.join(chosen) or 'none'}; "
+        f"shipped Settings.detector_extra_views: {' + '.join(shipped) or 'none'}"
+        + ("" if tuple(chosen) == shipped else "  ** differs from the shipped default **")
+    )
+    print()
+    print(table)
+    print()
+    print(hard_tables(frames, shipped or chosen, policy))
+    print()
+    print(time_hard_views(root, shipped or tuple(v for v in VIEWS if v in chosen)))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -358,11 +686,19 @@ def main() -> None:
     parser.add_argument("--json", action="store_true", help="print JSON instead of markdown")
     parser.add_argument("--tilt", type=int, default=90, help="recall over frames with |tilt| ≤ this")
     parser.add_argument("--cache-dir", type=Path, default=REPO / "out" / "bench")
+    parser.add_argument(
+        "--hard-views",
+        action="store_true",
+        help="issue 19: recall per |pan| bin before/after the extra views",
+    )
     args = parser.parse_args()
     root = dataset_root()
     if not (root / "manifest.csv").is_file():
         sys.exit(f"Pointing'04 not found at {root} (set ACTIVEFACE_DATASETS)")
     cv2.setNumThreads(1)
+    if args.hard_views:
+        hard_views_main(root, args.cache_dir)
+        return
     frames = load_or_scan(root, args.cache_dir)
     primary, fallback = choose(frames)
     settings = Settings()
