@@ -18,6 +18,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from common.recognition import SFACE_L2_THRESHOLD
 from gallery.index_config import DEFAULT_APPROXIMATE_FROM, IndexConfig
 from service.active.config import DEFAULT_PITCH_THETA
+from service.vision.types import DetectorView
 
 __all__ = ["Settings", "get_settings"]
 
@@ -55,6 +56,12 @@ class Settings(BaseSettings):
     # A fallback above the score threshold means one pass (so lowering only the first knob still works).
     detector_score_threshold: float = Field(0.75, ge=0.0, le=1.0)
     detector_fallback_threshold: float = Field(0.55, ge=0.0, le=1.0)
+    # Hard views (issue 19): in a frame where no face reaches the fallback, the detector also runs the frame
+    # mirrored, padded and upscaled, and returns the faces whose score averaged over the plain frame and
+    # these views reaches the fallback (profiles, tight crops and small faces it missed; a face-like
+    # texture rarely fires in every view). Chosen by `bench/detector.py --hard-views` on series 1: the
+    # most heads found with no more face-free detections. A JSON list in the environment; '[]' = off.
+    detector_extra_views: tuple[DetectorView, ...] = ("mirror", "pad", "upscale")
     detector_max_side: int = Field(
         640, ge=64, le=4096
     )  # frames are downscaled to this longest side to detect

@@ -87,6 +87,7 @@ def build_pipeline(settings: Settings) -> VisionPipeline:
         max_side=settings.detector_max_side,
         min_face_size=settings.min_face_size,
         max_faces=settings.max_faces,
+        extra_views=settings.detector_extra_views,
         threads=settings.threads,
     )
     embedder = SFaceEmbedder(

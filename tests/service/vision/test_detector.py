@@ -1,17 +1,26 @@
-"""Our YuNet decode against OpenCV's own FaceDetectorYN on the shipped model file."""
+"""Our YuNet decode against OpenCV's own FaceDetectorYN on the shipped model file; the two-pass
+operating point; the consensus pass for hard views (issue 19)."""
 
 from __future__ import annotations
 
+import csv
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from clients.evaluation.degradations import (
+    DEGRADATIONS,
+    LOW_RES_FACTOR,
+    TIGHT_CROP_SIDE,
+    TIGHT_CROP_UPSCALE,
+)
 from service.config import Settings
-from service.vision.detector import YuNetDetector
+from service.vision.detector import VIEW_FLOOR, VIEWS, View, YuNetDetector, consensus
 from service.vision.models import DETECTOR, prepare_model, shipped_path
 from service.vision.pipeline import VisionPipeline
+from service.vision.types import Detection
 from tests.conftest import FIXTURES, P04_FIXTURE
 
 FACE_FREE = FIXTURES / "face_free"
@@ -168,3 +177,135 @@ def test_shipped_operating_point_finds_few_faces_in_face_free_images(pipeline: V
     assert len(paths) >= 20
     hits = [p.name for p in paths if pipeline.detector.infer(cv2.imread(str(p)))]
     assert len(hits) <= 1, hits
+
+
+# -- issue 19: the consensus pass for hard views --------------------------------------------------
+
+PROFILES = FIXTURES / "pointing04_profiles"
+# Profile fixtures and the degradation under which only the extra views find them (README there).
+HARD_VIEWS = {
+    "person01191+60+90.jpg": "grey_tight",
+    "person07101-60-90.jpg": "grey_tight",
+    "person08113-60+90.jpg": "low_res",
+}
+
+
+def _hard_frames() -> list[tuple[str, np.ndarray, tuple[float, float, float]]]:
+    """``(name, degraded frame, (centre x, centre y, size) of the head in it)`` per profile fixture."""
+    out = []
+    with (PROFILES / "manifest.csv").open(newline="") as fh:
+        for row in csv.DictReader(fh):
+            image = cv2.imread(str(PROFILES / row["path"]))
+            w, h = float(row["face_width"]), float(row["face_height"])
+            cx, cy = float(row["face_center_x"]), float(row["face_center_y"])
+            condition = HARD_VIEWS[Path(row["path"]).name]
+            frame = DEGRADATIONS[condition](
+                image, np.random.default_rng(0), box=(cx - w / 2, cy - h / 2, w, h)
+            )
+            if condition == "low_res":
+                head = (cx / LOW_RES_FACTOR, cy / LOW_RES_FACTOR, max(w, h) / LOW_RES_FACTOR)
+            else:  # the tight crop puts the head's square in the middle of the frame
+                head = (frame.shape[1] / 2, frame.shape[0] / 2, TIGHT_CROP_SIDE * TIGHT_CROP_UPSCALE)
+            out.append((Path(row["path"]).name, frame, head))
+    return out
+
+
+def _on_head(face: Detection, head: tuple[float, float, float]) -> bool:
+    x, y, w, h = face.box
+    cx, cy, size = head
+    return bool(np.hypot(x + w / 2 - cx, y + h / 2 - cy) <= size / 2 and 0.5 <= max(w, h) / size <= 2)
+
+
+def _shipped(model_file: Path, **overrides: object) -> YuNetDetector:
+    settings = Settings()
+    options: dict[str, object] = {
+        "score_threshold": settings.detector_score_threshold,
+        "fallback_threshold": settings.detector_fallback,
+        "extra_views": settings.detector_extra_views,
+        "threads": 1,
+        **overrides,
+    }
+    return YuNetDetector(model_file, **options)  # type: ignore[arg-type]
+
+
+def test_extra_views_find_profiles_the_plain_pass_misses(model_file: Path) -> None:
+    assert Settings().detector_extra_views, "the shipped default runs the consensus pass"
+    plain = _shipped(model_file, extra_views=())
+    views = _shipped(model_file)
+    frames = _hard_frames()
+    assert len(frames) == len(HARD_VIEWS)
+    for name, frame, head in frames:
+        assert not plain.infer(frame), name
+        found = views.infer(frame)
+        assert len(found) == 1 and _on_head(found[0], head), (name, found)
+        # The consensus score is the mean over the plain frame and every view, at least the fallback.
+        assert views.fallback_threshold <= found[0].score < 1.0
+
+
+def test_extra_views_add_no_detection_in_face_free_images(model_file: Path) -> None:
+    plain = _shipped(model_file, extra_views=())
+    views = _shipped(model_file)
+    for path in sorted(FACE_FREE.glob("*.jpg")):
+        image = cv2.imread(str(path))
+        assert len(views.infer(image)) == len(plain.infer(image)), path.name
+
+
+def test_extra_views_leave_frames_with_a_face_unchanged(model_file: Path) -> None:
+    # The pass runs only where the plain frame shows nothing at the fallback: elsewhere, same output.
+    plain = _shipped(model_file, extra_views=())
+    views = _shipped(model_file)
+    for frame in _frames():
+        first = plain.infer(frame)
+        if first:
+            assert [f.box for f in views.infer(frame)] == [f.box for f in first]
+
+
+def test_consensus_pass_stops_early_only_when_nothing_can_pass(model_file: Path) -> None:
+    # infer() skips the remaining views once no face can reach the mean; the result must be what the
+    # consensus over every view gives.
+    detector = _shipped(model_file)
+    frames = [frame for _, frame, _ in _hard_frames()] + [
+        cv2.imread(str(p)) for p in sorted(FACE_FREE.glob("*.jpg"))
+    ]
+    frames += [_faint(im) for im in _fixture_images()]
+    for frame in frames:
+        plain = detector.view_faces(frame, None, floor=VIEW_FLOOR)
+        if any(f.score >= detector.fallback_threshold for f in plain):
+            continue
+        views = [plain, *(detector.view_faces(frame, v, floor=VIEW_FLOOR) for v in detector.extra_views)]
+        full = consensus(views, threshold=detector.fallback_threshold)
+        assert [f.box for f in detector.infer(frame)] == [f.box for f in sorted(full, key=lambda f: -f.area)]
+
+
+@pytest.mark.parametrize("view", VIEWS)
+def test_each_view_maps_faces_back_to_frame_pixels(model_file: Path, view: View) -> None:
+    detector = _shipped(model_file, extra_views=())
+    image = cv2.imread(str(sorted(P04_FIXTURE.glob("*/*+0+0.jpg"))[0]))
+    plain = detector.view_faces(image, None, floor=0.5)
+    seen = detector.view_faces(image, view, floor=0.5)
+    assert len(plain) == len(seen) == 1
+    assert _iou(plain[0].box, np.array(seen[0].box)) >= 0.8
+    # Same landmark order as the plain frame (mirroring swaps the eyes and mouth corners back).
+    assert np.abs(plain[0].landmarks - seen[0].landmarks).max() <= 0.1 * plain[0].box[2]
+
+
+def _det(x: float, score: float) -> Detection:
+    return Detection(box=(x, 10.0, 50.0, 60.0), landmarks=np.zeros((5, 2), np.float32), score=score)
+
+
+def test_consensus_averages_over_views_and_drops_one_view_hits() -> None:
+    face = [_det(100, 0.5), _det(102, 0.8), _det(99, 0.6)]  # one face, seen in all three views
+    texture = _det(300, 0.9)  # strong, but in one view only
+    kept = consensus([[face[0]], [face[1], texture], [face[2]]], threshold=0.55)
+    assert len(kept) == 1
+    assert kept[0].score == pytest.approx((0.5 + 0.8 + 0.6) / 3)
+    # The three candidates are one face with one mean: NMS keeps one, the earliest view's box on a tie.
+    assert kept[0].box == face[0].box
+    # A face missing from a view counts 0 there.
+    assert consensus([[face[0]], [face[1]], []], threshold=0.55) == ()
+    assert consensus([], threshold=0.5) == ()
+
+
+def test_unknown_extra_view_is_refused(model_file: Path) -> None:
+    with pytest.raises(ValueError, match="extra_views"):
+        YuNetDetector(model_file, score_threshold=0.5, extra_views=("sideways",))  # type: ignore[arg-type]
