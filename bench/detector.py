@@ -530,6 +530,13 @@ def found(frame: HardFrame, views: Sequence[str], primary: float, fallback: floa
     return bool(on_face([f.box for f in faces], frame.face).any())
 
 
+def _off_head(frame: HardFrame, views: Sequence[str], policy: tuple[float, float]) -> bool:
+    """A face frame whose returned detections include one off the labelled head."""
+    assert frame.face is not None
+    faces = returned(frame, views, *policy)
+    return bool((~on_face([f.box for f in faces], frame.face)).any())
+
+
 def _share(frames: Sequence[HardFrame], views: Sequence[str], policy: tuple[float, float]) -> tuple[int, int]:
     return sum(found(f, views, *policy) for f in frames), len(frames)
 
@@ -593,7 +600,12 @@ def hard_tables(frames: Sequence[HardFrame], after: Sequence[str], policy: tuple
         cells += [cell([f for f in cond if abs(f.tilt) == 90]), cell(cond)]
         lines.append(f"| {condition} | " + " | ".join(cells) + " |")
     missed = [len(s2) - _share(s2, v, policy)[0] for v in ((), after)]
-    lines += [f"| **frames missed (of {len(s2)})** | {missed[0]} → {missed[1]} |", ""]
+    off = [sum(_off_head(f, v, policy) for f in s2) for v in ((), after)]
+    lines += [
+        f"| **frames missed (of {len(s2)})** | {missed[0]} → {missed[1]} |",
+        f"| **frames with a detection off the head** | {off[0]} → {off[1]} |",
+        "",
+    ]
     lfw = [f for f in frames if f.dataset == "lfw"]
     free = [f for f in frames if f.dataset == "free"]
     n_lfw = sum(1 for f in lfw if f.condition == "clean")
