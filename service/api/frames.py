@@ -179,6 +179,9 @@ class FrameBody(Generic[F]):
         self.fields = fields
         self.images = dict(images or {})
         self.openapi = self._openapi()
+        # Array fields: a multipart form sends an array as one part per item (OpenAPI's encoding).
+        properties = self.openapi["requestBody"]["content"]["multipart/form-data"]["schema"]["properties"]
+        self._list_fields = frozenset(n for n, s in properties.items() if s.get("type") == "array")
 
     def _openapi(self) -> dict[str, Any]:
         schema = self.fields.model_json_schema(schema_generator=_RequestSchema)
@@ -229,6 +232,7 @@ class FrameBody(Generic[F]):
             form = await request.form(max_files=4, max_fields=32, max_part_size=max_bytes)
         except Exception as exc:  # starlette raises its own MultiPartException / HTTPException variants
             raise InvalidImage(f"the multipart body could not be parsed: {exc}") from exc
+        _refuse_repeated(form, lists=self._list_fields)
         upload = form.get("image")
         if not isinstance(upload, UploadFile):
             raise Unprocessable(
@@ -251,7 +255,11 @@ class FrameBody(Generic[F]):
 
     def _json(self, raw: bytes) -> Frame[F]:
         try:
-            payload = json.loads(raw)
+            payload = json.loads(raw, object_pairs_hook=_unique_keys)
+        except _RepeatedKey as exc:
+            raise Unprocessable(
+                f"each field may be given once; repeated: {exc.name!r}", detail={"repeated": [exc.name]}
+            ) from None
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise Unprocessable("the body is not valid JSON") from exc
         except RecursionError as exc:  # nesting deeper than the interpreter's stack, ~1000 levels
@@ -287,8 +295,35 @@ class FrameBody(Generic[F]):
             raise Unprocessable(message, detail={"errors": details}) from exc
 
 
+def _refuse_repeated(form: FormData, *, lists: frozenset[str]) -> None:
+    # A field (or file) given twice would otherwise be read as one of them, silently: the server would
+    # act on a value the client may not have meant. Only an array field takes one part per item.
+    repeated = sorted(name for name in set(form.keys()) if name not in lists and len(form.getlist(name)) > 1)
+    if repeated:
+        names = ", ".join(repr(n) for n in repeated[:4])
+        raise Unprocessable(
+            f"each field may be given once; repeated: {names}", detail={"repeated": repeated[:16]}
+        )
+
+
+class _RepeatedKey(ValueError):
+    def __init__(self, name: str) -> None:
+        super().__init__(name)
+        self.name = name
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    # json.loads keeps the last of repeated keys; like a repeated form field, that is refused instead.
+    out: dict[str, Any] = {}
+    for name, value in pairs:
+        if name in out:
+            raise _RepeatedKey(name[:64])
+        out[name] = value
+    return out
+
+
 def _form_fields(form: FormData) -> dict[str, Any]:
-    # A field given twice (a form's array) arrives as a list; files under other names are not fields.
+    # An array field given as one part per item arrives as a list; files under other names are not fields.
     out: dict[str, Any] = {}
     for name in form:
         values = [v for v in form.getlist(name) if isinstance(v, str)]

@@ -189,6 +189,27 @@ def test_moved_deg_at_the_limit_twice_keeps_the_session_usable(api: TestClient) 
     assert api.get(f"/v1/sessions/{sid}").status_code == 200
 
 
+def test_a_repeated_field_is_422_on_every_frame_route(app: FastAPI, api: TestClient) -> None:
+    # Issue 20 #12: /v1/verify with `image` twice used the last one. Every route with a frame body, from the
+    # document, gets a repeated image, and a repeated scalar field where it has one.
+    document = app.openapi()
+    routes = [
+        path.replace("{person_id}", "someone")
+        for path, item in document["paths"].items()
+        if "multipart/form-data" in item.get("post", {}).get("requestBody", {}).get("content", {})
+    ]
+    assert len(routes) == 5
+    image = ("f.jpg", FACE, "image/jpeg")
+    for path in routes:
+        for parts in (
+            [("image", image), ("image", image)],
+            [("image", image), ("k", (None, b"1")), ("k", (None, b"1"))],
+        ):
+            response = api.post(path, files=parts)
+            assert response.status_code == 422, (path, response.text)
+            assert response.json()["error"]["detail"]["repeated"] == [parts[-1][0]]
+
+
 def test_frame_json_nested_past_the_parser_is_422(api: TestClient) -> None:
     body = '{"image_base64": "AA==", "x": ' + "[" * 100_000 + "]" * 100_000 + "}"
     response = api.post("/v1/next-move", content=body, headers={"content-type": "application/json"})

@@ -164,6 +164,35 @@ def test_a_list_field_repeated_in_a_form_is_one_list(api: TestClient) -> None:
     assert response.json()["fields"]["angles"] == [-15.0, 15.0]
 
 
+REPEATED = {
+    "image": [("image", ("g.jpg", IMAGE, "image/jpeg"))],
+    "further-image": [("second", ("s.jpg", b"1", "image/jpeg")), ("second", ("t.jpg", b"2", "image/jpeg"))],
+    "number": [("number", (None, b"1")), ("number", (None, b"2"))],
+    "same-value": [("name", (None, b"a")), ("name", (None, b"a"))],
+    "flag": [("flag", (None, b"true")), ("flag", (None, b"false"))],
+}
+
+
+@pytest.mark.parametrize("parts", REPEATED.values(), ids=list(REPEATED))
+def test_a_repeated_form_field_or_file_is_422_naming_it(api: TestClient, parts: list[Any]) -> None:
+    # Issue 20 #12: the last of two images (or of two values) was used silently.
+    files = [("image", ("f.jpg", IMAGE, "image/jpeg")), *parts]
+    response = api.post("/frame", files=files)
+    assert response.status_code == 422, response.text
+    error = response.json()["error"]
+    name = parts[-1][0]
+    assert error["code"] == "unprocessable" and error["detail"] == {"repeated": [name]}
+    assert repr(name) in error["message"]
+
+
+def test_a_repeated_json_key_is_422_naming_it(api: TestClient) -> None:
+    for raw in (', "number": 1, "number": 2', ', "image_base64": "AAAA"'):
+        response = _json(api, raw)
+        assert response.status_code == 422, response.text
+        assert response.json()["error"]["code"] == "unprocessable"
+        assert len(response.json()["error"]["detail"]["repeated"]) == 1
+
+
 def test_body_shapes_keep_their_codes(api: TestClient) -> None:
     def code(response: Any) -> tuple[int, str]:
         return response.status_code, response.json()["error"]["code"]
