@@ -13,6 +13,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match, Mount
 
 from common.errors import RateLimited, RequestInvalid, ServiceError
 
@@ -20,6 +21,8 @@ __all__ = ["error_body", "error_response", "install_error_handlers", "validation
 
 
 _HTTP_CODES = {401: "unauthorized", 403: "forbidden", 404: "not_found", 405: "method_not_allowed"}
+#: The methods a route of this service may serve (HEAD follows GET; OPTIONS is never served).
+_METHODS = ("DELETE", "GET", "PATCH", "POST", "PUT")
 
 
 def _request_id(request: Request) -> str:
@@ -108,9 +111,28 @@ async def _http_error(request: Request, exc: Exception) -> JSONResponse:
         # "unprocessable", and one mistake should get one answer everywhere.
         return error_response(request, status=422, code="unprocessable", message="the body is not valid JSON")
     code = _HTTP_CODES.get(exc.status_code, f"http_{exc.status_code}")
+    headers = dict(exc.headers or {})
+    if exc.status_code == 405:
+        headers["Allow"] = _allowed_methods(request) or headers.get("Allow", "")
     return error_response(
-        request, status=exc.status_code, code=code, message=str(exc.detail), headers=dict(exc.headers or {})
+        request, status=exc.status_code, code=code, message=str(exc.detail), headers=headers
     )
+
+
+def _allowed_methods(request: Request) -> str:
+    """Every method some route serves at this path. Starlette's 405 names only the first route that
+    matched the path (``PUT /v1/persons`` said ``Allow: POST``, though GET is served there too), so each
+    method is tried against the app's routes (included routers match through their own routes)."""
+    # A mount (static files) matches every method; it names its own (GET, HEAD).
+    routes = [route for route in request.app.router.routes if not isinstance(route, Mount)]
+    allowed = {
+        method
+        for method in _METHODS
+        if any(route.matches({**request.scope, "method": method})[0] is Match.FULL for route in routes)
+    }
+    if "GET" in allowed:
+        allowed.add("HEAD")  # answered for every GET route (service.api.middleware.RequestGuard)
+    return ", ".join(sorted(allowed))
 
 
 def install_error_handlers(app: FastAPI) -> None:

@@ -111,13 +111,18 @@ class RequestGuard:
         if scope["type"] != "http":
             await self._inner(scope, receive, send)
             return
+        method = scope["method"]
+        if method == "HEAD":
+            # HEAD is GET without the body (RFC 9110 §9.3.2), so every GET route answers it, with GET's
+            # status and headers (a load balancer's `HEAD /healthz` probe included); _Exchange drops the body.
+            scope = {**scope, "method": "GET"}
         state: MutableMapping[str, Any] = scope.setdefault("state", {})
         headers = _headers(scope)
         given = headers.get("x-request-id", "")
         request_id = given if _REQUEST_ID_RE.fullmatch(given) else uuid.uuid4().hex
         state["request_id"] = request_id
         state["key_id"] = None
-        exchange = _Exchange(send, request_id=request_id)
+        exchange = _Exchange(send, request_id=request_id, head=method == "HEAD")
         start = time.perf_counter()
         route = self._route(scope)
         try:
@@ -153,14 +158,12 @@ class RequestGuard:
         elapsed = time.perf_counter() - start
         # Route templates keep metric labels bounded (no ids from paths).
         template = route.route.path if route is not None else "unmatched"
-        self._metrics.observe_request(
-            route=template, method=scope["method"], status=exchange.status, seconds=elapsed
-        )
+        self._metrics.observe_request(route=template, method=method, status=exchange.status, seconds=elapsed)
         logger.info(
             "request",
             extra={
                 "request_id": request_id,
-                "method": scope["method"],
+                "method": method,
                 "route": template,
                 "status": exchange.status,
                 "latency_ms": round(elapsed * 1e3, 2),
@@ -249,9 +252,10 @@ def _counted(receive: Receive, limit: int, exchange: _Exchange) -> Receive:
 class _Exchange:
     """The response side of one request: status seen, headers added, the app silenced after a 413."""
 
-    def __init__(self, send: Send, *, request_id: str) -> None:
+    def __init__(self, send: Send, *, request_id: str, head: bool = False) -> None:
         self._send = send
         self._request_id = request_id
+        self._head = head
         self.status = 500
         self.started = False
         self.overflowed: int | None = None
@@ -269,6 +273,8 @@ class _Exchange:
                 # The server may not be able to reuse this connection; say so instead of dropping it.
                 headers.append((b"connection", b"close"))
             message = {**message, "headers": headers}
+        elif message["type"] == "http.response.body" and self._head:
+            message = {**message, "body": b""}  # Content-Length stays GET's, as HEAD requires
         await self._send(message)
 
     async def refuse(self, error: ServiceError) -> None:
@@ -290,4 +296,4 @@ class _Exchange:
         self.started = True
         self.status = status
         await self._send({"type": "http.response.start", "status": status, "headers": headers})
-        await self._send({"type": "http.response.body", "body": body})
+        await self._send({"type": "http.response.body", "body": b"" if self._head else body})

@@ -210,6 +210,31 @@ def test_a_repeated_field_is_422_on_every_frame_route(app: FastAPI, api: TestCli
             assert response.json()["error"]["detail"]["repeated"] == [parts[-1][0]]
 
 
+@pytest.mark.parametrize("path", ["/healthz", "/readyz", "/", "/docs", "/openapi.json", "/v1/persons"])
+def test_head_is_answered_as_get_without_a_body(api: TestClient, path: str) -> None:
+    # Issue 20 #10: HEAD gave 405 on /healthz, /readyz, / and /docs (a load balancer's probe).
+    got, head = api.get(path), api.head(path)
+    assert head.status_code == got.status_code == 200, head.text
+    assert head.content == b""
+    assert head.headers["content-type"] == got.headers["content-type"]
+    assert head.headers["content-length"] == str(len(got.content))
+
+
+def test_allow_lists_every_method_of_a_path_on_405_and_options(app: FastAPI, api: TestClient) -> None:
+    # Issue 20 #10: `PUT /v1/persons` answered `Allow: POST` though GET is served too.
+    document = app.openapi()
+    samples = {"person_id": "p1", "face_id": "f1", "session_id": "s1"}
+    for template, item in document["paths"].items():
+        path = template.format(**samples)
+        documented = {m.upper() for m in item}
+        expected = documented | ({"HEAD"} if "GET" in documented else set())
+        for method in sorted({"PUT", "PATCH", "DELETE", "OPTIONS", "POST", "GET"} - documented):
+            response = api.request(method, path)
+            assert response.status_code == 405, (method, path, response.text)
+            assert set(response.headers["allow"].split(", ")) == expected, (method, path)
+            assert response.json()["error"]["code"] == "method_not_allowed"
+
+
 def test_frame_json_nested_past_the_parser_is_422(api: TestClient) -> None:
     body = '{"image_base64": "AA==", "x": ' + "[" * 100_000 + "]" * 100_000 + "}"
     response = api.post("/v1/next-move", content=body, headers={"content-type": "application/json"})
