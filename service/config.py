@@ -17,7 +17,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from common.recognition import SFACE_L2_THRESHOLD
 from gallery.index_config import DEFAULT_APPROXIMATE_FROM, IndexConfig
-from service.active.config import DEFAULT_PITCH_THETA
+from service.active.config import DEFAULT_PITCH_THETA, MAX_STEP_DEG, MIN_STEP_DEG
 
 __all__ = ["Settings", "get_settings"]
 
@@ -80,11 +80,11 @@ class Settings(BaseSettings):
     unknown_below: float = Field(0.02, ge=0.0, le=1.0)
 
     # Active policy defaults (overridable per session).
-    theta_deg: float = Field(15.0, gt=0.0, le=90.0)
+    theta_deg: float = Field(15.0, ge=MIN_STEP_DEG, le=MAX_STEP_DEG)
     max_steps: int = Field(2, ge=0, le=8)
     threshold_t: float = Field(0.5, ge=0.0, le=1.0)
     # Pitch step of a session whose robot declares axes=yaw,pitch (chosen on Pointing'04 series 1).
-    pitch_theta_deg: float = Field(DEFAULT_PITCH_THETA, gt=0.0, le=90.0)
+    pitch_theta_deg: float = Field(DEFAULT_PITCH_THETA, ge=MIN_STEP_DEG, le=MAX_STEP_DEG)
     # Measured best on every protocol (README, `activeface eval`); "synthesis" is the paper's policy.
     policy: str = "pose-steps"
     session_ttl_s: float = Field(300.0, gt=0.0)  # a session idle this long expires (404 session_expired)

@@ -15,6 +15,8 @@ __all__ = [
     "DEFAULT_THRESHOLD_T",
     "FUSIONS",
     "MAX_MAX_STEPS",
+    "MAX_STEP_DEG",
+    "MIN_STEP_DEG",
     "SIDES",
     "STOPS",
     "Axes",
@@ -39,6 +41,10 @@ DEFAULT_MAX_STEPS = 2
 # Placeholder until the evaluation tunes it on held-out data; FRC is in [0, 1].
 DEFAULT_THRESHOLD_T = 0.5
 MAX_MAX_STEPS = 8
+#: Bounds of a step (θ, θp) in degrees. Below a degree a step is noise to the pose estimate and to any
+#: robot's odometry; a θ of 1e-308 made frontal-jump's yaw/θ overflow and a θp of 5e-324 made θp/2 zero.
+MIN_STEP_DEG = 1.0
+MAX_STEP_DEG = 90.0
 # Chosen on Pointing'04 series 1 (docs/results/two-axis.md §1): the estimated pitch is compressed (at
 # tilt +60 it reads +11 on average, at -60 -35), so the pitch dead zone θp/2 must be much smaller than
 # yaw's. The smallest θp that left the tilt-±30 protocols (e)/(f) unchanged (θp = 5 started moving
@@ -51,7 +57,7 @@ class PolicyConfig:
     """Settings of an active policy. Defaults reproduce the paper's "synthesis" policy.
 
     Parameters:
-        theta: step θ in degrees of observed yaw, 0 < θ ≤ 90.
+        theta: step θ in degrees of observed yaw, 1 ≤ θ ≤ 90 (:data:`MIN_STEP_DEG`, :data:`MAX_STEP_DEG`).
         max_steps: N, the most moves a session may make, 0..8 (0 = never move).
         threshold_t: t, stop once the real frame's FRC exceeds it, in [0, 1].
         fusion: how evidence from the visited real views is combined per identity:
@@ -83,7 +89,7 @@ class PolicyConfig:
         evidence_weight, prior: the ``evidence`` fusion's α and π (from the calibration model).
         axes: ``"yaw"`` (the robot only circles the person) or ``"yaw,pitch"`` (its camera can also
             move up/down). Only ``pose-steps`` uses pitch; the other policies ignore it.
-        pitch_theta: the pitch step θp in degrees of observed pitch, 0 < θp ≤ 90; a face whose
+        pitch_theta: the pitch step θp in degrees of observed pitch, 1 ≤ θp ≤ 90; a face whose
             |pitch| < θp/2 counts as frontal in pitch.
 
     Usage::
@@ -112,10 +118,7 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         # bool is an int subclass; refuse it where a count is meant, it is always a caller mistake.
-        if isinstance(self.theta, bool) or not isinstance(self.theta, int | float):
-            raise ValueError(f"theta must be a number of degrees, got {self.theta!r}")
-        if not (math.isfinite(self.theta) and 0 < self.theta <= 90):
-            raise ValueError(f"theta must be in (0, 90] degrees, got {self.theta!r}")
+        _check_step("theta", self.theta)
         _check_int("max_steps", self.max_steps, 0, MAX_MAX_STEPS)
         if isinstance(self.threshold_t, bool) or not isinstance(self.threshold_t, int | float):
             raise ValueError(f"threshold_t must be a number in [0, 1], got {self.threshold_t!r}")
@@ -149,10 +152,7 @@ class PolicyConfig:
             raise ValueError(f"prior must be below 1, got {self.prior!r}")
         if self.axes not in AXES:
             raise ValueError(f"axes must be one of {', '.join(AXES)}; got {self.axes!r}")
-        if isinstance(self.pitch_theta, bool) or not isinstance(self.pitch_theta, int | float):
-            raise ValueError(f"pitch_theta must be a number of degrees, got {self.pitch_theta!r}")
-        if not (math.isfinite(self.pitch_theta) and 0 < self.pitch_theta <= 90):
-            raise ValueError(f"pitch_theta must be in (0, 90] degrees, got {self.pitch_theta!r}")
+        _check_step("pitch_theta", self.pitch_theta)
         object.__setattr__(self, "theta", float(self.theta))
         object.__setattr__(self, "pitch_theta", float(self.pitch_theta))
         object.__setattr__(self, "threshold_t", float(self.threshold_t))
@@ -189,3 +189,10 @@ def _check_int(name: str, value: object, low: int, high: int) -> None:
         raise ValueError(f"{name} must be an integer, got {value!r}")
     if not low <= value <= high:
         raise ValueError(f"{name} must be in {low}..{high}, got {value!r}")
+
+
+def _check_step(name: str, value: object) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{name} must be a number of degrees, got {value!r}")
+    if not (math.isfinite(value) and MIN_STEP_DEG <= value <= MAX_STEP_DEG):
+        raise ValueError(f"{name} must be in [{MIN_STEP_DEG:g}, {MAX_STEP_DEG:g}] degrees, got {value!r}")

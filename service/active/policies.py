@@ -70,6 +70,7 @@ __all__ = [
     "FrontalJumpPolicy",
     "LearnedPolicy",
     "Policy",
+    "PolicyName",
     "PoseStepsPolicy",
     "RandomPolicy",
     "StaticPolicy",
@@ -498,7 +499,8 @@ class FrontalJumpPolicy(Policy):
             return self._finish(state, obs, Reason.MAX_STEPS)
         if obs.yaw is None:
             return self._finish(state, obs, Reason.NO_POSE)
-        multiples = min(math.floor(abs(obs.yaw) / cfg.theta + 0.5), cfg.max_steps)
+        # Capped before the floor: a yaw/θ beyond float range must not reach math.floor (OverflowError).
+        multiples = math.floor(min(abs(obs.yaw) / cfg.theta + 0.5, cfg.max_steps))
         if multiples == 0:
             return self._finish(state, obs, Reason.NEAR_FRONTAL)
         delta = -math.copysign(multiples * cfg.theta, obs.yaw)
@@ -546,7 +548,8 @@ class PoseStepsPolicy(Policy):
 
 def _excess(angle: float | None, theta: float) -> float:
     """How far ``angle`` is from frontal in units of its dead zone θ/2 (0 when unknown)."""
-    return 0.0 if angle is None else abs(angle) / (theta / 2)
+    # 2|angle|/θ, not |angle|/(θ/2): halving a subnormal θ gives 0 (PolicyConfig keeps θ ≥ 1° anyway).
+    return 0.0 if angle is None else 2 * abs(angle) / theta
 
 
 class LearnedPolicy(Policy):
@@ -645,6 +648,19 @@ class StaticSyntheticPolicy(_SyntheticAnswer):
         theta = self._config.theta
         return tuple(s * k * theta for k in range(1, self._config.synth_views + 1) for s in (-1, 1))
 
+
+#: Every registered policy's name (tests/service/active keeps it equal to :data:`POLICIES`), so a request
+#: schema can list them as an enum.
+PolicyName = Literal[
+    "synthesis",
+    "static",
+    "random",
+    "frontal-jump",
+    "pose-steps",
+    "synthetic-frontal",
+    "static+synthetic",
+    "learned",
+]
 
 POLICIES: Mapping[str, type[Policy]] = MappingProxyType(
     {

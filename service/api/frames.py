@@ -42,6 +42,7 @@ from service.api.errors import validation_details
 __all__ = [
     "MAX_ANGLE_DEG",
     "Angle",
+    "FormList",
     "Frame",
     "FrameBody",
     "FrameFields",
@@ -87,8 +88,10 @@ Angle = Annotated[Number, Field(ge=-MAX_ANGLE_DEG, le=MAX_ANGLE_DEG)]
 #: A short text (every text field is an id or a name from a small set): no NUL; pydantic itself refuses
 #: a lone surrogate (not UTF-8) as ``string_unicode``.
 Text = Annotated[str, Field(max_length=256), AfterValidator(_no_nul)]
+#: How a list field is read: a JSON array, or a comma-separated string (``Annotated[list[X], FormList]``).
+FormList = BeforeValidator(_items)
 #: 1 to 16 angles: a JSON array, or a comma-separated string.
-NumberList = Annotated[list[Angle], BeforeValidator(_items), Field(min_length=1, max_length=16)]
+NumberList = Annotated[list[Angle], FormList, Field(min_length=1, max_length=16)]
 
 
 class FrameFields(BaseModel):
@@ -172,12 +175,21 @@ class FrameBody(Generic[F]):
             frame.data, frame.fields.k
 
     ``images`` names further optional images (multipart file ``name`` or JSON ``<name>_base64``) with
-    their descriptions, e.g. ``{"image2": "The reference image."}``.
+    their descriptions, e.g. ``{"image2": "The reference image."}``. ``exactly_one`` names fields or
+    further images of which a request must give exactly one (documented as the schema's ``oneOf``).
+    A rule over several fields of the model itself is documented by the model's ``json_schema_extra``.
     """
 
-    def __init__(self, fields: type[F], *, images: Mapping[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        fields: type[F],
+        *,
+        images: Mapping[str, str] | None = None,
+        exactly_one: tuple[str, ...] = (),
+    ) -> None:
         self.fields = fields
         self.images = dict(images or {})
+        self.exactly_one = exactly_one
         self.openapi = self._openapi()
         # Array fields: a multipart form sends an array as one part per item (OpenAPI's encoding).
         properties = self.openapi["requestBody"]["content"]["multipart/form-data"]["schema"]["properties"]
@@ -185,30 +197,50 @@ class FrameBody(Generic[F]):
 
     def _openapi(self) -> dict[str, Any]:
         schema = self.fields.model_json_schema(schema_generator=_RequestSchema)
-        properties: dict[str, Any] = schema.get("properties", {})
-        required: list[str] = schema.get("required", [])
+        properties: dict[str, Any] = schema.pop("properties", {})
+        required: list[str] = schema.pop("required", [])
+        # What is left beyond the object itself: the model's rules over several fields (allOf, ...).
+        rules = {k: v for k, v in schema.items() if k not in ("type", "title", "description")}
 
         def body(encoded: dict[str, Any], suffix: str) -> dict[str, Any]:
             # "image" + suffix is the frame; the further images follow, then the model's fields.
             extra = {f"{name}{suffix}": {**encoded, "description": d} for name, d in self.images.items()}
+            one_of = [{"required": [self._name(n, suffix)]} for n in self.exactly_one]
             return {
                 "schema": {
                     "type": "object",
                     "required": [f"image{suffix}", *required],
                     "properties": {f"image{suffix}": encoded, **extra, **properties},
+                    **rules,
+                    **({"oneOf": one_of} if one_of else {}),
                 }
             }
 
-        binary = {"type": "string", "format": "binary"}
+        # An empty image is refused (400 invalid_image): at least one byte, in either encoding.
+        binary = {"type": "string", "format": "binary", "minLength": 1}
         return {
             "requestBody": {
                 "required": True,
                 "content": {
                     "multipart/form-data": body(binary, ""),
-                    "application/json": body({"type": "string", "format": "byte"}, "_base64"),
+                    "application/json": body({"type": "string", "format": "byte", "minLength": 1}, "_base64"),
                 },
             }
         }
+
+    def _name(self, name: str, suffix: str) -> str:
+        return f"{name}{suffix}" if name in self.images else name
+
+    def _frame(self, data: bytes, media_type: str | None, fields: F, images: dict[str, Upload]) -> Frame[F]:
+        if self.exactly_one:
+            given = {
+                n: (n in images if n in self.images else getattr(fields, n) is not None)
+                for n in self.exactly_one
+            }
+            if sum(given.values()) != 1:
+                names = " or ".join(repr(n) for n in self.exactly_one)
+                raise Unprocessable(f"give exactly one of {names}", detail=given)
+        return Frame(data=data, media_type=media_type, fields=fields, images=images)
 
     async def __call__(self, request: Request, core: CoreDep) -> Frame[F]:
         """Parse the request body; raises 4xx service errors for every malformed shape.
@@ -246,11 +278,8 @@ class FrameBody(Generic[F]):
             if not isinstance(other, UploadFile):
                 raise Unprocessable(f"multipart field {name!r} must be a file")
             images[name] = Upload(await other.read(max_bytes + 1), other.content_type)
-        return Frame(
-            data=await upload.read(max_bytes + 1),
-            media_type=upload.content_type,
-            fields=self._validate(_form_fields(form)),
-            images=images,
+        return self._frame(
+            await upload.read(max_bytes + 1), upload.content_type, self._validate(_form_fields(form)), images
         )
 
     def _json(self, raw: bytes) -> Frame[F]:
@@ -274,11 +303,8 @@ class FrameBody(Generic[F]):
             if not isinstance(encoded, str) or not encoded:
                 raise Unprocessable(f"field '{name}_base64' must be a non-empty string")
             images[name] = Upload(_base64(encoded, f"{name}_base64"), None)
-        return Frame(
-            data=_base64(payload["image_base64"], "image_base64"),
-            media_type=None,
-            fields=self._validate(payload),
-            images=images,
+        return self._frame(
+            _base64(payload["image_base64"], "image_base64"), None, self._validate(payload), images
         )
 
     def _validate(self, values: Mapping[str, Any]) -> F:

@@ -5,11 +5,23 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
-from service.active import Action, Reason
-from service.api.frames import Angle, FrameFields, Integer, Number, NumberList, Text
+from service.active import (
+    MAX_MAX_STEPS,
+    MAX_STEP_DEG,
+    MIN_STEP_DEG,
+    Action,
+    Axes,
+    Fusion,
+    PolicyName,
+    Reason,
+    Side,
+    Stop,
+)
+from service.api.frames import Angle, FormList, FrameFields, Integer, Number, Text
 from service.recognition import DEFAULT_CANDIDATES, MAX_CANDIDATES
+from service.synthesize import MAX_ABS_DELTA
 
 __all__ = [
     "CandidatePublic",
@@ -62,15 +74,25 @@ class RecognizeFields(FrameFields):
 
 
 class VerifyFields(FrameFields):
-    person_id: Text | None = Field(None, description="Compare with this enrolled person's samples instead.")
+    person_id: Text | None = Field(
+        None, min_length=1, description="Compare with this enrolled person's samples instead."
+    )
 
 
 def _lower(value: Any) -> Any:
     return value.lower() if isinstance(value, str) else value
 
 
+#: 1 to 16 yaw changes to render; the synthesizer turns a head at most a quarter turn either way.
+YawDeltas = Annotated[
+    list[Annotated[Number, Field(ge=-MAX_ABS_DELTA, le=MAX_ABS_DELTA)]],
+    FormList,
+    Field(min_length=1, max_length=16),
+]
+
+
 class SynthesizeFields(FrameFields):
-    yaw_deltas: NumberList | None = Field(
+    yaw_deltas: YawDeltas | None = Field(
         None, description="Yaw changes (degrees): a JSON array, or in a form `-15,15`; default [-θ, +θ]."
     )
     face_index: Integer = Field(0, ge=0, description="Which face (largest first).")
@@ -81,7 +103,54 @@ class SynthesizeFields(FrameFields):
     ] = Field("png", description="Encoding of the returned images.")
 
 
+#: A step θ or θp in degrees (service.active.MIN_STEP_DEG .. MAX_STEP_DEG, as PolicyConfig checks).
+Step = Annotated[Number, Field(ge=MIN_STEP_DEG, le=MAX_STEP_DEG)]
+#: A share in [0, 1] (an FRC or a confidence).
+Share = Annotated[Number, Field(ge=0, le=1)]
+
+
+def _canonical_axes(value: Any) -> Any:
+    # "pitch,yaw" and "yaw, pitch" mean "yaw,pitch"; anything else is left for the enum to refuse.
+    if not isinstance(value, str):
+        return value
+    names = {a.strip() for a in value.split(",") if a.strip()}
+    return "yaw,pitch" if names == {"yaw", "pitch"} else ",".join(sorted(names)) or value
+
+
+#: The fields only a session's first frame may carry (its policy and options); refused with session_id.
+FIRST_FRAME_ONLY = (
+    "policy",
+    "theta_deg",
+    "max_steps",
+    "threshold_t",
+    "fusion",
+    "side",
+    "stop",
+    "unknown_below",
+    "axes",
+    "pitch_theta_deg",
+)
+#: The observed-move reports, which moved=false requires to be 0 or absent.
+_MOVE_REPORTS = ("moved_deg", "moved_pitch_deg")
+
+
 class NextMoveFields(FrameFields):
+    # The two rules over several fields (_rules below), in the document's terms.
+    model_config = ConfigDict(
+        json_schema_extra={
+            "allOf": [
+                {
+                    "if": {"required": ["session_id"]},
+                    "then": {"not": {"anyOf": [{"required": [name]} for name in FIRST_FRAME_ONLY]}},
+                },
+                {
+                    "if": {"required": ["moved"], "properties": {"moved": {"const": False}}},
+                    "then": {"properties": {name: {"const": 0} for name in _MOVE_REPORTS}},
+                },
+            ]
+        }
+    )
+
     session_id: Text | None = Field(None, description="Omit on the first frame: a session is started.")
     seq: Integer | None = Field(
         None,
@@ -97,46 +166,47 @@ class NextMoveFields(FrameFields):
     moved: bool = Field(
         True,
         description="false when the robot could not make the asked move (one axis per answer: the yaw or "
-        "the pitch move asked).",
+        "the pitch move asked); moved_deg and moved_pitch_deg must then be 0 or absent.",
     )
-    theta_deg: Number | None = Field(None, description="First frame only: step θ in degrees.")
-    max_steps: Integer | None = Field(None, description="First frame only: at most this many moves.")
-    threshold_t: Number | None = Field(None, description="First frame only: FRC that ends the session.")
-    policy: Text | None = Field(None, description="First frame only: policy name (default from settings).")
-    fusion: Text | None = Field(None, description="First frame only: max | mean_distance | sum_similarity.")
-    side: Text | None = Field(None, description="First frame only: synthesis | pose | combined.")
-    stop: Text | None = Field(
+    theta_deg: Step | None = Field(None, description="First frame only: step θ in degrees.")
+    max_steps: Integer | None = Field(
+        None, ge=0, le=MAX_MAX_STEPS, description="First frame only: at most this many moves."
+    )
+    threshold_t: Share | None = Field(None, description="First frame only: FRC that ends the session.")
+    policy: PolicyName | None = Field(None, description="First frame only: policy (default from settings).")
+    fusion: Fusion | None = Field(
+        None, description="First frame only: how the real views' evidence is pooled."
+    )
+    side: Side | None = Field(None, description="First frame only: how `synthesis` picks its first side.")
+    stop: Stop | None = Field(
         None, description="First frame only: settled (stop once named or confidently unknown) | paper."
     )
-    unknown_below: Number | None = Field(
-        None, description="First frame only: stop as unknown once the best confidence is below this (0..1)."
+    unknown_below: Share | None = Field(
+        None, description="First frame only: stop as unknown once the best confidence is below this."
     )
-    axes: Text | None = Field(
+    axes: Annotated[Axes, BeforeValidator(_canonical_axes)] | None = Field(
         None,
         description="First frame only: the axes the robot can move: yaw (default: it circles the person) | "
         "yaw,pitch (its camera can also go up/down).",
     )
-    pitch_theta_deg: Number | None = Field(
-        None, gt=0, le=90, description="First frame only: pitch step θp in degrees (axes=yaw,pitch)."
+    pitch_theta_deg: Step | None = Field(
+        None, description="First frame only: pitch step θp in degrees (axes=yaw,pitch)."
     )
     moved_pitch_deg: Angle | None = Field(
         None, description="Observed-pitch change actually made since the last frame (pose.pitch sign)."
     )
     k: Candidates = DEFAULT_CANDIDATES
 
-    @field_validator("axes")
-    @classmethod
-    def _canonical_axes(cls, value: str | None) -> str | None:
-        # "pitch,yaw" and "yaw, pitch" mean the same; anything else is left for PolicyConfig to refuse.
-        if value is None:
-            return None
-        names = {a.strip() for a in value.split(",") if a.strip()}
-        return "yaw,pitch" if names == {"yaw", "pitch"} else ",".join(sorted(names)) or value
-
     @model_validator(mode="after")
-    def _stayed(self) -> NextMoveFields:
+    def _rules(self) -> NextMoveFields:
+        # Options belong to the session (fixed by its first frame): a later frame cannot change them.
+        given = [name for name in FIRST_FRAME_ONLY if getattr(self, name) is not None]
+        if self.session_id is not None and given:
+            raise ValueError(
+                f"policy settings can only be given on a session's first frame (got {', '.join(given)})"
+            )
         # One axis per answer: moved=false refers to whichever move was asked, so both reports must be 0.
-        for name in ("moved_deg", "moved_pitch_deg"):
+        for name in _MOVE_REPORTS:
             if not self.moved and getattr(self, name) not in (None, 0.0):
                 raise ValueError(
                     f"moved=false means the robot stayed where it was; {name} must then be 0 or absent"

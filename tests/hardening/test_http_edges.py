@@ -166,6 +166,36 @@ def test_next_move_numbers_out_of_range_are_422(api: TestClient, fields: dict[st
     assert response.json()["error"]["code"] == "unprocessable"
 
 
+TINY_ANGLES = {
+    # Issue 20 #6: ZeroDivisionError in pose-steps' _excess, OverflowError in frontal-jump's floor, and a
+    # 200 asking the robot to move 1e-300 degrees.
+    "pitch-step-subnormal": {"axes": "yaw,pitch", "pitch_theta_deg": 5e-324},
+    "frontal-jump-tiny-step": {"policy": "frontal-jump", "theta_deg": 1e-308},
+    "step-1e-300": {"theta_deg": 1e-300},
+    "step-below-a-degree": {"theta_deg": 0.99},
+    "pitch-step-below-a-degree": {"axes": "yaw,pitch", "pitch_theta_deg": 0.5},
+}
+
+
+@pytest.mark.parametrize("fields", TINY_ANGLES.values(), ids=list(TINY_ANGLES))
+def test_a_step_below_a_degree_is_422_naming_the_field(api: TestClient, fields: dict[str, Any]) -> None:
+    for response in (
+        api.post("/v1/next-move", json=_frame_json(**fields)),
+        api.post("/v1/next-move", files={"image": ("f.jpg", FACE, "image/jpeg")}, data=fields),
+    ):
+        assert response.status_code == 422, response.text
+        error = response.json()["error"]
+        assert error["code"] == "unprocessable" and "greater than or equal to 1" in error["message"]
+
+
+def test_a_step_of_one_degree_is_served_by_every_policy_on_both_axes(api: TestClient) -> None:
+    for policy in ("frontal-jump", "pose-steps", "synthesis"):
+        fields = {"policy": policy, "axes": "yaw,pitch", "theta_deg": 1, "pitch_theta_deg": 1, "max_steps": 8}
+        response = api.post("/v1/next-move", json=_frame_json(**fields))
+        assert response.status_code == 200, response.text
+        assert float(response.json()["yaw_change_deg"]).is_integer()  # whole steps of 1°
+
+
 @pytest.mark.parametrize(
     "fields",
     [{"yaw_deltas": [HUGE]}, {"yaw_deltas": [1e308]}, {"face_index": HUGE}],

@@ -7,7 +7,6 @@ from typing import Annotated
 from fastapi import APIRouter, Depends
 from starlette.concurrency import run_in_threadpool
 
-from common.errors import Unprocessable
 from service.api.deps import CoreDep
 from service.api.frames import Frame, FrameBody
 from service.api.presenters import verify_public
@@ -18,7 +17,11 @@ from service.verification import verify
 
 router = APIRouter(prefix="/v1", tags=["recognition"], dependencies=[Depends(require_role(Role.robot))])
 
-_BODY = FrameBody(VerifyFields, images={"image2": "The reference image (or give person_id)."})
+_BODY = FrameBody(
+    VerifyFields,
+    images={"image2": "The reference image (or give person_id)."},
+    exactly_one=("image2", "person_id"),
+)
 
 
 @router.post(
@@ -31,13 +34,8 @@ async def verify_faces(
     **or** `person_id`. The largest face of each image is used; against a person, the nearest of its
     enrolled samples. `same_person` applies the calibrated confidence at the same operating point as
     `/v1/recognize`, so the two agree."""
-    second = frame.images.get("image2")
+    second = frame.images.get("image2")  # exactly one of the two (FrameBody checks)
     person_id = frame.fields.person_id
-    if (second is None) == (person_id is None):
-        raise Unprocessable(
-            "give exactly one reference: a second image ('image2') or 'person_id'",
-            detail={"image2": second is not None, "person_id": person_id is not None},
-        )
     result = await run_in_threadpool(
         verify,
         core,

@@ -10,6 +10,7 @@ import pytest
 
 import service.active as active
 from service.active import (
+    MIN_STEP_DEG,
     POLICIES,
     Decision,
     PolicyConfig,
@@ -84,6 +85,11 @@ class TestConfig:
             ({"theta": 91}, "theta"),
             ({"theta": math.nan}, "theta"),
             ({"theta": True}, "theta"),
+            # Issue 20 #6: a step below a degree (1e-308 overflowed frontal-jump, 5e-324 halved to 0).
+            ({"theta": 0.999}, "theta"),
+            ({"theta": 1e-308}, "theta"),
+            ({"pitch_theta": 5e-324}, "pitch_theta"),
+            ({"pitch_theta": 0.5}, "pitch_theta"),
             ({"max_steps": -1}, "max_steps"),
             ({"max_steps": 9}, "max_steps"),
             ({"max_steps": 2.0}, "max_steps"),
@@ -104,7 +110,7 @@ class TestConfig:
 
     def test_limits_are_accepted(self) -> None:
         PolicyConfig(theta=90, max_steps=8, threshold_t=1)
-        PolicyConfig(theta=0.5, max_steps=0, threshold_t=0)
+        PolicyConfig(theta=MIN_STEP_DEG, pitch_theta=MIN_STEP_DEG, max_steps=0, threshold_t=0)
 
     def test_round_trip_and_unknown_keys(self) -> None:
         config = PolicyConfig(theta=10, max_steps=4, fusion="mean_distance", side="combined", seed=3)

@@ -16,7 +16,19 @@ from fastapi import Depends, FastAPI
 from fastapi.testclient import TestClient
 from pydantic import Field
 
-from service.active import Action, Reason
+from service.active import (
+    MAX_MAX_STEPS,
+    MAX_STEP_DEG,
+    MIN_STEP_DEG,
+    POLICIES,
+    Action,
+    Axes,
+    Fusion,
+    PolicyName,
+    Reason,
+    Side,
+    Stop,
+)
 from service.api.deps import get_core
 from service.api.errors import install_error_handlers
 from service.api.frames import (
@@ -31,6 +43,7 @@ from service.api.frames import (
     Text,
 )
 from service.api.schemas import (
+    FIRST_FRAME_ONLY,
     EnrollFields,
     NextMoveFields,
     RecognizeFields,
@@ -39,6 +52,7 @@ from service.api.schemas import (
 )
 from service.app import create_app
 from service.config import Settings
+from service.synthesize import MAX_ABS_DELTA
 
 IMAGE = b"\xff\xd8not-decoded-here\xff\xd9"
 
@@ -261,7 +275,8 @@ def test_each_frame_body_is_its_model_plus_the_images(
     fields = list(model.model_fields)
     assert list(multipart) == ["image", *images, *fields]
     assert list(as_json) == ["image_base64", *(f"{i}_base64" for i in images), *fields]
-    assert multipart["image"] == {"type": "string", "format": "binary"}
+    assert multipart["image"] == {"type": "string", "format": "binary", "minLength": 1}
+    assert as_json["image_base64"] == {"type": "string", "format": "byte", "minLength": 1}
     for name, field in model.model_fields.items():
         assert multipart[name] == as_json[name]
         assert multipart[name].get("description") == field.description
@@ -274,6 +289,56 @@ def test_bounds_in_the_document_are_the_models(document: dict[str, Any]) -> None
     assert (fields["moved_deg"]["minimum"], fields["moved_deg"]["maximum"]) == (-MAX_ANGLE_DEG, MAX_ANGLE_DEG)
     assert (fields["seq"]["minimum"], fields["seq"]["maximum"]) == (1, 2**31)
     assert fields["moved"]["default"] is True
+    # Issue 20 #6, issue 26: the bounds PolicyConfig enforces are the schema's (none learned from a 422).
+    for name in ("theta_deg", "pitch_theta_deg"):
+        assert (fields[name]["minimum"], fields[name]["maximum"]) == (MIN_STEP_DEG, MAX_STEP_DEG)
+    assert (fields["max_steps"]["minimum"], fields["max_steps"]["maximum"]) == (0, MAX_MAX_STEPS)
+    for name in ("threshold_t", "unknown_below"):
+        assert (fields[name]["minimum"], fields[name]["maximum"]) == (0, 1)
+    for name, kind in {
+        "policy": PolicyName,
+        "fusion": Fusion,
+        "side": Side,
+        "stop": Stop,
+        "axes": Axes,
+    }.items():
+        assert fields[name]["enum"] == list(get_args(kind))
+    assert set(get_args(PolicyName)) == set(POLICIES)
+    synthesize = document["paths"]["/v1/synthesize"]["post"]["requestBody"]["content"]["application/json"]
+    deltas = synthesize["schema"]["properties"]["yaw_deltas"]
+    assert (deltas["minItems"], deltas["maxItems"]) == (1, 16)
+    assert (deltas["items"]["minimum"], deltas["items"]["maximum"]) == (-MAX_ABS_DELTA, MAX_ABS_DELTA)
+    verify = document["paths"]["/v1/verify"]["post"]["requestBody"]["content"]
+    assert verify["application/json"]["schema"]["oneOf"] == [
+        {"required": ["image2_base64"]},
+        {"required": ["person_id"]},
+    ]
+    assert verify["multipart/form-data"]["schema"]["oneOf"] == [
+        {"required": ["image2"]},
+        {"required": ["person_id"]},
+    ]
+
+
+def test_rules_over_several_next_move_fields_are_in_the_document_and_enforced(
+    document: dict[str, Any], api: TestClient
+) -> None:
+    schema = document["paths"]["/v1/next-move"]["post"]["requestBody"]["content"]["multipart/form-data"][
+        "schema"
+    ]
+    first_frame, stayed = schema["allOf"]
+    assert [r["required"][0] for r in first_frame["then"]["not"]["anyOf"]] == list(FIRST_FRAME_ONLY)
+    assert set(stayed["then"]["properties"]) == {"moved_deg", "moved_pitch_deg"}
+    image = {"image": ("f.jpg", IMAGE, "image/jpeg")}
+    for option in FIRST_FRAME_ONLY:
+        value = {"policy": "random", "fusion": "max", "side": "pose", "stop": "paper", "axes": "yaw"}.get(
+            option, "1"
+        )
+        response = api.post("/next-move", files=image, data={"session_id": "s", option: value})
+        assert response.status_code == 422, (option, response.text)
+        assert "first frame" in response.json()["error"]["message"]
+    assert (
+        api.post("/next-move", files=image, data={"session_id": "s", "k": "2", "seq": "2"}).status_code == 200
+    )
 
 
 def _literal_values(kind: Any) -> list[Any]:
