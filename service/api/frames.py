@@ -22,7 +22,6 @@ from typing import Annotated, Any, Generic, TypeVar, get_args
 
 from fastapi import Request
 from pydantic import (
-    AfterValidator,
     BaseModel,
     BeforeValidator,
     ConfigDict,
@@ -42,6 +41,7 @@ from service.api.errors import validation_details
 __all__ = [
     "MAX_ANGLE_DEG",
     "Angle",
+    "Flag",
     "FormList",
     "Frame",
     "FrameBody",
@@ -57,13 +57,6 @@ __all__ = [
 #: Bound on every angle a client sends (degrees of observed yaw): half a turn either way. Unbounded, two
 #: moved_deg of 1.7e308 summed to inf in the session state, and every later frame failed.
 MAX_ANGLE_DEG = 180.0
-
-
-def _no_nul(value: str) -> str:
-    # No id or name here is meant to hold one, and PostgreSQL text cannot store it.
-    if "\x00" in value:
-        raise ValueError("must not contain NUL characters")
-    return value
 
 
 def _items(value: Any) -> Any:
@@ -85,9 +78,24 @@ Number = Annotated[float, Field(allow_inf_nan=False)]
 Integer = Annotated[int, Field(ge=-(2**53), le=2**53)]
 #: An observed-yaw angle in degrees, within :data:`MAX_ANGLE_DEG` either way.
 Angle = Annotated[Number, Field(ge=-MAX_ANGLE_DEG, le=MAX_ANGLE_DEG)]
-#: A short text (every text field is an id or a name from a small set): no NUL; pydantic itself refuses
-#: a lone surrogate (not UTF-8) as ``string_unicode``.
-Text = Annotated[str, Field(max_length=256), AfterValidator(_no_nul)]
+#: A short text (every text field is an id or a name from a small set): no NUL, which no id or name holds
+#: and PostgreSQL text cannot store (a pattern, so the schema says it); pydantic itself refuses a lone
+#: surrogate (not UTF-8) as ``string_unicode``.
+Text = Annotated[str, Field(max_length=256, pattern="^[^\\u0000]*$")]
+
+
+def _flag(value: Any) -> Any:
+    # The document's type is boolean: true or false (a form's text "true" / "false"). pydantic would also
+    # take 0, 1, "yes", "off", ..., values the schema calls wrong, so a client could not tell which it sent.
+    if isinstance(value, str) and value.strip().lower() in ("true", "false"):
+        return value.strip().lower() == "true"
+    if isinstance(value, bool):
+        return value
+    raise ValueError("must be true or false")
+
+
+#: A boolean: JSON true/false, or in a form the text true/false (any case).
+Flag = Annotated[bool, BeforeValidator(_flag)]
 #: How a list field is read: a JSON array, or a comma-separated string (``Annotated[list[X], FormList]``).
 FormList = BeforeValidator(_items)
 #: 1 to 16 angles: a JSON array, or a comma-separated string.
@@ -191,9 +199,10 @@ class FrameBody(Generic[F]):
         self.images = dict(images or {})
         self.exactly_one = exactly_one
         self.openapi = self._openapi()
-        # Array fields: a multipart form sends an array as one part per item (OpenAPI's encoding).
+        # The form fields and files this body reads; of these only an array takes one part per item
+        # (OpenAPI's multipart encoding of an array). Other names are ignored, so repeating them is too.
         properties = self.openapi["requestBody"]["content"]["multipart/form-data"]["schema"]["properties"]
-        self._list_fields = frozenset(n for n, s in properties.items() if s.get("type") == "array")
+        self._read = frozenset(n for n, s in properties.items() if s.get("type") != "array")
 
     def _openapi(self) -> dict[str, Any]:
         schema = self.fields.model_json_schema(schema_generator=_RequestSchema)
@@ -205,7 +214,12 @@ class FrameBody(Generic[F]):
         def body(encoded: dict[str, Any], suffix: str) -> dict[str, Any]:
             # "image" + suffix is the frame; the further images follow, then the model's fields.
             extra = {f"{name}{suffix}": {**encoded, "description": d} for name, d in self.images.items()}
-            one_of = [{"required": [self._name(n, suffix)]} for n in self.exactly_one]
+            # Each branch names its field and rules the others out (false: absent).
+            names = [self._name(n, suffix) for n in self.exactly_one]
+            one_of = [
+                {"required": [name], "properties": {other: False for other in names if other != name}}
+                for name in names
+            ]
             return {
                 "schema": {
                     "type": "object",
@@ -264,7 +278,7 @@ class FrameBody(Generic[F]):
             form = await request.form(max_files=4, max_fields=32, max_part_size=max_bytes)
         except Exception as exc:  # starlette raises its own MultiPartException / HTTPException variants
             raise InvalidImage(f"the multipart body could not be parsed: {exc}") from exc
-        _refuse_repeated(form, lists=self._list_fields)
+        _refuse_repeated(form, read=self._read)
         upload = form.get("image")
         if not isinstance(upload, UploadFile):
             raise Unprocessable(
@@ -321,10 +335,10 @@ class FrameBody(Generic[F]):
             raise Unprocessable(message, detail={"errors": details}) from exc
 
 
-def _refuse_repeated(form: FormData, *, lists: frozenset[str]) -> None:
+def _refuse_repeated(form: FormData, *, read: frozenset[str]) -> None:
     # A field (or file) given twice would otherwise be read as one of them, silently: the server would
-    # act on a value the client may not have meant. Only an array field takes one part per item.
-    repeated = sorted(name for name in set(form.keys()) if name not in lists and len(form.getlist(name)) > 1)
+    # act on a value the client may not have meant.
+    repeated = sorted(name for name in set(form.keys()) & read if len(form.getlist(name)) > 1)
     if repeated:
         names = ", ".join(repr(n) for n in repeated[:4])
         raise Unprocessable(

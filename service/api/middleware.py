@@ -40,7 +40,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from common.errors import Forbidden, PayloadTooLarge, ServiceError
 from service.api.errors import error_body
-from service.api.security import Security, presented_key, requires_role
+from service.api.security import Security, authenticate, requires_role
 from service.observability import Metrics
 
 __all__ = ["REQUEST_ID_PATTERN", "BodyLimits", "RequestGuard", "RouteRule"]
@@ -195,7 +195,7 @@ class RequestGuard:
         if route is None or not route.protected:
             return None
         try:
-            principal = keyring.authenticate(presented_key(headers))
+            principal = authenticate(keyring, headers)
         except ServiceError as exc:
             return exc
         state["principal"] = principal

@@ -1,4 +1,4 @@
-"""The OpenAPI document: per-route error responses (one table), security schemes and recorded examples.
+"""The OpenAPI document: per-route error responses (one table), links, security schemes and examples.
 
 :data:`ROUTE_ERRORS` is the one place that says which errors each operation can answer; the document's
 4xx/5xx responses are generated from it, grouped by status, each listing its codes. Tests keep it honest:
@@ -48,7 +48,14 @@ from common.errors import (
 )
 from service.api.schemas import ErrorResponse
 
-__all__ = ["EXAMPLES_PATH", "NOT_ROUTE_ERRORS", "ROUTE_ERRORS", "SECURITY_SCHEMES", "build_openapi"]
+__all__ = [
+    "EXAMPLES_PATH",
+    "NOT_ROUTE_ERRORS",
+    "ROUTE_ERRORS",
+    "ROUTE_LINKS",
+    "SECURITY_SCHEMES",
+    "build_openapi",
+]
 
 Errors = tuple[type[ServiceError], ...]
 
@@ -102,6 +109,64 @@ ROUTE_ERRORS: Mapping[str, Errors] = {
     "active-get_session": (*_ROBOT, SessionNotFound, *_STARTING, *_STORE),
     "active-delete_session": (*_ROBOT, SessionNotFound, *_STARTING, *_STORE),
     "observability-metrics": _ADMIN,
+}
+
+
+def _link(operation_id: str, description: str, **parameters: str) -> dict[str, Any]:
+    # Each parameter is a JSON pointer into the answer's body, e.g. person_id="items/0/id".
+    return {
+        "operationId": operation_id,
+        "description": description,
+        "parameters": {name: f"$response.body#/{pointer}" for name, pointer in parameters.items()},
+    }
+
+
+def _person_links(pointer: str) -> dict[str, Any]:
+    return {
+        "GetPerson": _link("gallery-get_person", "Read this person.", person_id=pointer),
+        "UpdatePerson": _link(
+            "gallery-update_person", "Rename it or replace its metadata.", person_id=pointer
+        ),
+        "DeletePerson": _link("gallery-delete_person", "Delete it.", person_id=pointer),
+        "AddFace": _link("gallery-add_face", "Enrol a photo of it.", person_id=pointer),
+        "ListFaces": _link("gallery-list_faces", "List its samples.", person_id=pointer),
+    }
+
+
+def _face_links(item: str) -> dict[str, Any]:
+    ids = {"person_id": f"{item}person_id", "face_id": f"{item}id"}
+    return {
+        "GetFaceImage": _link("gallery-get_face_image", "The sample's enrolled image.", **ids),
+        "DeleteFace": _link("gallery-delete_face", "Delete the sample.", **ids),
+    }
+
+
+def _session_links(pointer: str) -> dict[str, Any]:
+    return {
+        "GetSession": _link("active-get_session", "Read the session's state.", session_id=pointer),
+        "DeleteSession": _link("active-delete_session", "End the session.", session_id=pointer),
+    }
+
+
+#: operationId → (status, links): where the ids of an answer lead (OpenAPI links), so a client and the
+#: stateful fuzzer (tests/hardening/test_openapi_fuzz.py, .ci/run) follow create → read → delete.
+ROUTE_LINKS: Mapping[str, tuple[str, dict[str, Any]]] = {
+    "gallery-create_person": ("201", _person_links("id")),
+    "gallery-list_persons": ("200", _person_links("items/0/id")),
+    "gallery-add_face": (
+        "201",
+        {
+            **_face_links(""),
+            # No id to carry: an enrolled face is what a robot session then recognizes (the workflow).
+            "StartSession": {
+                "operationId": "active-next_move",
+                "description": "A robot session (first frame) can now recognize the enrolled person.",
+            },
+        },
+    ),
+    "gallery-list_faces": ("200", _face_links("items/0/")),
+    "active-next_move": ("200", _session_links("session_id")),
+    "active-list_sessions": ("200", _session_links("items/0/session_id")),
 }
 
 #: Errors no route answers: abstract parents, and start-up refusals (the process exits instead).
@@ -209,6 +274,9 @@ def build_openapi(app: FastAPI) -> dict[str, Any]:
             responses.update(_error_responses(errors))
             if Unauthorized in errors:
                 operation["security"] = [{"bearer": []}, {"apiKey": []}]
+            if op_id in ROUTE_LINKS:
+                status, links = ROUTE_LINKS[op_id]
+                responses[status]["links"] = links
             for status, body in examples.get(op_id, {}).items():
                 content = responses.get(status, {}).get("content", {}).get("application/json")
                 if content is not None:

@@ -19,7 +19,7 @@ from service.active import (
     Side,
     Stop,
 )
-from service.api.frames import Angle, FormList, FrameFields, Integer, Number, Text
+from service.api.frames import Angle, Flag, FormList, FrameFields, Integer, Number, Text
 from service.recognition import DEFAULT_CANDIDATES, MAX_CANDIDATES
 from service.synthesize import MAX_ABS_DELTA
 
@@ -96,7 +96,7 @@ class SynthesizeFields(FrameFields):
         None, description="Yaw changes (degrees): a JSON array, or in a form `-15,15`; default [-θ, +θ]."
     )
     face_index: Integer = Field(0, ge=0, description="Which face (largest first).")
-    recognize: bool = Field(False, description="Also recognize each synthesized view.")
+    recognize: Flag = Field(False, description="Also recognize each synthesized view.")
     # Case-insensitive, as it always was ("PNG" works).
     format: Annotated[
         Literal["png", "jpeg"], BeforeValidator(lambda v: v.lower() if isinstance(v, str) else v)
@@ -135,17 +135,22 @@ _MOVE_REPORTS = ("moved_deg", "moved_pitch_deg")
 
 
 class NextMoveFields(FrameFields):
-    # The two rules over several fields (_rules below), in the document's terms.
+    # The two rules over several fields (_rules below), in the document's terms; `false` = absent. Written
+    # without not/if/then, which generators can only meet by filtering.
     model_config = ConfigDict(
         json_schema_extra={
             "allOf": [
                 {
-                    "if": {"required": ["session_id"]},
-                    "then": {"not": {"anyOf": [{"required": [name]} for name in FIRST_FRAME_ONLY]}},
+                    "anyOf": [
+                        {"properties": {"session_id": False}},
+                        {"properties": dict.fromkeys(FIRST_FRAME_ONLY, False)},
+                    ]
                 },
                 {
-                    "if": {"required": ["moved"], "properties": {"moved": {"const": False}}},
-                    "then": {"properties": {name: {"const": 0} for name in _MOVE_REPORTS}},
+                    "anyOf": [
+                        {"properties": {"moved": {"const": True}}},
+                        {"properties": {name: {"const": 0} for name in _MOVE_REPORTS}},
+                    ]
                 },
             ]
         }
@@ -163,7 +168,7 @@ class NextMoveFields(FrameFields):
     moved_deg: Angle | None = Field(
         None, description="Observed-yaw change actually made since the last frame."
     )
-    moved: bool = Field(
+    moved: Flag = Field(
         True,
         description="false when the robot could not make the asked move (one axis per answer: the yaw or "
         "the pitch move asked); moved_deg and moved_pitch_deg must then be 0 or absent.",
@@ -236,8 +241,16 @@ class PosePublic(BaseModel):
     roll: float = Field(description="Degrees; positive for a clockwise tilt in the image.")
 
 
+#: As the gallery checks a name (gallery._checks.check_name): no NUL, and a character that is not
+#: whitespace in Python's sense (str.strip; a JSON Schema \s differs: U+001C..U+001F, U+0085).
+_WHITESPACE = "".join(f"\\u{ord(c):04x}" for c in map(chr, range(0x3001)) if c.isspace())
+_NAME_PATTERN = f"^[^\\u0000]*[^{_WHITESPACE}\\u0000][^\\u0000]*$"
+#: A person's name: 1..200 characters, not all whitespace, no NUL.
+Name = Annotated[str, Field(min_length=1, max_length=200, pattern=_NAME_PATTERN)]
+
+
 class PersonBase(BaseModel):
-    name: str = Field(min_length=1, max_length=200)
+    name: Name
     metadata: dict[str, Any] = Field(default_factory=dict)
 
 
@@ -248,7 +261,7 @@ class PersonCreate(PersonBase):
 
 class PersonUpdate(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"metadata": {"badge": 7}}]})
-    name: str | None = Field(default=None, min_length=1, max_length=200)
+    name: Name | None = None
     metadata: dict[str, Any] | None = None
 
 

@@ -16,11 +16,13 @@ from typing import Annotated, Any
 
 from fastapi import Depends, Request
 
+from common.errors import Unauthorized
 from service.auth import KeyRing, Limiter, Principal, Role
 
 __all__ = [
     "Caller",
     "Security",
+    "authenticate",
     "caller",
     "presented_key",
     "require_key",
@@ -48,6 +50,23 @@ def presented_key(headers: Mapping[str, str]) -> str | None:
     return headers.get("x-api-key") or None
 
 
+def authenticate(keyring: KeyRing, headers: Mapping[str, str]) -> Principal:
+    """The caller of a request (lower-case header names); raises Unauthorized.
+
+    With keys configured, a request presenting two different keys (Bearer and X-API-Key, an empty one
+    included) is refused: which one it acts, is logged and rate-limited as would be a silent choice, and a
+    valid key must not carry a garbage one past the check. With none, every caller is anonymous.
+    """
+    if not keyring.enabled:
+        return keyring.authenticate(None)
+    header = headers.get("authorization", "")
+    bearer = header[7:].strip() if header.lower().startswith("bearer ") else ""
+    api_key = headers.get("x-api-key")
+    if bearer and api_key is not None and bearer != api_key:  # both the client's: no secret compared
+        raise Unauthorized("two different API keys were presented; send one, as Bearer or X-API-Key")
+    return keyring.authenticate(presented_key(headers))
+
+
 def requires_role(dependencies: Sequence[Any]) -> bool:
     """Whether a router's or route's ``dependencies`` include a :func:`require_role` check."""
     return any(
@@ -61,7 +80,7 @@ def _principal(request: Request) -> Principal:
         return found
     # Not authenticated by the guard (an app without it, e.g. a bare router under test): do it here.
     security: Security = request.app.state.security
-    principal = security.keyring.authenticate(presented_key(request.headers))
+    principal = authenticate(security.keyring, request.headers)
     request.state.principal = principal
     request.state.key_id = principal.key_id
     return principal

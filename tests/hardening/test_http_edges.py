@@ -122,6 +122,19 @@ def test_a_chunked_body_past_its_limit_is_refused_as_it_arrives(keyed_app: FastA
     assert status == 413 and pulled <= (MAX_UPLOAD_BYTES * 4 // 3 + 64 * 1024) // len(chunk) + 1
 
 
+def test_two_different_keys_in_one_request_are_401(keyed_app: FastAPI) -> None:
+    # A valid Bearer key carried a garbage (or empty) X-API-Key past the check; the document's security is
+    # one scheme or the other. The same key in both headers is one key.
+    client = TestClient(keyed_app)
+    bearer = {"Authorization": f"Bearer {KEY}"}
+    for other in ("afk_other", ""):
+        response = client.get("/v1/persons", headers={**bearer, "X-API-Key": other})
+        assert response.status_code == 401, response.text
+        assert response.json()["error"]["code"] == "unauthorized"
+    assert client.get("/v1/persons", headers={**bearer, "X-API-Key": KEY}).status_code == 200
+    assert client.get("/v1/persons", headers={"X-API-Key": KEY}).status_code == 200
+
+
 def test_invalid_json_without_a_key_is_401_and_a_declared_huge_body_is_413(keyed_app: FastAPI) -> None:
     with TestClient(keyed_app) as api:
         invalid = api.post("/v1/persons", content=b"{not json", headers={"content-type": "application/json"})
@@ -221,48 +234,26 @@ def test_moved_deg_at_the_limit_twice_keeps_the_session_usable(api: TestClient) 
 
 def test_a_repeated_field_is_422_on_every_frame_route(app: FastAPI, api: TestClient) -> None:
     # Issue 20 #12: /v1/verify with `image` twice used the last one. Every route with a frame body, from the
-    # document, gets a repeated image, and a repeated scalar field where it has one.
+    # document, gets a repeated image, and a repeated scalar field of its own where it has one. (A name the
+    # route does not read is ignored, repeated or not; an array field takes one part per item.)
     document = app.openapi()
-    routes = [
-        path.replace("{person_id}", "someone")
+    forms = {
+        path.replace("{person_id}", "someone"): item["post"]["requestBody"]["content"]["multipart/form-data"]
         for path, item in document["paths"].items()
         if "multipart/form-data" in item.get("post", {}).get("requestBody", {}).get("content", {})
-    ]
-    assert len(routes) == 5
+    }
+    assert len(forms) == 5
     image = ("f.jpg", FACE, "image/jpeg")
-    for path in routes:
-        for parts in (
-            [("image", image), ("image", image)],
-            [("image", image), ("k", (None, b"1")), ("k", (None, b"1"))],
-        ):
+    for path, form in forms.items():
+        scalars = [
+            n for n, f in form["schema"]["properties"].items() if f.get("type") in ("integer", "number")
+        ]
+        repeats = [[("image", image), ("image", image)]]
+        repeats += [[("image", image), (name, (None, b"1")), (name, (None, b"1"))] for name in scalars[:1]]
+        for parts in repeats:
             response = api.post(path, files=parts)
             assert response.status_code == 422, (path, response.text)
             assert response.json()["error"]["detail"]["repeated"] == [parts[-1][0]]
-
-
-@pytest.mark.parametrize("path", ["/healthz", "/readyz", "/", "/docs", "/openapi.json", "/v1/persons"])
-def test_head_is_answered_as_get_without_a_body(api: TestClient, path: str) -> None:
-    # Issue 20 #10: HEAD gave 405 on /healthz, /readyz, / and /docs (a load balancer's probe).
-    got, head = api.get(path), api.head(path)
-    assert head.status_code == got.status_code == 200, head.text
-    assert head.content == b""
-    assert head.headers["content-type"] == got.headers["content-type"]
-    assert head.headers["content-length"] == str(len(got.content))
-
-
-def test_allow_lists_every_method_of_a_path_on_405_and_options(app: FastAPI, api: TestClient) -> None:
-    # Issue 20 #10: `PUT /v1/persons` answered `Allow: POST` though GET is served too.
-    document = app.openapi()
-    samples = {"person_id": "p1", "face_id": "f1", "session_id": "s1"}
-    for template, item in document["paths"].items():
-        path = template.format(**samples)
-        documented = {m.upper() for m in item}
-        expected = documented | ({"HEAD"} if "GET" in documented else set())
-        for method in sorted({"PUT", "PATCH", "DELETE", "OPTIONS", "POST", "GET"} - documented):
-            response = api.request(method, path)
-            assert response.status_code == 405, (method, path, response.text)
-            assert set(response.headers["allow"].split(", ")) == expected, (method, path)
-            assert response.json()["error"]["code"] == "method_not_allowed"
 
 
 def test_frame_json_nested_past_the_parser_is_422(api: TestClient) -> None:

@@ -28,6 +28,8 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 from schemathesis import GenerationMode
 from schemathesis.checks import not_a_server_error
+from schemathesis.config import SchemathesisConfig
+from schemathesis.engine import Status, events, from_schema
 from schemathesis.python.asgi import shutdown_lifespans
 from schemathesis.specs.openapi.checks import (
     content_type_conformance,
@@ -36,9 +38,12 @@ from schemathesis.specs.openapi.checks import (
 )
 
 from service.app import create_app
+from service.auth import generate_key, hash_key_line
 from service.config import Settings
+from service.core import Core
 from tests.conftest import fixture_image
 from tests.hardening.conftest import FRONT_FACES, enroll
+from tests.hardening.real_faces import with_real_faces
 
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]
 #: Generated requests per operation. The operations with inputs must each reach MIN_CASES, which
@@ -46,6 +51,10 @@ CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance,
 MAX_EXAMPLES = 120
 MIN_CASES = 100
 SQLITE_MAX_INTEGER = 2**63 - 1
+#: The stateful test's seed (the live run in .ci uses three others).
+STATEFUL_SEED = 1
+#: The live run's schemathesis configuration (its credential); the stateful test loads it too.
+LIVE_CONFIG = Path(__file__).resolve().parents[2] / ".ci" / "schemathesis.toml"
 
 
 def _operations() -> list[tuple[str, str]]:
@@ -125,6 +134,82 @@ def test_operation_conforms_to_its_schema(
     assert len(statuses) >= (1 if (method, path) in NO_INPUT else MIN_CASES)
     if method in ("POST", "PATCH") or (path == "/v1/persons" and method == "GET"):
         assert hostile, "no hostile value was generated for an operation with a body or query"
+
+
+# --- stateful: create → read → delete through the document's links -------------------------------------
+
+
+def _link_targets(document: dict[str, Any]) -> set[str]:
+    return {
+        link["operationId"]
+        for item in document["paths"].values()
+        for operation in item.values()
+        for response in operation["responses"].values()
+        for link in response.get("links", {}).values()
+    }
+
+
+def test_every_operation_with_an_id_is_the_target_of_a_link(app: FastAPI) -> None:
+    # Issue 26: without links, the stateful phase sent made-up ids to the face and session routes (404).
+    document = app.openapi()
+    with_ids = {
+        operation["operationId"]
+        for path, item in document["paths"].items()
+        if "{" in path
+        for operation in item.values()
+    }
+    assert len(with_ids) == 9
+    assert with_ids <= _link_targets(document)
+
+
+def test_stateful_phase_follows_the_links_to_every_operation_without_a_failure(
+    core: Core, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """schemathesis's stateful phase, run by its engine as the CLI runs it (.ci/schemathesis_live.sh), in
+    process: links followed from the create and list operations, every default check, an app with an
+    admin key (the CLI's config file names it), positive frames carrying real faces. No check may fail,
+    and each operation a link leads to must be reached (answered other than 404) at least once. About
+    200-400 requests in ~30 s on two cores."""
+    key = generate_key()
+    admin = hash_key_line(key_id="fuzz", role="admin", key=key)
+    app = create_app(core.settings.model_copy(update={"api_keys": [admin]}), core=core)
+    monkeypatch.setenv("ACTIVEFACE_FUZZ_KEY", key)
+    loaded = schemathesis.openapi.from_asgi(
+        "/openapi.json", app, config=SchemathesisConfig.from_path(LIVE_CONFIG)
+    )
+    loaded.hook("map_case")(with_real_faces)
+    loaded.config.phases.update(phases=["stateful"])
+    loaded.config.seed = STATEFUL_SEED
+    operation_ids = {
+        f"{method.upper()} {path}": operation["operationId"]
+        for path, item in app.openapi()["paths"].items()
+        for method, operation in item.items()
+    }
+    answered: dict[str, set[int]] = {}
+    failures: list[str] = []
+    try:
+        for event in from_schema(loaded).execute():
+            if isinstance(event, (events.NonFatalError, events.FatalError)):
+                failures.append(f"error: {event}")
+            if not isinstance(event, events.ScenarioFinished):
+                continue
+            recorder = event.recorder
+            for case_id, interaction in recorder.interactions.items():
+                if interaction.response is not None:
+                    operation = operation_ids[recorder.cases[case_id].value.operation.label]
+                    answered.setdefault(operation, set()).add(interaction.response.status_code)
+            failures += [
+                f"{check.name}: {check.failure_info.failure.title if check.failure_info else ''}"
+                for checks in recorder.checks.values()
+                for check in checks
+                if check.status is Status.FAILURE
+            ]
+    finally:
+        shutdown_lifespans()
+    assert not failures, failures
+    unreached = {op for op in _link_targets(app.openapi()) if not answered.get(op, set()) - {404}}
+    assert not unreached, [f"{op}: {sorted(answered.get(op, ()))}" for op in sorted(unreached)]
+    assert all(status < 500 for statuses in answered.values() for status in statuses), answered
 
 
 def test_list_persons_offset_beyond_sqlite_integer_is_a_4xx_or_an_empty_page(api: TestClient) -> None:

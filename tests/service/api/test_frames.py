@@ -34,6 +34,7 @@ from service.api.errors import install_error_handlers
 from service.api.frames import (
     MAX_ANGLE_DEG,
     Angle,
+    Flag,
     Frame,
     FrameBody,
     FrameFields,
@@ -61,7 +62,7 @@ class Fields(FrameFields):
     number: Number | None = None
     angle: Angle | None = None
     count: Integer | None = Field(None, ge=1, le=10)
-    flag: bool = False
+    flag: Flag = False
     name: Text | None = None
     angles: NumberList | None = None
 
@@ -100,7 +101,7 @@ def _json(api: TestClient, raw_fields: str = "") -> Any:
 ACCEPTED = {
     "number-string": ({"number": "1.5"}, ', "number": 1.5', {"number": 1.5}),
     "integer-as-float": ({"count": "3.0"}, ', "count": 3.0', {"count": 3}),
-    "bool-words": ({"flag": "yes"}, ', "flag": true', {"flag": True}),
+    "bool-words": ({"flag": "True"}, ', "flag": true', {"flag": True}),
     "empty-is-default": ({"count": "", "name": ""}, ', "count": null, "name": ""', {"count": None}),
     "comma-list": ({"angles": "-15,15"}, ', "angles": "-15,15"', {"angles": [-15.0, 15.0]}),
     "bracket-list": ({"angles": "[-15, 15]"}, ', "angles": [-15, 15]', {"angles": [-15.0, 15.0]}),
@@ -139,6 +140,10 @@ REFUSED_JSON = {
     "lone-surrogate": ', "name": "\\udc00"',
     "long-text": ', "name": "' + "x" * 257 + '"',
     "maybe-for-bool": ', "flag": "maybe"',
+    # The document's type is boolean: pydantic's other spellings are refused (the schema calls them wrong).
+    "yes-for-bool": ', "flag": "yes"',
+    "one-for-bool": ', "flag": 1',
+    "zero-string-for-bool": ', "flag": "0"',
 }
 
 
@@ -161,6 +166,8 @@ REFUSED_FORM = {
     "long": {"name": "x" * 10_000},
     "brackets": {"angles": "[" * 5000},
     "maybe": {"flag": "maybe"},
+    "zero": {"flag": "0"},
+    "on": {"flag": "on"},
 }
 
 
@@ -310,12 +317,12 @@ def test_bounds_in_the_document_are_the_models(document: dict[str, Any]) -> None
     assert (deltas["items"]["minimum"], deltas["items"]["maximum"]) == (-MAX_ABS_DELTA, MAX_ABS_DELTA)
     verify = document["paths"]["/v1/verify"]["post"]["requestBody"]["content"]
     assert verify["application/json"]["schema"]["oneOf"] == [
-        {"required": ["image2_base64"]},
-        {"required": ["person_id"]},
+        {"required": ["image2_base64"], "properties": {"person_id": False}},
+        {"required": ["person_id"], "properties": {"image2_base64": False}},
     ]
-    assert verify["multipart/form-data"]["schema"]["oneOf"] == [
-        {"required": ["image2"]},
-        {"required": ["person_id"]},
+    assert [b["required"] for b in verify["multipart/form-data"]["schema"]["oneOf"]] == [
+        ["image2"],
+        ["person_id"],
     ]
 
 
@@ -325,9 +332,13 @@ def test_rules_over_several_next_move_fields_are_in_the_document_and_enforced(
     schema = document["paths"]["/v1/next-move"]["post"]["requestBody"]["content"]["multipart/form-data"][
         "schema"
     ]
-    first_frame, stayed = schema["allOf"]
-    assert [r["required"][0] for r in first_frame["then"]["not"]["anyOf"]] == list(FIRST_FRAME_ONLY)
-    assert set(stayed["then"]["properties"]) == {"moved_deg", "moved_pitch_deg"}
+    first_frame, stayed = (rule["anyOf"] for rule in schema["allOf"])
+    assert first_frame == [
+        {"properties": {"session_id": False}},
+        {"properties": dict.fromkeys(FIRST_FRAME_ONLY, False)},
+    ]
+    assert stayed[0] == {"properties": {"moved": {"const": True}}}
+    assert set(stayed[1]["properties"]) == {"moved_deg", "moved_pitch_deg"}
     image = {"image": ("f.jpg", IMAGE, "image/jpeg")}
     for option in FIRST_FRAME_ONLY:
         value = {"policy": "random", "fusion": "max", "side": "pose", "stop": "paper", "axes": "yaw"}.get(
