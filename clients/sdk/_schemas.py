@@ -178,7 +178,11 @@ class OperatingPointPublic(_Model):
 
 
 class PersonCreate(_Model):
-    name: str
+    name: str = Field(
+        min_length=1,
+        max_length=200,
+        pattern="^[^\\u0000]*[^\\u0009\\u000a\\u000b\\u000c\\u000d\\u001c\\u001d\\u001e\\u001f\\u0020\\u0085\\u00a0\\u1680\\u2000\\u2001\\u2002\\u2003\\u2004\\u2005\\u2006\\u2007\\u2008\\u2009\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000\\u0000][^\\u0000]*$",
+    )
     metadata: dict[str, Any] | None = None
 
 
@@ -195,7 +199,12 @@ class PersonPublic(_Model):
 
 
 class PersonUpdate(_Model):
-    name: str | None = None
+    name: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=200,
+        pattern="^[^\\u0000]*[^\\u0009\\u000a\\u000b\\u000c\\u000d\\u001c\\u001d\\u001e\\u001f\\u0020\\u0085\\u00a0\\u1680\\u2000\\u2001\\u2002\\u2003\\u2004\\u2005\\u2006\\u2007\\u2008\\u2009\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000\\u0000][^\\u0000]*$",
+    )
     metadata: dict[str, Any] | None = None
 
 

@@ -90,7 +90,33 @@ def _type(schema: Mapping[str, Any]) -> str:
     return "Any"
 
 
-def _field(name: str, schema: Mapping[str, Any], required: bool) -> str:
+#: JSON Schema bounds → pydantic Field arguments. Only request models carry them (see render): an
+#: answer is decoded as it comes, so an SDK keeps working against a server whose bounds moved.
+_BOUNDS = {
+    "minLength": "min_length",
+    "maxLength": "max_length",
+    "pattern": "pattern",
+    "minimum": "ge",
+    "maximum": "le",
+    "exclusiveMinimum": "gt",
+    "exclusiveMaximum": "lt",
+    "minItems": "min_length",
+    "maxItems": "max_length",
+}
+
+
+def _bounds(schema: Mapping[str, Any]) -> list[str]:
+    # An optional field is anyOf [its type, null]: the bounds are its type's.
+    branches = [s for s in schema.get("anyOf", [schema]) if s.get("type") != "null"]
+    return [
+        f"{arg}={value!r}"
+        for key, arg in _BOUNDS.items()
+        for b in branches[:1]
+        if (value := b.get(key)) is not None
+    ]
+
+
+def _field(name: str, schema: Mapping[str, Any], required: bool, *, bounded: bool = False) -> str:
     attr = name + "_" if keyword.iskeyword(name) else name
     annotation = _type(schema)
     args: list[str] = []
@@ -109,6 +135,8 @@ def _field(name: str, schema: Mapping[str, Any], required: bool) -> str:
         args.append(f"alias={name!r}")
     if "description" in schema:
         args.append(f"description={schema['description']!r}")
+    if bounded:
+        args += _bounds(schema)
     if not args:
         return f"    {attr}: {annotation}"
     if len(args) == 1 and args[0].startswith("default=") and "description" not in schema:
@@ -125,7 +153,7 @@ def _docstring(schema: Mapping[str, Any]) -> str | None:
     return f'"""{first}"""'
 
 
-def _class(name: str, schema: Mapping[str, Any]) -> str:
+def _class(name: str, schema: Mapping[str, Any], *, bounded: bool = False) -> str:
     lines = ["", "", f"class {name}(_Model):"]
     docstring = _docstring(schema)
     if docstring:
@@ -135,7 +163,7 @@ def _class(name: str, schema: Mapping[str, Any]) -> str:
     if not props:
         lines.append("    pass")
     for field_name, field_schema in props.items():
-        lines.append(_field(field_name, field_schema, field_name in required))
+        lines.append(_field(field_name, field_schema, field_name in required, bounded=bounded))
     return "\n".join(lines)
 
 
@@ -145,13 +173,27 @@ def _alias(name: str, schema: Mapping[str, Any]) -> str:
     return "\n".join(["", "", f"{name}: TypeAlias = {_type(schema)}", *([docstring] if docstring else [])])
 
 
+def _request_models(document: Mapping[str, Any]) -> set[str]:
+    """Components that are a request body somewhere (``PersonCreate``, ``PersonUpdate``)."""
+    return {
+        _ref_name(media["schema"]["$ref"])
+        for item in document["paths"].values()
+        for operation in item.values()
+        for media in operation.get("requestBody", {}).get("content", {}).values()
+        if "$ref" in media.get("schema", {})
+    }
+
+
 def render(document: Mapping[str, Any]) -> str:
     schemas: Mapping[str, Any] = document["components"]["schemas"]
     names = sorted(n for n in schemas if not n.startswith(_SKIP_PREFIXES))
     # Aliases first: a class's annotation may name one (model_rebuild resolves classes, not aliases).
     aliases = [n for n in names if "enum" in schemas[n]]
     classes = "".join(_alias(name, schemas[name]) for name in aliases)
-    classes += "".join(_class(name, schemas[name]) for name in names if name not in aliases)
+    requests = _request_models(document)
+    classes += "".join(
+        _class(name, schemas[name], bounded=name in requests) for name in names if name not in aliases
+    )
     typing_names = [n for n in ("Any", "Literal", "TypeAlias") if f"{n}[" in classes or f" {n}" in classes]
     imports = "\n".join(
         (["from datetime import datetime"] if "datetime" in classes else [])
