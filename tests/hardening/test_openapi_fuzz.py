@@ -51,8 +51,8 @@ CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance,
 MAX_EXAMPLES = 120
 MIN_CASES = 100
 SQLITE_MAX_INTEGER = 2**63 - 1
-#: The stateful test's seed (the live run in .ci uses three others).
-STATEFUL_SEED = 1
+#: The stateful test's seeds, tried in turn until every link target was reached (.ci uses 1, 4242, 90001).
+STATEFUL_SEEDS = (1, 2, 3)
 #: The live run's schemathesis configuration (its credential); the stateful test loads it too.
 LIVE_CONFIG = Path(__file__).resolve().parents[2] / ".ci" / "schemathesis.toml"
 
@@ -169,45 +169,51 @@ def test_stateful_phase_follows_the_links_to_every_operation_without_a_failure(
     process: links followed from the create and list operations, every default check, an app with an
     admin key (the CLI's config file names it), positive frames carrying real faces. No check may fail,
     and each operation a link leads to must be reached (answered other than 404) at least once. About
-    200-400 requests in ~30 s on two cores."""
+    200-400 requests in ~30 s on two cores per run (usually one)."""
     key = generate_key()
     admin = hash_key_line(key_id="fuzz", role="admin", key=key)
     app = create_app(core.settings.model_copy(update={"api_keys": [admin]}), core=core)
     monkeypatch.setenv("ACTIVEFACE_FUZZ_KEY", key)
-    loaded = schemathesis.openapi.from_asgi(
-        "/openapi.json", app, config=SchemathesisConfig.from_path(LIVE_CONFIG)
-    )
-    loaded.hook("map_case")(with_real_faces)
-    loaded.config.phases.update(phases=["stateful"])
-    loaded.config.seed = STATEFUL_SEED
     operation_ids = {
         f"{method.upper()} {path}": operation["operationId"]
         for path, item in app.openapi()["paths"].items()
         for method, operation in item.items()
     }
+    targets = _link_targets(app.openapi())
     answered: dict[str, set[int]] = {}
     failures: list[str] = []
-    try:
-        for event in from_schema(loaded).execute():
-            if isinstance(event, (events.NonFatalError, events.FatalError)):
-                failures.append(f"error: {event}")
-            if not isinstance(event, events.ScenarioFinished):
-                continue
-            recorder = event.recorder
-            for case_id, interaction in recorder.interactions.items():
-                if interaction.response is not None:
-                    operation = operation_ids[recorder.cases[case_id].value.operation.label]
-                    answered.setdefault(operation, set()).add(interaction.response.status_code)
-            failures += [
-                f"{check.name}: {check.failure_info.failure.title if check.failure_info else ''}"
-                for checks in recorder.checks.values()
-                for check in checks
-                if check.status is Status.FAILURE
-            ]
-    finally:
-        shutdown_lifespans()
-    assert not failures, failures
-    unreached = {op for op in _link_targets(app.openapi()) if not answered.get(op, set()) - {404}}
+    # A link's values are drawn at random (schemathesis seeds them apart from the run's seed), so a chain
+    # a run did not complete gets another run, with the next seed, up to all of them.
+    for seed in STATEFUL_SEEDS:
+        loaded = schemathesis.openapi.from_asgi(
+            "/openapi.json", app, config=SchemathesisConfig.from_path(LIVE_CONFIG)
+        )
+        loaded.hook("map_case")(with_real_faces)
+        loaded.config.phases.update(phases=["stateful"])
+        loaded.config.seed = seed
+        try:
+            for event in from_schema(loaded).execute():
+                if isinstance(event, (events.NonFatalError, events.FatalError)):
+                    failures.append(f"error: {event}")
+                if not isinstance(event, events.ScenarioFinished):
+                    continue
+                recorder = event.recorder
+                for case_id, interaction in recorder.interactions.items():
+                    if interaction.response is not None:
+                        operation = operation_ids[recorder.cases[case_id].value.operation.label]
+                        answered.setdefault(operation, set()).add(interaction.response.status_code)
+                failures += [
+                    f"{check.name}: {check.failure_info.failure.title if check.failure_info else ''}"
+                    for checks in recorder.checks.values()
+                    for check in checks
+                    if check.status is Status.FAILURE
+                ]
+        finally:
+            shutdown_lifespans()
+        assert not failures, (seed, failures)
+        if all(answered.get(op, set()) - {404} for op in targets):
+            break
+    unreached = {op for op in targets if not answered.get(op, set()) - {404}}
     assert not unreached, [f"{op}: {sorted(answered.get(op, ()))}" for op in sorted(unreached)]
     assert all(status < 500 for statuses in answered.values() for status in statuses), answered
 
