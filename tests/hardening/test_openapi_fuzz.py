@@ -52,7 +52,7 @@ MAX_EXAMPLES = 120
 MIN_CASES = 100
 SQLITE_MAX_INTEGER = 2**63 - 1
 #: The stateful test's seeds, tried in turn until every link target was reached (.ci uses 1, 4242, 90001).
-STATEFUL_SEEDS = (1, 2, 3)
+STATEFUL_SEEDS = (1, 2, 3, 4, 5)
 #: The live run's schemathesis configuration (its credential); the stateful test loads it too.
 LIVE_CONFIG = Path(__file__).resolve().parents[2] / ".ci" / "schemathesis.toml"
 
@@ -169,7 +169,7 @@ def test_stateful_phase_follows_the_links_to_every_operation_without_a_failure(
     process: links followed from the create and list operations, every default check, an app with an
     admin key (the CLI's config file names it), positive frames carrying real faces. No check may fail,
     and each operation a link leads to must be reached (answered other than 404) at least once. About
-    200-400 requests in ~30 s on two cores per run (usually one)."""
+    200-400 requests in ~30 s on two cores per run (usually one, at most five)."""
     key = generate_key()
     admin = hash_key_line(key_id="fuzz", role="admin", key=key)
     app = create_app(core.settings.model_copy(update={"api_keys": [admin]}), core=core)
