@@ -22,7 +22,6 @@ from typing import Annotated, Any, Generic, TypeVar, get_args
 
 from fastapi import Request
 from pydantic import (
-    AfterValidator,
     BaseModel,
     BeforeValidator,
     ConfigDict,
@@ -42,6 +41,8 @@ from service.api.errors import validation_details
 __all__ = [
     "MAX_ANGLE_DEG",
     "Angle",
+    "Flag",
+    "FormList",
     "Frame",
     "FrameBody",
     "FrameFields",
@@ -56,13 +57,6 @@ __all__ = [
 #: Bound on every angle a client sends (degrees of observed yaw): half a turn either way. Unbounded, two
 #: moved_deg of 1.7e308 summed to inf in the session state, and every later frame failed.
 MAX_ANGLE_DEG = 180.0
-
-
-def _no_nul(value: str) -> str:
-    # No id or name here is meant to hold one, and PostgreSQL text cannot store it.
-    if "\x00" in value:
-        raise ValueError("must not contain NUL characters")
-    return value
 
 
 def _items(value: Any) -> Any:
@@ -84,11 +78,28 @@ Number = Annotated[float, Field(allow_inf_nan=False)]
 Integer = Annotated[int, Field(ge=-(2**53), le=2**53)]
 #: An observed-yaw angle in degrees, within :data:`MAX_ANGLE_DEG` either way.
 Angle = Annotated[Number, Field(ge=-MAX_ANGLE_DEG, le=MAX_ANGLE_DEG)]
-#: A short text (every text field is an id or a name from a small set): no NUL; pydantic itself refuses
-#: a lone surrogate (not UTF-8) as ``string_unicode``.
-Text = Annotated[str, Field(max_length=256), AfterValidator(_no_nul)]
+#: A short text (every text field is an id or a name from a small set): no NUL, which no id or name holds
+#: and PostgreSQL text cannot store (a pattern, so the schema says it); pydantic itself refuses a lone
+#: surrogate (not UTF-8) as ``string_unicode``.
+Text = Annotated[str, Field(max_length=256, pattern="^[^\\u0000]*$")]
+
+
+def _flag(value: Any) -> Any:
+    # The document's type is boolean: true or false (a form's text "true" / "false"). pydantic would also
+    # take 0, 1, "yes", "off", ..., values the schema calls wrong, so a client could not tell which it sent.
+    if isinstance(value, str) and value.strip().lower() in ("true", "false"):
+        return value.strip().lower() == "true"
+    if isinstance(value, bool):
+        return value
+    raise ValueError("must be true or false")
+
+
+#: A boolean: JSON true/false, or in a form the text true/false (any case).
+Flag = Annotated[bool, BeforeValidator(_flag)]
+#: How a list field is read: a JSON array, or a comma-separated string (``Annotated[list[X], FormList]``).
+FormList = BeforeValidator(_items)
 #: 1 to 16 angles: a JSON array, or a comma-separated string.
-NumberList = Annotated[list[Angle], BeforeValidator(_items), Field(min_length=1, max_length=16)]
+NumberList = Annotated[list[Angle], FormList, Field(min_length=1, max_length=16)]
 
 
 class FrameFields(BaseModel):
@@ -172,40 +183,78 @@ class FrameBody(Generic[F]):
             frame.data, frame.fields.k
 
     ``images`` names further optional images (multipart file ``name`` or JSON ``<name>_base64``) with
-    their descriptions, e.g. ``{"image2": "The reference image."}``.
+    their descriptions, e.g. ``{"image2": "The reference image."}``. ``exactly_one`` names fields or
+    further images of which a request must give exactly one (documented as the schema's ``oneOf``).
+    A rule over several fields of the model itself is documented by the model's ``json_schema_extra``.
     """
 
-    def __init__(self, fields: type[F], *, images: Mapping[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        fields: type[F],
+        *,
+        images: Mapping[str, str] | None = None,
+        exactly_one: tuple[str, ...] = (),
+    ) -> None:
         self.fields = fields
         self.images = dict(images or {})
+        self.exactly_one = exactly_one
         self.openapi = self._openapi()
+        # The form fields and files this body reads; of these only an array takes one part per item
+        # (OpenAPI's multipart encoding of an array). Other names are ignored, so repeating them is too.
+        properties = self.openapi["requestBody"]["content"]["multipart/form-data"]["schema"]["properties"]
+        self._read = frozenset(n for n, s in properties.items() if s.get("type") != "array")
 
     def _openapi(self) -> dict[str, Any]:
         schema = self.fields.model_json_schema(schema_generator=_RequestSchema)
-        properties: dict[str, Any] = schema.get("properties", {})
-        required: list[str] = schema.get("required", [])
+        properties: dict[str, Any] = schema.pop("properties", {})
+        required: list[str] = schema.pop("required", [])
+        # What is left beyond the object itself: the model's rules over several fields (allOf, ...).
+        rules = {k: v for k, v in schema.items() if k not in ("type", "title", "description")}
 
         def body(encoded: dict[str, Any], suffix: str) -> dict[str, Any]:
             # "image" + suffix is the frame; the further images follow, then the model's fields.
             extra = {f"{name}{suffix}": {**encoded, "description": d} for name, d in self.images.items()}
+            # Each branch names its field and rules the others out (false: absent).
+            names = [self._name(n, suffix) for n in self.exactly_one]
+            one_of = [
+                {"required": [name], "properties": {other: False for other in names if other != name}}
+                for name in names
+            ]
             return {
                 "schema": {
                     "type": "object",
                     "required": [f"image{suffix}", *required],
                     "properties": {f"image{suffix}": encoded, **extra, **properties},
+                    **rules,
+                    **({"oneOf": one_of} if one_of else {}),
                 }
             }
 
-        binary = {"type": "string", "format": "binary"}
+        # An empty image is refused (400 invalid_image): at least one byte, in either encoding.
+        binary = {"type": "string", "format": "binary", "minLength": 1}
         return {
             "requestBody": {
                 "required": True,
                 "content": {
                     "multipart/form-data": body(binary, ""),
-                    "application/json": body({"type": "string", "format": "byte"}, "_base64"),
+                    "application/json": body({"type": "string", "format": "byte", "minLength": 1}, "_base64"),
                 },
             }
         }
+
+    def _name(self, name: str, suffix: str) -> str:
+        return f"{name}{suffix}" if name in self.images else name
+
+    def _frame(self, data: bytes, media_type: str | None, fields: F, images: dict[str, Upload]) -> Frame[F]:
+        if self.exactly_one:
+            given = {
+                n: (n in images if n in self.images else getattr(fields, n) is not None)
+                for n in self.exactly_one
+            }
+            if sum(given.values()) != 1:
+                names = " or ".join(repr(n) for n in self.exactly_one)
+                raise Unprocessable(f"give exactly one of {names}", detail=given)
+        return Frame(data=data, media_type=media_type, fields=fields, images=images)
 
     async def __call__(self, request: Request, core: CoreDep) -> Frame[F]:
         """Parse the request body; raises 4xx service errors for every malformed shape.
@@ -229,6 +278,7 @@ class FrameBody(Generic[F]):
             form = await request.form(max_files=4, max_fields=32, max_part_size=max_bytes)
         except Exception as exc:  # starlette raises its own MultiPartException / HTTPException variants
             raise InvalidImage(f"the multipart body could not be parsed: {exc}") from exc
+        _refuse_repeated(form, read=self._read)
         upload = form.get("image")
         if not isinstance(upload, UploadFile):
             raise Unprocessable(
@@ -242,16 +292,17 @@ class FrameBody(Generic[F]):
             if not isinstance(other, UploadFile):
                 raise Unprocessable(f"multipart field {name!r} must be a file")
             images[name] = Upload(await other.read(max_bytes + 1), other.content_type)
-        return Frame(
-            data=await upload.read(max_bytes + 1),
-            media_type=upload.content_type,
-            fields=self._validate(_form_fields(form)),
-            images=images,
+        return self._frame(
+            await upload.read(max_bytes + 1), upload.content_type, self._validate(_form_fields(form)), images
         )
 
     def _json(self, raw: bytes) -> Frame[F]:
         try:
-            payload = json.loads(raw)
+            payload = json.loads(raw, object_pairs_hook=_unique_keys)
+        except _RepeatedKey as exc:
+            raise Unprocessable(
+                f"each field may be given once; repeated: {exc.name!r}", detail={"repeated": [exc.name]}
+            ) from None
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise Unprocessable("the body is not valid JSON") from exc
         except RecursionError as exc:  # nesting deeper than the interpreter's stack, ~1000 levels
@@ -266,11 +317,8 @@ class FrameBody(Generic[F]):
             if not isinstance(encoded, str) or not encoded:
                 raise Unprocessable(f"field '{name}_base64' must be a non-empty string")
             images[name] = Upload(_base64(encoded, f"{name}_base64"), None)
-        return Frame(
-            data=_base64(payload["image_base64"], "image_base64"),
-            media_type=None,
-            fields=self._validate(payload),
-            images=images,
+        return self._frame(
+            _base64(payload["image_base64"], "image_base64"), None, self._validate(payload), images
         )
 
     def _validate(self, values: Mapping[str, Any]) -> F:
@@ -287,8 +335,35 @@ class FrameBody(Generic[F]):
             raise Unprocessable(message, detail={"errors": details}) from exc
 
 
+def _refuse_repeated(form: FormData, *, read: frozenset[str]) -> None:
+    # A field (or file) given twice would otherwise be read as one of them, silently: the server would
+    # act on a value the client may not have meant.
+    repeated = sorted(name for name in set(form.keys()) & read if len(form.getlist(name)) > 1)
+    if repeated:
+        names = ", ".join(repr(n) for n in repeated[:4])
+        raise Unprocessable(
+            f"each field may be given once; repeated: {names}", detail={"repeated": repeated[:16]}
+        )
+
+
+class _RepeatedKey(ValueError):
+    def __init__(self, name: str) -> None:
+        super().__init__(name)
+        self.name = name
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    # json.loads keeps the last of repeated keys; like a repeated form field, that is refused instead.
+    out: dict[str, Any] = {}
+    for name, value in pairs:
+        if name in out:
+            raise _RepeatedKey(name[:64])
+        out[name] = value
+    return out
+
+
 def _form_fields(form: FormData) -> dict[str, Any]:
-    # A field given twice (a form's array) arrives as a list; files under other names are not fields.
+    # An array field given as one part per item arrives as a list; files under other names are not fields.
     out: dict[str, Any] = {}
     for name in form:
         values = [v for v in form.getlist(name) if isinstance(v, str)]

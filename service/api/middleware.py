@@ -42,7 +42,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from common.errors import Forbidden, PayloadTooLarge, ServiceError
 from service.api.errors import error_body
-from service.api.security import Security, presented_key, requires_role
+from service.api.security import Security, authenticate, requires_role
 from service.observability import Metrics, method_label
 
 __all__ = ["CLIENT_CLOSED_REQUEST", "REQUEST_ID_PATTERN", "BodyLimits", "RequestGuard", "RouteRule"]
@@ -116,13 +116,18 @@ class RequestGuard:
         if scope["type"] != "http":
             await self._inner(scope, receive, send)
             return
+        method = scope["method"]
+        if method == "HEAD":
+            # HEAD is GET without the body (RFC 9110 §9.3.2), so every GET route answers it, with GET's
+            # status and headers (a load balancer's `HEAD /healthz` probe included); _Exchange drops the body.
+            scope = {**scope, "method": "GET"}
         state: MutableMapping[str, Any] = scope.setdefault("state", {})
         headers = _headers(scope)
         given = headers.get("x-request-id", "")
         request_id = given if _REQUEST_ID_RE.fullmatch(given) else uuid.uuid4().hex
         state["request_id"] = request_id
         state["key_id"] = None
-        exchange = _Exchange(send, request_id=request_id)
+        exchange = _Exchange(send, request_id=request_id, head=method == "HEAD")
         start = time.perf_counter()
         route = self._route(scope)
         try:
@@ -161,12 +166,12 @@ class RequestGuard:
         # Route templates keep metric labels bounded (no ids from paths).
         template = route.route.path if route is not None else "unmatched"
         status = CLIENT_CLOSED_REQUEST if exchange.disconnected else exchange.status
-        self._metrics.observe_request(route=template, method=scope["method"], status=status, seconds=elapsed)
+        self._metrics.observe_request(route=template, method=method, status=status, seconds=elapsed)
         logger.info(
             "request",
             extra={
                 "request_id": request_id,
-                "method": method_label(scope["method"]),
+                "method": method_label(method),
                 "route": template,
                 "status": status,
                 "latency_ms": round(elapsed * 1e3, 2),
@@ -198,7 +203,7 @@ class RequestGuard:
         if route is None or not route.protected:
             return None
         try:
-            principal = keyring.authenticate(presented_key(headers))
+            principal = authenticate(keyring, headers)
         except ServiceError as exc:
             return exc
         state["principal"] = principal
@@ -258,9 +263,10 @@ def _counted(receive: Receive, limit: int, exchange: _Exchange) -> Receive:
 class _Exchange:
     """The response side of one request: status seen, headers added, the app silenced after a 413."""
 
-    def __init__(self, send: Send, *, request_id: str) -> None:
+    def __init__(self, send: Send, *, request_id: str, head: bool = False) -> None:
         self._send = send
         self._request_id = request_id
+        self._head = head
         self.status = 500
         self.started = False
         self.overflowed: int | None = None
@@ -281,6 +287,8 @@ class _Exchange:
                 # The server may not be able to reuse this connection; say so instead of dropping it.
                 headers.append((b"connection", b"close"))
             message = {**message, "headers": headers}
+        elif message["type"] == "http.response.body" and self._head:
+            message = {**message, "body": b""}  # Content-Length stays GET's, as HEAD requires
         await self._send(message)
 
     async def refuse(self, error: ServiceError) -> None:
@@ -302,4 +310,4 @@ class _Exchange:
         self.started = True
         self.status = status
         await self._send({"type": "http.response.start", "status": status, "headers": headers})
-        await self._send({"type": "http.response.body", "body": body})
+        await self._send({"type": "http.response.body", "body": b"" if self._head else body})

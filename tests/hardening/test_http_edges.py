@@ -122,6 +122,19 @@ def test_a_chunked_body_past_its_limit_is_refused_as_it_arrives(keyed_app: FastA
     assert status == 413 and pulled <= (MAX_UPLOAD_BYTES * 4 // 3 + 64 * 1024) // len(chunk) + 1
 
 
+def test_two_different_keys_in_one_request_are_401(keyed_app: FastAPI) -> None:
+    # A valid Bearer key carried a garbage (or empty) X-API-Key past the check; the document's security is
+    # one scheme or the other. The same key in both headers is one key.
+    client = TestClient(keyed_app)
+    bearer = {"Authorization": f"Bearer {KEY}"}
+    for other in ("afk_other", ""):
+        response = client.get("/v1/persons", headers={**bearer, "X-API-Key": other})
+        assert response.status_code == 401, response.text
+        assert response.json()["error"]["code"] == "unauthorized"
+    assert client.get("/v1/persons", headers={**bearer, "X-API-Key": KEY}).status_code == 200
+    assert client.get("/v1/persons", headers={"X-API-Key": KEY}).status_code == 200
+
+
 def test_invalid_json_without_a_key_is_401_and_a_declared_huge_body_is_413(keyed_app: FastAPI) -> None:
     with TestClient(keyed_app) as api:
         invalid = api.post("/v1/persons", content=b"{not json", headers={"content-type": "application/json"})
@@ -166,6 +179,36 @@ def test_next_move_numbers_out_of_range_are_422(api: TestClient, fields: dict[st
     assert response.json()["error"]["code"] == "unprocessable"
 
 
+TINY_ANGLES = {
+    # Issue 20 #6: ZeroDivisionError in pose-steps' _excess, OverflowError in frontal-jump's floor, and a
+    # 200 asking the robot to move 1e-300 degrees.
+    "pitch-step-subnormal": {"axes": "yaw,pitch", "pitch_theta_deg": 5e-324},
+    "frontal-jump-tiny-step": {"policy": "frontal-jump", "theta_deg": 1e-308},
+    "step-1e-300": {"theta_deg": 1e-300},
+    "step-below-a-degree": {"theta_deg": 0.99},
+    "pitch-step-below-a-degree": {"axes": "yaw,pitch", "pitch_theta_deg": 0.5},
+}
+
+
+@pytest.mark.parametrize("fields", TINY_ANGLES.values(), ids=list(TINY_ANGLES))
+def test_a_step_below_a_degree_is_422_naming_the_field(api: TestClient, fields: dict[str, Any]) -> None:
+    for response in (
+        api.post("/v1/next-move", json=_frame_json(**fields)),
+        api.post("/v1/next-move", files={"image": ("f.jpg", FACE, "image/jpeg")}, data=fields),
+    ):
+        assert response.status_code == 422, response.text
+        error = response.json()["error"]
+        assert error["code"] == "unprocessable" and "greater than or equal to 1" in error["message"]
+
+
+def test_a_step_of_one_degree_is_served_by_every_policy_on_both_axes(api: TestClient) -> None:
+    for policy in ("frontal-jump", "pose-steps", "synthesis"):
+        fields = {"policy": policy, "axes": "yaw,pitch", "theta_deg": 1, "pitch_theta_deg": 1, "max_steps": 8}
+        response = api.post("/v1/next-move", json=_frame_json(**fields))
+        assert response.status_code == 200, response.text
+        assert float(response.json()["yaw_change_deg"]).is_integer()  # whole steps of 1°
+
+
 @pytest.mark.parametrize(
     "fields",
     [{"yaw_deltas": [HUGE]}, {"yaw_deltas": [1e308]}, {"face_index": HUGE}],
@@ -187,6 +230,30 @@ def test_moved_deg_at_the_limit_twice_keeps_the_session_usable(api: TestClient) 
         step = api.post("/v1/next-move", json=_frame_json(session_id=sid, moved_deg=180))
         assert step.status_code in (200, 409), step.text  # 409 once the session has answered
     assert api.get(f"/v1/sessions/{sid}").status_code == 200
+
+
+def test_a_repeated_field_is_422_on_every_frame_route(app: FastAPI, api: TestClient) -> None:
+    # Issue 20 #12: /v1/verify with `image` twice used the last one. Every route with a frame body, from the
+    # document, gets a repeated image, and a repeated scalar field of its own where it has one. (A name the
+    # route does not read is ignored, repeated or not; an array field takes one part per item.)
+    document = app.openapi()
+    forms = {
+        path.replace("{person_id}", "someone"): item["post"]["requestBody"]["content"]["multipart/form-data"]
+        for path, item in document["paths"].items()
+        if "multipart/form-data" in item.get("post", {}).get("requestBody", {}).get("content", {})
+    }
+    assert len(forms) == 5
+    image = ("f.jpg", FACE, "image/jpeg")
+    for path, form in forms.items():
+        scalars = [
+            n for n, f in form["schema"]["properties"].items() if f.get("type") in ("integer", "number")
+        ]
+        repeats = [[("image", image), ("image", image)]]
+        repeats += [[("image", image), (name, (None, b"1")), (name, (None, b"1"))] for name in scalars[:1]]
+        for parts in repeats:
+            response = api.post(path, files=parts)
+            assert response.status_code == 422, (path, response.text)
+            assert response.json()["error"]["detail"]["repeated"] == [parts[-1][0]]
 
 
 def test_frame_json_nested_past_the_parser_is_422(api: TestClient) -> None:

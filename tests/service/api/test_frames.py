@@ -16,12 +16,25 @@ from fastapi import Depends, FastAPI
 from fastapi.testclient import TestClient
 from pydantic import Field
 
-from service.active import Action, Reason
+from service.active import (
+    MAX_MAX_STEPS,
+    MAX_STEP_DEG,
+    MIN_STEP_DEG,
+    POLICIES,
+    Action,
+    Axes,
+    Fusion,
+    PolicyName,
+    Reason,
+    Side,
+    Stop,
+)
 from service.api.deps import get_core
 from service.api.errors import install_error_handlers
 from service.api.frames import (
     MAX_ANGLE_DEG,
     Angle,
+    Flag,
     Frame,
     FrameBody,
     FrameFields,
@@ -31,6 +44,7 @@ from service.api.frames import (
     Text,
 )
 from service.api.schemas import (
+    FIRST_FRAME_ONLY,
     EnrollFields,
     NextMoveFields,
     RecognizeFields,
@@ -39,6 +53,7 @@ from service.api.schemas import (
 )
 from service.app import create_app
 from service.config import Settings
+from service.synthesize import MAX_ABS_DELTA
 
 IMAGE = b"\xff\xd8not-decoded-here\xff\xd9"
 
@@ -47,7 +62,7 @@ class Fields(FrameFields):
     number: Number | None = None
     angle: Angle | None = None
     count: Integer | None = Field(None, ge=1, le=10)
-    flag: bool = False
+    flag: Flag = False
     name: Text | None = None
     angles: NumberList | None = None
 
@@ -86,7 +101,7 @@ def _json(api: TestClient, raw_fields: str = "") -> Any:
 ACCEPTED = {
     "number-string": ({"number": "1.5"}, ', "number": 1.5', {"number": 1.5}),
     "integer-as-float": ({"count": "3.0"}, ', "count": 3.0', {"count": 3}),
-    "bool-words": ({"flag": "yes"}, ', "flag": true', {"flag": True}),
+    "bool-words": ({"flag": "True"}, ', "flag": true', {"flag": True}),
     "empty-is-default": ({"count": "", "name": ""}, ', "count": null, "name": ""', {"count": None}),
     "comma-list": ({"angles": "-15,15"}, ', "angles": "-15,15"', {"angles": [-15.0, 15.0]}),
     "bracket-list": ({"angles": "[-15, 15]"}, ', "angles": [-15, 15]', {"angles": [-15.0, 15.0]}),
@@ -125,6 +140,10 @@ REFUSED_JSON = {
     "lone-surrogate": ', "name": "\\udc00"',
     "long-text": ', "name": "' + "x" * 257 + '"',
     "maybe-for-bool": ', "flag": "maybe"',
+    # The document's type is boolean: pydantic's other spellings are refused (the schema calls them wrong).
+    "yes-for-bool": ', "flag": "yes"',
+    "one-for-bool": ', "flag": 1',
+    "zero-string-for-bool": ', "flag": "0"',
 }
 
 
@@ -147,6 +166,8 @@ REFUSED_FORM = {
     "long": {"name": "x" * 10_000},
     "brackets": {"angles": "[" * 5000},
     "maybe": {"flag": "maybe"},
+    "zero": {"flag": "0"},
+    "on": {"flag": "on"},
 }
 
 
@@ -162,6 +183,35 @@ def test_a_list_field_repeated_in_a_form_is_one_list(api: TestClient) -> None:
     response = api.post("/frame", files=files)
     assert response.status_code == 200, response.text
     assert response.json()["fields"]["angles"] == [-15.0, 15.0]
+
+
+REPEATED = {
+    "image": [("image", ("g.jpg", IMAGE, "image/jpeg"))],
+    "further-image": [("second", ("s.jpg", b"1", "image/jpeg")), ("second", ("t.jpg", b"2", "image/jpeg"))],
+    "number": [("number", (None, b"1")), ("number", (None, b"2"))],
+    "same-value": [("name", (None, b"a")), ("name", (None, b"a"))],
+    "flag": [("flag", (None, b"true")), ("flag", (None, b"false"))],
+}
+
+
+@pytest.mark.parametrize("parts", REPEATED.values(), ids=list(REPEATED))
+def test_a_repeated_form_field_or_file_is_422_naming_it(api: TestClient, parts: list[Any]) -> None:
+    # Issue 20 #12: the last of two images (or of two values) was used silently.
+    files = [("image", ("f.jpg", IMAGE, "image/jpeg")), *parts]
+    response = api.post("/frame", files=files)
+    assert response.status_code == 422, response.text
+    error = response.json()["error"]
+    name = parts[-1][0]
+    assert error["code"] == "unprocessable" and error["detail"] == {"repeated": [name]}
+    assert repr(name) in error["message"]
+
+
+def test_a_repeated_json_key_is_422_naming_it(api: TestClient) -> None:
+    for raw in (', "number": 1, "number": 2', ', "image_base64": "AAAA"'):
+        response = _json(api, raw)
+        assert response.status_code == 422, response.text
+        assert response.json()["error"]["code"] == "unprocessable"
+        assert len(response.json()["error"]["detail"]["repeated"]) == 1
 
 
 def test_body_shapes_keep_their_codes(api: TestClient) -> None:
@@ -232,7 +282,8 @@ def test_each_frame_body_is_its_model_plus_the_images(
     fields = list(model.model_fields)
     assert list(multipart) == ["image", *images, *fields]
     assert list(as_json) == ["image_base64", *(f"{i}_base64" for i in images), *fields]
-    assert multipart["image"] == {"type": "string", "format": "binary"}
+    assert multipart["image"] == {"type": "string", "format": "binary", "minLength": 1}
+    assert as_json["image_base64"] == {"type": "string", "format": "byte", "minLength": 1}
     for name, field in model.model_fields.items():
         assert multipart[name] == as_json[name]
         assert multipart[name].get("description") == field.description
@@ -245,6 +296,60 @@ def test_bounds_in_the_document_are_the_models(document: dict[str, Any]) -> None
     assert (fields["moved_deg"]["minimum"], fields["moved_deg"]["maximum"]) == (-MAX_ANGLE_DEG, MAX_ANGLE_DEG)
     assert (fields["seq"]["minimum"], fields["seq"]["maximum"]) == (1, 2**31)
     assert fields["moved"]["default"] is True
+    # Issue 20 #6, issue 26: the bounds PolicyConfig enforces are the schema's (none learned from a 422).
+    for name in ("theta_deg", "pitch_theta_deg"):
+        assert (fields[name]["minimum"], fields[name]["maximum"]) == (MIN_STEP_DEG, MAX_STEP_DEG)
+    assert (fields["max_steps"]["minimum"], fields["max_steps"]["maximum"]) == (0, MAX_MAX_STEPS)
+    for name in ("threshold_t", "unknown_below"):
+        assert (fields[name]["minimum"], fields[name]["maximum"]) == (0, 1)
+    for name, kind in {
+        "policy": PolicyName,
+        "fusion": Fusion,
+        "side": Side,
+        "stop": Stop,
+        "axes": Axes,
+    }.items():
+        assert fields[name]["enum"] == list(get_args(kind))
+    assert set(get_args(PolicyName)) == set(POLICIES)
+    synthesize = document["paths"]["/v1/synthesize"]["post"]["requestBody"]["content"]["application/json"]
+    deltas = synthesize["schema"]["properties"]["yaw_deltas"]
+    assert (deltas["minItems"], deltas["maxItems"]) == (1, 16)
+    assert (deltas["items"]["minimum"], deltas["items"]["maximum"]) == (-MAX_ABS_DELTA, MAX_ABS_DELTA)
+    verify = document["paths"]["/v1/verify"]["post"]["requestBody"]["content"]
+    assert verify["application/json"]["schema"]["oneOf"] == [
+        {"required": ["image2_base64"], "properties": {"person_id": False}},
+        {"required": ["person_id"], "properties": {"image2_base64": False}},
+    ]
+    assert [b["required"] for b in verify["multipart/form-data"]["schema"]["oneOf"]] == [
+        ["image2"],
+        ["person_id"],
+    ]
+
+
+def test_rules_over_several_next_move_fields_are_in_the_document_and_enforced(
+    document: dict[str, Any], api: TestClient
+) -> None:
+    schema = document["paths"]["/v1/next-move"]["post"]["requestBody"]["content"]["multipart/form-data"][
+        "schema"
+    ]
+    first_frame, stayed = (rule["anyOf"] for rule in schema["allOf"])
+    assert first_frame == [
+        {"properties": {"session_id": False}},
+        {"properties": dict.fromkeys(FIRST_FRAME_ONLY, False)},
+    ]
+    assert stayed[0] == {"properties": {"moved": {"const": True}}}
+    assert set(stayed[1]["properties"]) == {"moved_deg", "moved_pitch_deg"}
+    image = {"image": ("f.jpg", IMAGE, "image/jpeg")}
+    for option in FIRST_FRAME_ONLY:
+        value = {"policy": "random", "fusion": "max", "side": "pose", "stop": "paper", "axes": "yaw"}.get(
+            option, "1"
+        )
+        response = api.post("/next-move", files=image, data={"session_id": "s", option: value})
+        assert response.status_code == 422, (option, response.text)
+        assert "first frame" in response.json()["error"]["message"]
+    assert (
+        api.post("/next-move", files=image, data={"session_id": "s", "k": "2", "seq": "2"}).status_code == 200
+    )
 
 
 def _literal_values(kind: Any) -> list[Any]:
