@@ -23,10 +23,10 @@ Procedure (documented in ``docs/results/open-set.md``):
    many easy negatives of one group would pay for the false names of another.
 4. **Session table**, from **episodes** (:class:`Episode`: the views a virtual robot would see of one
    face, in order). Among the episodes whose first view is NOT named at a FAR's per-frame cut (the
-   sessions that move), the session cut is the lowest posterior that at most that FAR's share of them
-   reach with a pooled answer, after any move, naming a wrong person or a stranger (and never below the
-   per-frame cut): moving then adds false names at no more than the FAR, and only among faces the
-   first view could not name. Without episodes the fallback's session
+   sessions that move), the session cut is the lowest posterior that at most a tenth of that FAR's
+   share of them (:data:`SESSION_SHARE`) reach with a pooled answer, after any move, naming a wrong
+   person or a stranger (and never below the per-frame cut): moving then adds few false names, and
+   only among faces the first view could not name. Without episodes the fallback's session
    table is kept, or the per-frame table is used.
 
 Usage::
@@ -116,6 +116,10 @@ class Episode:
             raise ValueError("an episode needs a first view and at least one view after a move")
 
 
+#: The share of the target FAR that moving may add among the sessions that move. A tenth, not all of
+#: it: on Pointing'04 the fit's episodes (series 1 against series 1) are easier than a robot's next
+#: session, and at the full FAR pooled answers named 7 % of series-2 strangers (protocol (e)).
+SESSION_SHARE = 0.1
 #: Episodes ignore the embedder's threshold (FRC > 0 also bounds a served answer): scoring them with
 #: the largest L2 distance between unit vectors keeps every pooled answer eligible, the cautious side.
 _EPISODE_THRESHOLD = 2.0
@@ -287,11 +291,11 @@ def _session_table(model: ConfidenceModel, episodes: Sequence[Episode]) -> list[
     first_arr, worst_arr = np.asarray(first), np.asarray(worst)
     table = []
     for far, cut in model.far_table:
-        # Moving sessions may add false names only within the FAR's share of the sessions that move
-        # (their first view named nobody): the cut is the lowest above all but that many of them.
+        # Moving sessions may add false names only within SESSION_SHARE of the FAR among the sessions
+        # that move (their first view named nobody): the cut is the lowest above all but that many.
         moving = np.sort(worst_arr[(first_arr < cut) & (worst_arr > 0.0)])
         n_moving = int((first_arr < cut).sum())
-        allowed = int(math.floor(far * n_moving))
+        allowed = int(math.floor(far * SESSION_SHARE * n_moving))
         top = float(moving[len(moving) - allowed - 1]) if allowed < len(moving) else 0.0
         table.append((far, min(1.0, max(cut, float(np.nextafter(top, 2.0))))))
     # Keep the table non-increasing in FAR like the per-frame one.

@@ -1,8 +1,9 @@
 """The open-set model: one posterior over "which enrolled person is this face, or nobody".
 
-For one face the service knows the distances to its nearest enrolled persons (nearest sample of each),
-the face's :class:`FaceContext` (pose, detector score, face size, the embedding's raw norm) and how many
-persons are enrolled (N). The model turns that into
+For one face the service knows the distances to its nearest enrolled persons (nearest sample of each)
+and their sample counts, the face's :class:`FaceContext` (its embedding and its cohort among the
+enrolled faces; pose, detector score, face size, the embedding's raw norm) and how many persons are
+enrolled (N). The model turns that into
 
 * per listed person i an **evidence** ``llr_i = log p(d_i | face is i) / p(d_i | face is someone else)``
   (:meth:`ConfidenceModel.evidence`), and
@@ -16,20 +17,24 @@ persons are enrolled (N). The model turns that into
   that match a face equally well split its mass and neither is named; and the stranger term grows with
   the gallery, because the more people are enrolled, the likelier one of them resembles a stranger.
 
-The evidence is a logistic function of a few per-query statistics meant to transfer between cameras and
-populations (fitted on one dataset, checked on another: ``docs/results/open-set.md``):
+The evidence is a logistic function of one per-query statistic meant to transfer between cameras and
+populations (fitted on one dataset, checked on another: ``docs/results/open-set.md``), ``z`` and ``z²``:
+the face's cosine similarity to the person **normalised against a cohort**, the face's own similarities
+to impostors. The cohort is the background population's (its mean embedding and covariance,
+:attr:`ConfidenceModel.background_mean` / ``…_cov``: statistics, no face template; ``mean = q·m``,
+``var = qᵀ C q``) pulled towards the deployment's own (``FaceContext.gallery_cohort``: a random sample
+of the enrolled faces, the nearest person's left out) the more persons stand behind it. An image
+condition that makes every face look alike (greyscale, a tight low-resolution crop) raises all of a
+face's similarities, and the cohort absorbs it; a studio whose people all look alike to the recogniser
+raises the deployment's cohort. A person's similarity is that of its nearest sample, the largest of n,
+so its z is read as the best of n draws (:func:`best_of`): an impostor enrolled nine times reaches
+further into the tail than one enrolled once.
 
-* ``z``: the face's cosine similarity to the person, **normalised against a cohort**: minus the mean and
-  over the spread of the similarity of this very face to a background population. Both come from the
-  background's mean embedding and covariance (:attr:`ConfidenceModel.background_mean`, ``…_cov``:
-  statistics, no face template): ``mean = q·m``, ``var = qᵀ C q``. An image condition that makes every
-  face look alike (greyscale, a tight low-resolution crop) raises every similarity of that face, and
-  the cohort absorbs it.
-* ``quality``: log of the embedding's norm before normalisation over :data:`QUALITY_REF`. A margin-
-  trained recogniser gives blurred, small, profile or badly aligned crops short embeddings; genuine
-  similarities then drop (measured: median 0.46 in the lowest quartile of norms, 0.79 in the highest, on
-  Pointing'04), so the same z is weaker evidence. Interacted with z.
-* ``yaw`` (|yaw| / 90) and ``size`` (log2 of the face side over 64 px), each interacted with z.
+Pose, face size, detector score and the embedding's raw norm (a face-quality estimate) carry information
+on one dataset (genuine similarities halve between the highest and lowest quartile of norms on
+Pointing'04) but, as extra terms, they made the model worse on the dataset left out of the fit: they
+mostly tell the datasets apart (docs/results/open-set.md). They stay in :class:`FaceContext`, the
+record of what the service knows about a face, and the model does not read them.
 
 The operating point comes from the target false-accept rate: ``far_table`` holds, for a grid of FARs,
 the posterior above which that share of the fit data's faces that should not be named (strangers, and
@@ -52,7 +57,7 @@ import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from functools import lru_cache
+from statistics import NormalDist
 from pathlib import Path
 from typing import Any
 
@@ -63,7 +68,7 @@ __all__ = [
     "DEFAULT_ASSET",
     "FEATURE_NAMES",
     "MODEL_FORMAT",
-    "QUALITY_REF",
+    "best_of",
     "ConfidenceModel",
     "FaceContext",
     "ModelError",
@@ -75,10 +80,7 @@ __all__ = [
 DEFAULT_ASSET = Path(__file__).resolve().parent / "assets" / "confidence.json"
 #: Bump when the asset layout or the meaning of a feature changes.
 MODEL_FORMAT = 3
-FEATURE_NAMES: tuple[str, ...] = ("z", "z_sq", "quality", "z_quality", "yaw", "z_yaw", "size", "z_size")
-#: SFace's median raw embedding norm on Pointing'04 (the quality feature is log(norm / this)).
-QUALITY_REF = 10.0
-_SIZE_REF_PX = 64.0
+FEATURE_NAMES: tuple[str, ...] = ("z", "z_sq")
 #: How many enrolled persons' worth of evidence the background cohort counts as (a gallery of this many
 #: persons weighs as much as the background).
 COHORT_PRIOR_PERSONS = 8.0
@@ -93,13 +95,14 @@ class ModelError(ValueError):
 
 @dataclass(frozen=True, slots=True)
 class FaceContext:
-    """What the service knows about a face besides its distances to enrolled persons.
+    """What the service knows about a face besides its distances to enrolled persons (the model reads
+    ``embedding`` and ``gallery_cohort``; see the module docstring for why not the rest).
 
     Attributes:
         yaw, pitch: estimated head pose in degrees (sign ignored).
         det_score: the detector's score of the face (for a synthesized view: its source face's).
         face_size: the face box side in pixels, √(w·h).
-        quality: the embedding's L2 norm before normalisation; 0 = unknown (read as :data:`QUALITY_REF`).
+        quality: the embedding's L2 norm before normalisation (a face-quality estimate); 0 = unknown.
         embedding: the face's unit embedding, for the cohort statistics; None = the background's
             average cohort (callers that only have distances).
         gallery_cohort: ``(mean, variance, persons)`` of the face's cosine similarities to a sample
@@ -123,26 +126,22 @@ class FaceContext:
             raise ValueError(f"quality must be >= 0, got {self.quality!r}")
 
 
-@lru_cache(maxsize=256)
-def max_normal_moments(n: int) -> tuple[float, float]:
-    """Mean and standard deviation of the largest of ``n`` independent standard normal draws.
+_NORMAL = NormalDist()
 
-    A person's similarity is that of its nearest sample, the largest of n: an impostor with nine
-    samples reaches further into the cohort's tail than one with one, so its z is measured against
-    this (e(1) = 0, e(2) ≈ 0.56, e(9) ≈ 1.49).
+
+def best_of(z: float, n: int) -> float:
+    """The z of a similarity as the best of ``n`` samples: the normal quantile with the same upper tail
+    as the largest of n independent draws, ``Φ⁻¹(Φ(z)ⁿ)`` (z itself for n = 1).
+
+    A person's similarity is that of its nearest sample: an impostor enrolled nine times is about nine
+    times as likely to reach a high similarity as one enrolled once, so the same similarity is weaker
+    evidence for it.
     """
-    n = max(1, min(int(n), 4096))
-    x = np.linspace(-9.0, 9.0, 18001)
-    log_cdf = np.log(np.clip(0.5 * (1.0 + _erf(x / math.sqrt(2.0))), 1e-300, 1.0))
-    pdf = n * np.exp(-0.5 * x * x - 0.5 * math.log(2 * math.pi) + (n - 1) * log_cdf)
-    pdf /= np.trapezoid(pdf, x)
-    mean = float(np.trapezoid(x * pdf, x))
-    var = float(np.trapezoid((x - mean) ** 2 * pdf, x))
-    return mean, math.sqrt(max(var, 1e-12))
-
-
-def _erf(x: np.ndarray) -> np.ndarray:
-    return np.vectorize(math.erf, otypes=[np.float64])(x)
+    if n <= 1:
+        return z
+    upper = 0.5 * math.erfc(z / math.sqrt(2.0))  # P(one draw > z), accurate far into the tail
+    tail = -math.expm1(min(int(n), 1_000_000) * math.log1p(-min(upper, 1.0 - 1e-16)))
+    return -_NORMAL.inv_cdf(min(max(tail, 1e-300), 1.0 - 1e-16))
 
 
 def features(
@@ -163,20 +162,9 @@ def features(
     counts = [1] * len(s) if samples is None else list(samples)
     if len(counts) != len(s):
         raise ValueError("one sample count per listed person")
-    moments = np.asarray([max_normal_moments(n) for n in counts], dtype=np.float64)
-    z = (s - mean - std * moments[:, 0]) / (std * moments[:, 1])
-    quality = math.log(max(ctx.quality, 1e-3) / QUALITY_REF) if ctx.quality > 0 else 0.0
-    quality = min(1.0, max(-1.5, quality))
-    yaw = min(abs(ctx.yaw), 90.0) / 90.0
-    size = float(np.clip(math.log2(max(ctx.face_size, 1.0) / _SIZE_REF_PX), -3.0, 3.0))
+    z = np.asarray([best_of(float(v), n) for v, n in zip((s - mean) / std, counts, strict=True)])
     out[:, 0] = z
     out[:, 1] = z * z
-    out[:, 2] = quality
-    out[:, 3] = z * quality
-    out[:, 4] = yaw
-    out[:, 5] = z * yaw
-    out[:, 6] = size
-    out[:, 7] = z * size
     return out
 
 

@@ -15,7 +15,7 @@ from clients.cli import main
 from common.errors import EmbedderMismatch
 from gallery.service import Gallery
 from gallery.store import open_store
-from service.calibration import load_model
+from service.calibration import FaceContext, load_model
 from service.config import Settings
 from service.core import build_core
 from service.enrollment import enroll_face
@@ -73,10 +73,9 @@ def test_refit_on_a_folder_keeps_the_procedure_and_its_guarantees(pipeline: Visi
     # A background population replaces the cohort statistics.
     with_background = refit_model(table, version="test", base=base, background=table)
     assert with_background.background_mean != base.background_mean
-    # The refitted posterior still sums to at most 1 and names the right person from a frontal photo.
-    row = int(np.flatnonzero(table.identities == table.identities[0])[-1])
-    others = table.embeddings[table.identities != table.identities[row]]
-    assert len(others) > 0
+    # The refitted posterior still sums to 1 with "nobody".
+    confidences, nobody = model.posterior([0.6, 1.2], FaceContext(0.0, 0.0, 0.9, 90.0), enrolled=3)
+    assert sum(confidences) + nobody == pytest.approx(1.0)
 
 
 def test_reembed_command_rebuilds_a_gallery_of_another_embedder(
@@ -125,9 +124,9 @@ def test_calibrate_command_refits_the_confidence_model(
     assert report["confidence_model"] == str(out) and 0.0 < report["min_confidence_at_target_far"] <= 1.0
     refitted = load_model(out)
     shipped = load_model()
-    assert refitted.version.startswith("operator-") and refitted.yaw_edges == shipped.yaw_edges
-    # The fixture covers frontal views: that bin is refitted, so it differs from the shipped weights.
-    assert refitted.weights[0] != shipped.weights[0]
+    assert refitted.version.startswith("operator-") and refitted.background_mean == shipped.background_mean
+    # The evidence is refitted on the folder; without --background the shipped cohort is kept.
+    assert refitted.weights != shipped.weights
     # The refitted model is what the service loads when pointed at it.
     settings = Settings(data_dir=tmp_path / "data", model_cache_dir=model_cache, confidence_model_path=out)
     assert load_model(settings.confidence_model_path).to_dict() == refitted.to_dict()

@@ -34,7 +34,7 @@ def test_settings_errors_name_each_variable(
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert "ACTIVEFACE_TARGET_FAR: Input should be less than 1" in err
-    assert "ACTIVEFACE_THETA_DEG: Input should be greater than 0" in err
+    assert "ACTIVEFACE_THETA_DEG: Input should be greater than or equal to 1" in err
 
     monkeypatch.delenv("ACTIVEFACE_TARGET_FAR")
     monkeypatch.delenv("ACTIVEFACE_THETA_DEG")
