@@ -15,6 +15,7 @@ The script is deterministic: rerunning it rewrites identical files (same OpenCV/
 
 from __future__ import annotations
 
+import argparse
 import csv
 import os
 import sys
@@ -253,6 +254,10 @@ def rendered_images(seed: int = 2026) -> dict[str, np.ndarray]:
 
 
 def main() -> None:
+    # --help only prints the docstring: without a parser it would have rewritten the fixtures.
+    argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    ).parse_args()
     base = Path(os.environ.get("ACTIVEFACE_DATASETS", REPO.parent / "shared" / "datasets"))
     root = base / "pointing04"
     if not (root / "manifest.csv").is_file():

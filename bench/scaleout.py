@@ -40,6 +40,11 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+# The replica harness lives in tests/ (a package of the checkout, not of the install). ``python -m bench.X``
+# from the checkout has it on sys.path; ``python bench/X.py`` has only bench/, so add the checkout.
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 from clients.datasets import Dataset
 from tests.scaleout import scenarios as sc
 from tests.scaleout.fleet import RobotSpec, Step, load_fixture_dataset, robot_specs

@@ -30,6 +30,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+# The replica harness lives in tests/ (a package of the checkout, not of the install). ``python -m bench.X``
+# from the checkout has it on sys.path; ``python bench/X.py`` has only bench/, so add the checkout.
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 from clients.loadtest import LoadTestConfig, find_images, run_loadtest
 from clients.sdk import ActiveFaceClient
 from service.config import Settings

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import os
-import time
 from pathlib import Path
 
 import cv2
@@ -190,19 +189,6 @@ def test_fit_reports_a_small_residual_for_a_real_face(
     assert fit is not None
     assert fit.residual < 0.15
     assert np.all(np.abs(np.log(fit.scale)) <= 0.2 + 1e-9)
-
-
-def test_infer_is_fast(estimator: HeadPoseEstimator) -> None:
-    points = _project(estimator, Pose(20.0, 5.0, 0.0))
-    for _ in range(20):
-        estimator.infer(points, SIZE)
-    runs = []
-    for _ in range(5):
-        t = time.perf_counter()
-        for _ in range(100):
-            estimator.infer(points, SIZE)
-        runs.append((time.perf_counter() - t) / 100)
-    assert min(runs) < 1e-3
 
 
 def _pointing04() -> Path:

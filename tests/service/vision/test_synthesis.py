@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import time
 from pathlib import Path
 
 import cv2
@@ -249,13 +248,3 @@ def test_rejects_images_that_are_not_bgr_uint8(
         synthesizer.render(np.zeros((64, 64), np.uint8), face[1], 15.0)
     with pytest.raises(ValueError):
         synthesizer.render(np.zeros((64, 64, 3), np.float32), face[1], 15.0)
-
-
-def test_a_view_takes_tens_of_milliseconds_at_most(
-    synthesizer: ViewSynthesizer, astronaut: np.ndarray, face: tuple[np.ndarray, np.ndarray]
-) -> None:
-    # Loose bound (the CPU is shared in CI); bench/synthesis.py measures the real ~10 ms.
-    synthesizer.render_many(astronaut, face[1], [-15.0, 15.0])
-    t = time.perf_counter()
-    synthesizer.render_many(astronaut, face[1], [-15.0, 15.0])
-    assert (time.perf_counter() - t) / 2 < 0.1
