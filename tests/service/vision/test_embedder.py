@@ -51,3 +51,15 @@ def test_similarity_transform_recovers_known_transform() -> None:
     np.testing.assert_allclose(matrix[:, :2], rot, atol=1e-4)
     np.testing.assert_allclose(matrix[:, 2], shift, atol=1e-3)
     assert np.isfinite(similarity_transform(np.ones((5, 2)), TEMPLATE_112)).all()
+
+
+def test_infer_with_norms_gives_unit_rows_and_raw_norms(pipeline: VisionPipeline) -> None:
+    image = cv2.imread(str(fixture_image("person01146+0+0.jpg")))
+    crop = align_face(image, pipeline.detector.infer(image)[0].landmarks)
+    unit, norms = pipeline.embedder.infer_with_norms([crop, crop])
+    assert unit.shape == (2, 128) and norms.shape == (2,) and norms.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(unit, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(unit, pipeline.embedder.infer([crop, crop]), atol=1e-6)
+    assert norms[0] > 1.0  # SFace's raw outputs are far from unit length
+    empty_unit, empty_norms = pipeline.embedder.infer_with_norms([])
+    assert empty_unit.shape == (0, 128) and empty_norms.shape == (0,)
