@@ -41,6 +41,17 @@ class Settings(BaseSettings):
     detector_path: Path | None = None
     embedder_path: Path | None = None
     threads: int = Field(0, ge=0, le=64, description="onnxruntime intra-op threads; 0 = one per core")
+    # Embedder arithmetic (issue 21): fp32, or int8 (static quantization calibrated on aligned Pointing'04
+    # series-1 and LFW crops; speed and cosine to fp32 in docs/results/performance.md). int8 embeddings
+    # carry their own fingerprint, so a gallery enrolled at the other precision is re-embedded, not mixed.
+    # fp32 stays the default: the confidence model is fitted on fp32 distances.
+    precision: Literal["fp32", "int8"] = "fp32"
+    # Faces of concurrent requests share embedder passes (service.vision.batching); false = one per call.
+    embed_batching: bool = True
+    # A pass waits this long for more faces, only while another pass runs (a lone robot never waits).
+    embed_batch_wait_ms: float = Field(2.0, ge=0.0, le=2.0)
+    # Faces waiting for the embedder at most; more wait up to decode_wait_s for room, then 503 overloaded.
+    embed_queue_faces: int = Field(256, ge=1, le=65536)
 
     # Gallery storage URL; None = SQLite file <data_dir>/gallery.db.
     gallery_url: str | None = None

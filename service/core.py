@@ -22,7 +22,7 @@ from service.sessions import SessionStore, open_session_store
 from service.vision.detector import YuNetDetector
 from service.vision.embedder import SFaceEmbedder
 from service.vision.image import DecodeBudget, DecodedImage, decode_image
-from service.vision.models import DETECTOR, EMBEDDER, ModelSpec, prepare_model
+from service.vision.models import DETECTOR, EMBEDDER, EMBEDDER_INT8, ModelSpec, prepare_model
 from service.vision.pipeline import VisionPipeline
 from service.vision.pose import HeadPoseEstimator
 from service.vision.synthesis import ViewSynthesizer
@@ -89,10 +89,15 @@ def build_pipeline(settings: Settings) -> VisionPipeline:
         max_faces=settings.max_faces,
         threads=settings.threads,
     )
+    spec = EMBEDDER_INT8 if settings.precision == "int8" else EMBEDDER
     embedder = SFaceEmbedder(
-        _model_path(settings.embedder_path, settings=settings, spec=EMBEDDER),
+        _model_path(settings.embedder_path, settings=settings, spec=spec),
         threads=settings.threads,
-        source_digest=None if settings.embedder_path else EMBEDDER.sha256,
+        source_digest=None if settings.embedder_path else spec.space_digest,
+        batching=settings.embed_batching,
+        batch_wait_s=settings.embed_batch_wait_ms / 1e3,
+        max_queue=settings.embed_queue_faces,
+        queue_wait_s=settings.decode_wait_s,
     )
     pose = HeadPoseEstimator(focal_scale=settings.camera_focal_scale)
     return VisionPipeline(detector=detector, embedder=embedder, pose=pose)

@@ -14,8 +14,10 @@ portable graph at load takes ~40 ms once per session.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import importlib.util
+import json
 import logging
 import os
 import tempfile
@@ -25,14 +27,17 @@ from pathlib import Path
 import onnx
 
 from common.errors import ModelError
-from service.vision.convert import dequantize_model, optimize_model
+from service.vision.convert import dequantize_model, optimize_model, quantize_model
 
 __all__ = [
     "DETECTOR",
     "EMBEDDER",
+    "EMBEDDER_INT8",
     "MANIFEST",
+    "Int8Calibration",
     "ModelSpec",
     "convert_model",
+    "int8_calibration",
     "prepare_model",
     "sha256_file",
     "shipped_path",
@@ -56,6 +61,17 @@ class ModelSpec:
     dynamic_spatial: bool = False
     optimize: bool = True  # graph rewrites exact up to float rounding (convert.optimize_model)
     int8_gemm: bool = False  # block-quantized Gemm weights run as int8 MatMulNBits (not exact)
+    # Statically quantized to int8 (convert.quantize_model) with the activation ranges of this asset in
+    # service/vision/assets/ (written by bench/calibrate_int8.py from real aligned crops). Not exact.
+    int8_ranges: str | None = None
+
+    @property
+    def space_digest(self) -> str:
+        """Names the embedding space the converted file computes: the source digest, or, for an int8
+        build (a different function of the same weights), a digest of source and precision."""
+        if self.int8_ranges is None:
+            return self.sha256
+        return hashlib.sha256(f"{self.sha256}:int8".encode()).hexdigest()
 
 
 DETECTOR = ModelSpec(
@@ -73,7 +89,11 @@ EMBEDDER = ModelSpec(
     # int8 keeps cosine ≥ 0.99999 against OpenCV's float run on real faces.
     int8_gemm=True,
 )
+# ACTIVEFACE_PRECISION=int8: SFace statically quantized (QDQ, u8 activations × s8 per-channel weights).
+EMBEDDER_INT8 = dataclasses.replace(EMBEDDER, name="sface-int8", int8_ranges="sface_int8_ranges.json")
+# The shipped models (what every replica converts at start); EMBEDDER_INT8 is converted only when chosen.
 MANIFEST: dict[str, ModelSpec] = {spec.name: spec for spec in (DETECTOR, EMBEDDER)}
+ASSETS = Path(__file__).resolve().parent / "assets"
 
 
 def sha256_file(path: Path) -> str:
@@ -113,6 +133,38 @@ def _atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
+@dataclass(frozen=True, slots=True)
+class Int8Calibration:
+    """What an int8 build is quantized with: activation ranges and the layers kept in float."""
+
+    ranges: dict[str, tuple[float, float]]  # tensor name → (low, high)
+    keep_float: tuple[str, ...]  # output-name prefixes of nodes left in float
+
+
+def int8_calibration(spec: ModelSpec) -> Int8Calibration:
+    """The calibration asset of ``spec``'s int8 build.
+
+    Raises:
+        ModelError: the asset is missing, unreadable, or was written for another converter version.
+    """
+    if spec.int8_ranges is None:
+        raise ModelError(f"{spec.name} is not an int8 build")
+    path = ASSETS / spec.int8_ranges
+    try:
+        asset = json.loads(path.read_text(encoding="utf-8"))
+        if str(asset["converter_version"]) != CONVERTER_VERSION:
+            raise ModelError(
+                f"{path} was calibrated for converter v{asset['converter_version']}, this is "
+                f"v{CONVERTER_VERSION}: run bench/calibrate_int8.py --write"
+            )
+        return Int8Calibration(
+            ranges={name: (float(lo), float(hi)) for name, (lo, hi) in asset["ranges"].items()},
+            keep_float=tuple(str(prefix) for prefix in asset.get("keep_float", ())),
+        )
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ModelError(f"cannot read the int8 calibration asset {path}: {exc}") from exc
+
+
 def convert_model(model: onnx.ModelProto, spec: ModelSpec) -> onnx.ModelProto:
     """The conversion ``spec`` asks for, applied to the shipped (quantized) ``model``."""
     converted = dequantize_model(
@@ -121,7 +173,19 @@ def convert_model(model: onnx.ModelProto, spec: ModelSpec) -> onnx.ModelProto:
         dynamic_spatial=spec.dynamic_spatial,
         int8_gemm=spec.int8_gemm,
     )
-    return optimize_model(converted) if spec.optimize else converted
+    converted = optimize_model(converted) if spec.optimize else converted
+    if spec.int8_ranges is not None:
+        calibration = int8_calibration(spec)
+        converted = quantize_model(converted, ranges=calibration.ranges, keep_float=calibration.keep_float)
+    return converted
+
+
+def _cache_name(spec: ModelSpec) -> str:
+    name = f"{spec.sha256[:16]}-v{CONVERTER_VERSION}-{spec.name}"
+    if spec.int8_ranges is not None:
+        # New ranges make a new file: the cache never serves a build of older calibration.
+        name += "-" + sha256_file(ASSETS / spec.int8_ranges)[:8]
+    return name + ".onnx"
 
 
 def prepare_model(spec: ModelSpec, *, cache_dir: Path) -> Path:
@@ -133,7 +197,7 @@ def prepare_model(spec: ModelSpec, *, cache_dir: Path) -> Path:
     source = shipped_path(spec)
     if not source.is_file():
         raise ModelError(f"model file {source} is missing from the verifyface package")
-    cached = cache_dir / f"{spec.sha256[:16]}-v{CONVERTER_VERSION}-{spec.name}.onnx"
+    cached = cache_dir / _cache_name(spec)
     digest_file = cached.with_suffix(".sha256")
     if cached.is_file() and digest_file.is_file():
         if sha256_file(cached) == digest_file.read_text().strip():

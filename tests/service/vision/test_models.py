@@ -10,6 +10,7 @@ from common.errors import ModelError
 from service.vision import models
 from service.vision.convert import _dequantize_blocked, dequantize_model
 from service.vision.models import DETECTOR, EMBEDDER, prepare_model, sha256_file
+from service.vision.pipeline import VisionPipeline
 
 
 def test_prepare_converts_once_and_caches(tmp_path: Path) -> None:
@@ -81,3 +82,33 @@ def test_dequantize_model_returns_copy() -> None:
     n_nodes = len(original.graph.node)
     dequantize_model(original, dynamic_batch=True)
     assert len(original.graph.node) == n_nodes
+
+
+def test_int8_build_runs_int8_kernels_and_stays_close_to_fp32(
+    tmp_path: Path, pipeline: VisionPipeline
+) -> None:
+    import cv2
+    import onnxruntime as ort
+
+    from service.vision.align import align_face
+    from service.vision.embedder import SFaceEmbedder
+    from tests.conftest import fixture_image
+
+    int8_path = prepare_model(models.EMBEDDER_INT8, cache_dir=tmp_path)
+    assert int8_path.name.startswith(f"{EMBEDDER.sha256[:16]}-v{models.CONVERTER_VERSION}-sface-int8-")
+    ops = {n.op_type for n in onnx.load(str(int8_path)).graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops and "PRelu" not in ops
+    options = ort.SessionOptions()
+    options.optimized_model_filepath = str(tmp_path / "optimized.onnx")
+    ort.InferenceSession(str(int8_path), options, providers=["CPUExecutionProvider"])
+    fused = [n.op_type for n in onnx.load(str(tmp_path / "optimized.onnx")).graph.node]
+    assert fused.count("QLinearConv") > 50 and "QLinearAdd" in fused  # the QDQ pairs became int8 kernels
+    fp32 = pipeline.embedder
+    int8 = SFaceEmbedder(int8_path, threads=1, source_digest=models.EMBEDDER_INT8.space_digest)
+    assert int8.fingerprint != fp32.fingerprint  # a gallery never mixes the two precisions
+    crops = []
+    for name in ("person01146+0+0.jpg", "person02146+0+0.jpg", "person01246+0+0.jpg"):
+        image = cv2.imread(str(fixture_image(name)))
+        crops.append(align_face(image, pipeline.detector.infer(image)[0].landmarks))
+    cosine = (fp32.infer(crops) * int8.infer(crops)).sum(axis=1)
+    assert cosine.min() > 0.97  # bench/calibrate_int8.py reports the held-out distribution
