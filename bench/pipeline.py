@@ -8,8 +8,10 @@ Prints three markdown tables (mean / median / min, after a warm-up):
    at 1 thread and at onnxruntime's default threads, side by side with OpenCV DNN (``cv2.FaceDetectorYN`` +
    ``cv2.FaceRecognizerSF`` on the shipped int8 files) measured in the same run, and the ratio ours / OpenCV;
 2. SFace ms per face at 1 thread on real aligned crops: the plain float conversion (dequantize only, what
-   converter v1 shipped), ours, and OpenCV's ``feature()``, interleaved so load hits all alike;
-3. the floor: SFace FLOPs / single-thread sgemm rate, and each row's time over it.
+   converter v1 shipped), ours (fp32), ours at ``precision="int8"``, and OpenCV's ``feature()``,
+   interleaved so load hits all alike, with each row's cosine to ours fp32 on the same crops;
+3. the floor: SFace FLOPs / single-thread sgemm rate, and each row's time over it (the fp32 floor: the
+   int8 rows can go under it).
 
 FLOPs count a multiply-add as 2, like the sgemm rate (2·n³ per n×n×n product, onnxruntime's own MatMul at
 1 thread, best of several runs spread over the measurement). The model's FLOPs come from shape inference
@@ -281,6 +283,14 @@ def sface_table(frames: list[bytes], faces: int, rounds: int, cache: Path) -> li
     plain_session = create_session(plain_path, threads=1)
     cv2.setNumThreads(1)
     recognizer = cv2.FaceRecognizerSF.create(str(shipped_path(EMBEDDER)), "")
+    int8 = build_pipeline(
+        Settings(data_dir=cache, model_cache_dir=cache, threads=1, precision="int8")
+    ).embedder
+    reference = pipeline.embedder.infer(crops)
+    cosine = {
+        "ours, batch 1": (reference * reference).sum(axis=1),
+        "int8, batch 1": (int8.infer(crops) * reference).sum(axis=1),
+    }
 
     def blob(crop: np.ndarray) -> np.ndarray:  # the embedder's own pre-processing: BGR HWC → RGB NCHW
         return np.ascontiguousarray(crop[None].astype(np.float32)[..., ::-1].transpose(0, 3, 1, 2))
@@ -292,6 +302,8 @@ def sface_table(frames: list[bytes], faces: int, rounds: int, cache: Path) -> li
         ),
         "ours, batch 1": (lambda i: pipeline.embedder.infer(crops[i : i + 1]), 1),
         "ours, batch 8 (per face)": (lambda i: pipeline.embedder.infer([*crops, *crops][i : i + 8]), 8),
+        "int8, batch 1": (lambda i: int8.infer(crops[i : i + 1]), 1),
+        "int8, batch 8 (per face)": (lambda i: int8.infer([*crops, *crops][i : i + 8]), 8),
         "OpenCV feature(), batch 1": (lambda i: recognizer.feature(crops[i]), 1),
     }
     samples: dict[str, list[float]] = {k: [] for k in runs}
@@ -313,15 +325,32 @@ def sface_table(frames: list[bytes], faces: int, rounds: int, cache: Path) -> li
         f"{executed / 1e9:.3f}); onnxruntime sgemm at 1 thread {rate:.1f} GFLOP/s (best of {len(rates)}) "
         f"→ floor {floor:.2f} ms/face; {len(crops)} real crops × {rounds} rounds.",
         "",
-        "| SFace, 1 thread | mean ms/face | median | min | median / floor | min / floor |",
-        "|---|---|---|---|---|---|",
+        "| SFace, 1 thread | mean ms/face | median | min | median / floor | min / floor "
+        "| median / ours fp32 | cosine to fp32 (mean / min) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
+    ours = statistics.median(samples["ours, batch 1"])
     for name, values in samples.items():
         m = _stats(values)
+        cos = cosine.get(name.replace("batch 8 (per face)", "batch 1"))
+        cos_cell = f"{cos.mean():.4f} / {cos.min():.4f}" if cos is not None else "-"
         rows.append(
-            f"| {name} | {m[0]:.2f} | {m[1]:.2f} | {m[2]:.2f} | {m[1] / floor:.2f}× | {m[2] / floor:.2f}× |"
+            f"| {name} | {m[0]:.2f} | {m[1]:.2f} | {m[2]:.2f} | {m[1] / floor:.2f}× | {m[2] / floor:.2f}× "
+            f"| {m[1] / ours:.2f}× | {cos_cell} |"
         )
     return rows
+
+
+def _int8_isa() -> str:
+    """Which integer dot-product instructions onnxruntime can pick on this CPU (Linux /proc/cpuinfo)."""
+    try:
+        flags = set(Path("/proc/cpuinfo").read_text().split("flags", 2)[1].split("\n", 1)[0].split())
+    except (OSError, IndexError):
+        return "unknown"
+    found = [f for f in ("avx2", "avx_vnni", "avx512_vnni", "amx_int8") if f in flags]
+    return ", ".join(found) + (
+        "" if {"avx_vnni", "avx512_vnni"} & flags else " (no VNNI: u8×s8 via vpmaddubsw)"
+    )
 
 
 def main() -> None:
@@ -331,6 +360,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--faces", type=int, default=30, help="real crops timed in the SFace table")
+    parser.add_argument("--sface-only", action="store_true", help="only the SFace table (skip per stage)")
     args = parser.parse_args()
     frames = _frames(args.frames)
     cache = Path(tempfile.mkdtemp(prefix="activeface-bench-"))
@@ -338,8 +368,10 @@ def main() -> None:
         f"{len(frames)} frames × {args.repeat} repeats (+1 warm-up); onnxruntime {ort.__version__}, "
         f"OpenCV {cv2.__version__}, {os.cpu_count()} cores\n"
     )
-    print("## Per stage, ms — ours vs OpenCV DNN on the same shipped models\n")
-    print("\n".join(stage_table(frames, args.repeat, cache)))
+    print(f"CPU integer dot-product extensions: {_int8_isa()}\n")
+    if not args.sface_only:
+        print("## Per stage, ms — ours vs OpenCV DNN on the same shipped models\n")
+        print("\n".join(stage_table(frames, args.repeat, cache)))
     print("\n## SFace per face vs the FLOP floor\n")
     print("\n".join(sface_table(frames, args.faces, args.repeat, cache)))
 

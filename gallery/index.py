@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import shutil
 import tempfile
@@ -318,11 +319,7 @@ class FaceIndex:
                 short = []
                 for row, query in enumerate(pending):
                     best: dict[str, Hit] = {}
-                    # faiss returns ascending distances, so the first hit per person is its best one.
-                    for hit in _hits(state, distances[row], labels[row]):
-                        best.setdefault(hit.person_id, hit)
-                        if len(best) == k:
-                            break
+                    _best_per_person(state, distances[row], labels[row], best, k)
                     results[query] = list(best.values())
                     if len(best) < k and fetch < total:
                         if state.kind == "hnsw":
@@ -357,10 +354,7 @@ class FaceIndex:
             fetch = (k - len(best)) * _PERSON_OVERFETCH
             distances, labels = state.index.search(query[None, :], fetch, params=params)
             found = len(best)
-            for hit in _hits(state, distances[0], labels[0]):
-                best.setdefault(hit.person_id, hit)
-                if len(best) == k:
-                    break
+            _best_per_person(state, distances[0], labels[0], best, k)
             if len(best) == found:  # the graph offers no other person: as many as exist, or reachable
                 break
         return sorted(best.values(), key=lambda h: h.distance)
@@ -523,6 +517,36 @@ def _refresh_filter(state: _State, config: IndexConfig) -> None:
     else:
         state.selectors = ()
     state.params = params
+
+
+def _best_per_person(
+    state: _State, distances: npt.NDArray[Any], labels: npt.NDArray[Any], best: dict[str, Hit], k: int
+) -> None:
+    """Add to ``best`` the first (nearest: faiss answers in ascending order) face of each person not in it
+    yet, until it holds ``k`` persons.
+
+    The same as taking :func:`_hits` in order, but a :class:`Hit` is made only for the faces kept: with
+    HNSW the search returns ``ef_search`` faces, often all of one well-enrolled person, and building a
+    Hit for each was 0.3-0.5 ms of a 1 ms search (profile in docs/results/performance.md).
+    """
+    face_of, person_of = state.face_of, state.person_of
+    for squared, label in zip(distances.tolist(), labels.tolist(), strict=True):
+        if label < 0:  # faiss pads with -1 when it has fewer than k results
+            continue
+        person = person_of[label]
+        if person in best:
+            continue
+        face_id = face_of[label]
+        if face_id is None:  # removed (never returned by faiss; kept as a guard)
+            continue
+        best[person] = Hit(
+            face_id=face_id,
+            person_id=person,
+            distance=math.sqrt(max(squared, 0.0)),
+            synthetic=label in state.synthetic,
+        )
+        if len(best) == k:
+            return
 
 
 def _hits(state: _State, distances: npt.NDArray[Any], labels: npt.NDArray[Any]) -> Iterator[Hit]:
