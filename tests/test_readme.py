@@ -145,7 +145,7 @@ def test_readme_layout_matches_the_tree() -> None:
                 f"README layout names {folder}/…/{token}, which is not in the tree"
             )
     scripts = {p.split("/", 1)[1][:-3] for p in tracked if re.fullmatch(r"bench/[a-z][a-z0-9_]*\.py", p)}
-    words = set(re.findall(r"[a-z_]+\*?", layout["bench"]))
+    words = set(re.findall(r"[a-z_][a-z0-9_]*\*?", layout["bench"]))
     for script in scripts:
         assert script in words or any(w.endswith("*") and script.startswith(w[:-1]) for w in words), (
             f"bench/{script}.py is missing from the README's layout"
