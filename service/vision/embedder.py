@@ -39,6 +39,9 @@ class SFaceEmbedder:
         max_batch: crops per forward pass; bigger batches are split so memory stays bounded.
         source_digest: SHA-256 of the source model whose embedding space this file computes.
         batching: share forward passes between concurrent callers (False: each call runs its own).
+        shared_batch: most faces in one shared pass. Small on purpose: on the 2-core AVX2 machine SFace
+            costs the same per face at batch 1 and 8 and more at 32 (64 concurrent one-face calls: 2.9 s
+            in passes of 32, 2.1 s in passes of 4), and every caller of a pass waits for all of it.
         batch_wait_s: how long a pass waits for more faces when another one is running.
         max_queue: faces waiting for a pass at most (back-pressure: more wait, then 503 overloaded).
         queue_wait_s: how long a caller waits for room in that queue.
@@ -54,6 +57,7 @@ class SFaceEmbedder:
         max_batch: int = 32,
         source_digest: str | None = None,
         batching: bool = True,
+        shared_batch: int = 4,
         batch_wait_s: float = 0.002,
         max_queue: int = 256,
         queue_wait_s: float = 2.0,
@@ -61,6 +65,7 @@ class SFaceEmbedder:
         self._path = path
         self.max_batch = max_batch
         self._batching = batching
+        self._shared_batch = max(1, min(shared_batch, max_batch))
         self._batch_wait_s, self._max_queue, self._queue_wait_s = batch_wait_s, max_queue, queue_wait_s
         # The embedding space is that of the SOURCE model: a faster conversion of the same weights
         # (same vectors to cosine 0.99999) must not force every gallery to be re-embedded. A file
@@ -87,10 +92,10 @@ class SFaceEmbedder:
         self.batcher: BatchRunner | None = (
             BatchRunner(
                 self._forward,
-                max_batch=self.max_batch,
+                max_batch=self._shared_batch,
                 concurrency=concurrency,
                 max_wait_s=self._batch_wait_s,
-                max_queue=max(self._max_queue, self.max_batch),
+                max_queue=max(self._max_queue, self._shared_batch),
                 queue_wait_s=self._queue_wait_s,
             )
             if self._batching
