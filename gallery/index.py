@@ -55,6 +55,8 @@ logger = logging.getLogger(__name__)
 # search_persons first asks faiss for this many faces per wanted person; it widens the search only for
 # queries whose nearest faces are dominated by a few well-enrolled persons.
 _PERSON_OVERFETCH = 8
+# Exclusion selectors kept per build (each holds its excluded labels and the tombstones).
+_EXCLUSIONS_KEPT = 1024
 # Faces added to faiss per call while rebuilding from samples: bounds the temporary float32 batch.
 _REBUILD_BATCH = 4096
 # Snapshot layout version; a snapshot of another version is ignored (and rebuilt).
@@ -99,6 +101,10 @@ class _State:
     persons: dict[str, str] = field(default_factory=dict)
     # HNSW only: each person's live labels, so a search for the next person can exclude the ones found.
     labels_of_person: dict[str, list[int]] = field(default_factory=dict)
+    # HNSW only: the faiss selector and parameters that exclude a set of persons (and the tombstones),
+    # by (persons, their label count, tombstone count). Within a build labels are only appended and
+    # tombstones only added, so the counts change whenever the excluded set does.
+    exclusions: dict[tuple[tuple[str, ...], int, int], tuple[Any, ...]] = field(default_factory=dict)
     # Labels of synthetic samples (rendered views): few next to the faces, so a set, not a per-face flag.
     synthetic: set[int] = field(default_factory=set)
 
@@ -211,6 +217,7 @@ class FaceIndex:
                     raise RuntimeError(f"faiss removed {removed} of {len(labels)} faces; index inconsistent")
             else:
                 state.tombstones.update(labels)
+                state.exclusions.clear()  # they list the tombstones too
                 _refresh_filter(state, self._config)
             for label in labels:
                 face_id = state.face_of[label]
@@ -343,14 +350,24 @@ class FaceIndex:
             excluded = [label for person in best for label in state.labels_of_person.get(person, ())]
             if len(excluded) >= len(state.label_of):
                 break
-            skip = faiss.IDSelectorBatch(np.asarray(excluded + list(state.tombstones), dtype=np.int64))
-            keep = faiss.IDSelectorNot(skip)
-            params = faiss.SearchParametersHNSW()
-            # The excluded faces are the ones nearest the query and still fill the candidate list while
-            # the graph is walked: widen it by as many, up to double (a graph search's cost grows faster
-            # than its list: 0.13 ms at 64, 0.75 ms at 181, 10 ms at 400 on a million faces).
-            params.efSearch = self._config.ef_search + min(len(excluded), self._config.ef_search)
-            params.sel = keep
+            key = (tuple(best), len(excluded), len(state.tombstones))
+            cached = state.exclusions.get(key)
+            if cached is None:
+                # Building the selector (a hash set of the labels) and the parameters through SWIG cost
+                # ~0.1 ms per search; the same persons are excluded again and again (a robot's session
+                # asks about the same face every frame), so they are kept.
+                skip = faiss.IDSelectorBatch(np.asarray(excluded + list(state.tombstones), dtype=np.int64))
+                keep = faiss.IDSelectorNot(skip)
+                params = faiss.SearchParametersHNSW()
+                # The excluded faces are the ones nearest the query and still fill the candidate list while
+                # the graph is walked: widen it by as many, up to double (a graph search's cost grows faster
+                # than its list: 0.13 ms at 64, 0.75 ms at 181, 10 ms at 400 on a million faces).
+                params.efSearch = self._config.ef_search + min(len(excluded), self._config.ef_search)
+                params.sel = keep
+                if len(state.exclusions) >= _EXCLUSIONS_KEPT:
+                    state.exclusions.clear()
+                cached = state.exclusions[key] = (params, keep, skip)  # faiss holds raw pointers
+            params = cached[0]
             fetch = (k - len(best)) * _PERSON_OVERFETCH
             distances, labels = state.index.search(query[None, :], fetch, params=params)
             found = len(best)
