@@ -1,6 +1,6 @@
 """Fit the shipped open-set model on Pointing'04 series 1 and half of LFW's people; check it on the rest.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/fit_confidence.py [--conditions ...] [--lfw-conditions ...] [--write]
+    OMP_NUM_THREADS=1 .venv/bin/python bench/fit_confidence.py [--conditions C,..] [--write]
 
 * Fit (:func:`service.calibration.fit.fit_model`): events of galleries drawn from the fit side
   (:mod:`clients.evaluation.openset`): Pointing'04 series 1 (near-frontal photos enrolled, the rest of
@@ -31,7 +31,6 @@ from clients.evaluation.face_table import LFW, POINTING04, FaceTable, face_table
 from clients.evaluation.openset import Split, draw_episodes, draw_events, photo_split, pointing04_split
 from clients.evaluation.plots import line_chart
 from service.calibration import DEFAULT_ASSET, ConfidenceModel
-from service.calibration.model import FEATURE_NAMES
 from service.calibration.fit import (
     Episode,
     Event,
@@ -41,6 +40,7 @@ from service.calibration.fit import (
     fit_model,
     reliability,
 )
+from service.calibration.model import FEATURE_NAMES
 from service.config import Settings
 from service.core import build_pipeline
 
@@ -67,13 +67,21 @@ def fit_shipped(
     events: list[Event] = []
     episodes: list[Episode] = []
     for condition, table in tables[POINTING04].items():
-        events += draw_events(p04, table, p04_split, size=P04_SIZE, rounds=6, seed=seed + 1)[0]
+        label = f"{POINTING04}/{condition}"
+        events += draw_events(p04, table, p04_split, size=P04_SIZE, rounds=6, seed=seed + 1, condition=label)[
+            0
+        ]
         episodes += draw_episodes(p04, table, p04_split, size=P04_SIZE, rounds=2, seed=seed + 2)
     for condition, table in tables[LFW].items():
+        label = f"{LFW}/{condition}"
         for size in FIT_SIZES_LFW:
-            events += draw_events(lfw, table, lfw_fit, size=size, rounds=2, seed=seed + size)[0]
+            events += draw_events(
+                lfw, table, lfw_fit, size=size, rounds=2, seed=seed + size, condition=label
+            )[0]
     enrol = np.concatenate([p04.embeddings[p04_split.enrol], lfw.embeddings[lfw_fit.enrol]])
-    who = [f"p04:{i}" for i in p04.identities[p04_split.enrol]] + [f"lfw:{i}" for i in lfw.identities[lfw_fit.enrol]]
+    who = [f"p04:{i}" for i in p04.identities[p04_split.enrol]] + [
+        f"lfw:{i}" for i in lfw.identities[lfw_fit.enrol]
+    ]
     conditions = sorted({c for per in tables.values() for c in per})
     model = fit_model(
         events,
@@ -86,12 +94,21 @@ def fit_shipped(
 
 
 def check_rows(
-    model: ConfidenceModel, clean: dict[str, FaceTable], tables: dict[str, dict[str, FaceTable]], target_far: float
+    model: ConfidenceModel,
+    clean: dict[str, FaceTable],
+    tables: dict[str, dict[str, FaceTable]],
+    target_far: float,
 ) -> list[tuple[str, str, int, dict[str, float], list[tuple[float, float, float, int]]]]:
     """(data, condition, enrolled, metrics, reliability bins) for every held-out side × condition × size."""
     p04, lfw = clean[POINTING04], clean[LFW]
     sides: list[tuple[str, str, FaceTable, Split, Sequence[int]]] = [
-        ("Pointing'04 s2", POINTING04, p04, pointing04_split(p04, enrol_series="1", query_series="2"), (P04_SIZE,)),
+        (
+            "Pointing'04 s2",
+            POINTING04,
+            p04,
+            pointing04_split(p04, enrol_series="1", query_series="2"),
+            (P04_SIZE,),
+        ),
         ("LFW test half", LFW, lfw, photo_split(lfw, part="test"), CHECK_SIZES_LFW),
     ]
     out = []
@@ -129,7 +146,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--write", action="store_true", help="save the asset and the reliability diagram")
     parser.add_argument(
-        "--conditions", default=DEFAULT_CONDITIONS, help=f"comma-separated, 'clean' first (default {DEFAULT_CONDITIONS})"
+        "--conditions",
+        default=DEFAULT_CONDITIONS,
+        help=f"comma-separated, 'clean' first (default {DEFAULT_CONDITIONS})",
     )
     parser.add_argument("--lfw-conditions", default=DEFAULT_LFW_CONDITIONS, help="the same for LFW")
     parser.add_argument("--cache", type=Path, default=ROOT / "out" / "cache" / "openset")
@@ -148,17 +167,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     tau = model.min_confidence(args.target_far)
     print(
         f"fit: {n_events} events, {n_episodes} episodes; operating point at FAR {args.target_far:g}: "
-        f"posterior ≥ {tau:.4f} (a session pooled over views: ≥ {model.session_min_confidence(args.target_far):.4f})"
+        f"posterior ≥ {tau:.4f} (pooled over views: ≥ {model.session_min_confidence(args.target_far):.4f})"
     )
     names = [*FEATURE_NAMES, "bias"]
     print("evidence weights: " + ", ".join(f"{n} {w:.3f}" for n, w in zip(names, model.weights, strict=True)))
     print()
-    print("| data (queries) | condition | enrolled | events | ECE | strangers named | named right | ceiling |")
+    print(
+        "| data (queries) | condition | enrolled | events | ECE | strangers named | named right | ceiling |"
+    )
     print("|---|---|---:|---:|---:|---:|---:|---:|")
     diagram: dict[str, list[tuple[float, float, float, int]]] = {}
     for name, condition, size, m, bins in check_rows(model, clean, tables, args.target_far):
         print(
-            f"| {name} | {condition} | {size} | {int(m['events'])} | {m['ece']:.3f} | {100 * m['strangers_named']:.2f} % "
+            f"| {name} | {condition} | {size} | {int(m['events'])} | {m['ece']:.3f} "
+            f"| {100 * m['strangers_named']:.2f} % "
             f"| {100 * m['named_right']:.1f} % | {100 * m['ceiling']:.1f} % |",
             flush=True,
         )
@@ -170,7 +192,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         series: dict[str, list[float | None]] = {"perfect calibration": [100 * c for c in centres]}
         for name, bins in diagram.items():
             by_bin = {round(low, 1): acc for low, _, acc, _ in bins}
-            series[name] = [100 * by_bin[round(c - 0.05, 1)] if round(c - 0.05, 1) in by_bin else None for c in centres]
+            series[name] = [
+                100 * by_bin[round(c - 0.05, 1)] if round(c - 0.05, 1) in by_bin else None for c in centres
+            ]
         line_chart(
             ROOT / "docs" / "reliability.png",
             x=[100 * c for c in centres],

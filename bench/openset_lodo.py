@@ -55,8 +55,18 @@ class Side:
 def sides(clean: dict[str, FaceTable]) -> dict[str, Side]:
     p04, lfw = clean[POINTING04], clean[LFW]
     return {
-        "p04-s1": Side("Pointing'04 s1", POINTING04, pointing04_split(p04, enrol_series="1", query_series="1"), FIT_SIZES[POINTING04]),
-        "p04-s2": Side("Pointing'04 s2", POINTING04, pointing04_split(p04, enrol_series="1", query_series="2"), TEST_SIZES[POINTING04]),
+        "p04-s1": Side(
+            "Pointing'04 s1",
+            POINTING04,
+            pointing04_split(p04, enrol_series="1", query_series="1"),
+            FIT_SIZES[POINTING04],
+        ),
+        "p04-s2": Side(
+            "Pointing'04 s2",
+            POINTING04,
+            pointing04_split(p04, enrol_series="1", query_series="2"),
+            TEST_SIZES[POINTING04],
+        ),
         "lfw": Side("LFW", LFW, photo_split(lfw), TEST_SIZES[LFW]),
         "lfw-fit": Side("LFW fit half", LFW, photo_split(lfw, part="fit"), FIT_SIZES[LFW]),
         "lfw-test": Side("LFW test half", LFW, photo_split(lfw, part="test"), (8, 32, 128, 512)),
@@ -75,19 +85,26 @@ def events_of(
 
 
 def fit_on(side: Side, clean: FaceTable, tables: dict[str, FaceTable], *, seed: int) -> ConfidenceModel:
-    drawn = events_of(side, clean, tables, side.sizes, rounds=4 if side.dataset == POINTING04 else 2, seed=seed)
+    drawn = events_of(
+        side, clean, tables, side.sizes, rounds=4 if side.dataset == POINTING04 else 2, seed=seed
+    )
     events = [e for _, _, evs, _ in drawn for e in evs]
     enrol = side.split.enrol
     background = background_statistics(clean.embeddings[enrol], clean.identities[enrol].tolist())
     return fit_model(events, background=background, version=f"bench-{side.name}", fitted_on=side.name)
 
 
-def measure(model: ConfidenceModel, events: list[Event], known: np.ndarray, target_far: float) -> dict[str, float]:
+def measure(
+    model: ConfidenceModel, events: list[Event], known: np.ndarray, target_far: float
+) -> dict[str, float]:
     conf, right = answer_confidences(model, events)
     cut = model.min_confidence(target_far)
     named = conf >= cut
     strangers = ~known
-    sums = [sum(model.posterior(e.distances, e.ctx, enrolled=e.enrolled, samples=e.samples)[0]) for e in events[:500]]
+    sums = [
+        sum(model.posterior(e.distances, e.ctx, enrolled=e.enrolled, samples=e.samples)[0])
+        for e in events[:500]
+    ]
     return {
         "strangers_named": float(named[strangers].mean()) if strangers.any() else float("nan"),
         "named_right": float((named & right)[known].mean()) if known.any() else float("nan"),
@@ -115,27 +132,44 @@ def main(argv: Sequence[str] | None = None) -> int:
         ds: {c: face_table(pipeline, ds, c, cache_dir=args.cache, threads=2) for c in conditions}
         for ds in (POINTING04, LFW)
     }
-    clean = {ds: face_table(pipeline, ds, "clean", cache_dir=args.cache, threads=2) for ds in (POINTING04, LFW)}
+    clean = {
+        ds: face_table(pipeline, ds, "clean", cache_dir=args.cache, threads=2) for ds in (POINTING04, LFW)
+    }
     side = sides(clean)
     pairs = [("p04-s1", "lfw"), ("lfw-fit", "p04-s2"), ("lfw-fit", "lfw-test")]
     if not args.json:
         print(f"target FAR {args.target_far}; single frames; posterior of the nearest person\n")
-        print("| fit on | test on | condition | enrolled | strangers named | named right | ceiling | ECE | max Σ |")
+        print(
+            "| fit on | test on | condition | enrolled | strangers named | named right | ceiling | ECE "
+            "| max Σ |"
+        )
         print("|---|---|---|---:|---:|---:|---:|---:|---:|")
     for fit_key, test_key in pairs:
         fit_side, test_side = side[fit_key], side[test_key]
         model = fit_on(fit_side, clean[fit_side.dataset], tables[fit_side.dataset], seed=args.seed)
         for condition, size, events, known in events_of(
-            test_side, clean[test_side.dataset], tables[test_side.dataset], test_side.sizes, args.rounds, args.seed + 1000
+            test_side,
+            clean[test_side.dataset],
+            tables[test_side.dataset],
+            test_side.sizes,
+            args.rounds,
+            args.seed + 1000,
         ):
             m = measure(model, events, known, args.target_far)
-            row = {"fit": fit_side.name, "test": test_side.name, "condition": condition, "enrolled": size, **m}
+            row = {
+                "fit": fit_side.name,
+                "test": test_side.name,
+                "condition": condition,
+                "enrolled": size,
+                **m,
+            }
             if args.json:
                 print(json.dumps(row))
             else:
                 print(
-                    f"| {fit_side.name} | {test_side.name} | {condition} | {size} | {100 * m['strangers_named']:.2f} % "
-                    f"| {100 * m['named_right']:.1f} % | {100 * m['ceiling']:.1f} % | {m['ece']:.3f} | {m['max_sum']:.3f} |",
+                    f"| {fit_side.name} | {test_side.name} | {condition} | {size} "
+                    f"| {100 * m['strangers_named']:.2f} % | {100 * m['named_right']:.1f} % "
+                    f"| {100 * m['ceiling']:.1f} % | {m['ece']:.3f} | {m['max_sum']:.3f} |",
                     flush=True,
                 )
     return 0

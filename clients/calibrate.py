@@ -46,7 +46,9 @@ def refit_model(
 ) -> ConfidenceModel:
     """The open-set model refitted on an operator's ``table`` (see the module docstring)."""
     split = photo_split(table)
-    eligible = len(np.intersect1d(np.unique(table.identities[split.enrol]), np.unique(table.identities[split.query])))
+    eligible = len(
+        np.intersect1d(np.unique(table.identities[split.enrol]), np.unique(table.identities[split.query]))
+    )
     if eligible < 3:
         raise ValueError(
             f"{eligible} people have two or more photos with a face; the refit needs at least 3 "

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import unicodedata
 from collections.abc import Mapping
 from typing import Any
 
@@ -65,13 +64,20 @@ def check_text(value: str, what: str) -> str:
 #: Bidirectional embeddings, overrides and isolates (and the marks): in a name they make the console
 #: show it reversed or reordered ("\u202egnp.exe" reads "exe.png"), so what an operator reads is not
 #: what is stored.
-_BIDI_CONTROLS = frozenset("\u061c\u200e\u200f\u202a\u202b\u202c\u202d\u202e\u2066\u2067\u2068\u2069")
+BIDI_CONTROLS = "\u061c\u200e\u200f\u202a\u202b\u202c\u202d\u202e\u2066\u2067\u2068\u2069"
+#: Characters that draw nothing by themselves besides whitespace: controls (C0, DEL, C1), soft hyphen,
+#: zero-width and joiner characters (U+200B..U+200F, U+2060..U+206F), fillers, variation selectors, the
+#: BOM. An explicit list, not Unicode categories, so the OpenAPI document states the same rule as a
+#: pattern (service.api.schemas.Name).
+INVISIBLE = (
+    "\u0000-\u001f\u007f-\u009f\u00ad\u034f\u061c\u115f\u1160\u17b4\u17b5\u180b-\u180f"
+    "\u200b-\u200f\u202a-\u202e\u2060-\u206f\u3164\ufe00-\ufe0f\ufeff\uffa0"
+)
+_INVISIBLE = re.compile(f"[{INVISIBLE}]")
 
 
 def _visible(char: str) -> bool:
-    # Whitespace, controls, format characters (U+200B zero-width space, U+2060 word joiner, ...) and
-    # lone combining marks draw nothing by themselves.
-    return not char.isspace() and unicodedata.category(char)[0] not in "CMZ"
+    return not char.isspace() and _INVISIBLE.match(char) is None
 
 
 def check_name(name: str) -> str:
@@ -80,7 +86,7 @@ def check_name(name: str) -> str:
         raise Unprocessable("person name must not be empty")
     if not any(_visible(char) for char in name):
         raise Unprocessable("person name must contain a visible character (it would look blank)")
-    bidi = sorted({f"U+{ord(char):04X}" for char in name if char in _BIDI_CONTROLS})
+    bidi = sorted({f"U+{ord(char):04X}" for char in name if char in BIDI_CONTROLS})
     if bidi:
         raise Unprocessable(
             "person name must not contain bidirectional control characters (they make it read reordered)",

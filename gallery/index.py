@@ -155,7 +155,11 @@ class FaceIndex:
         # (state, version) -> live faces per person; recounted only after a change.
         self._faces_per_person: tuple[int, int, dict[str, int]] = (-1, -1, {})
         self._cohort: tuple[int, int, int, npt.NDArray[np.float32], list[str]] = (
-            -1, -1, 0, np.zeros((0, dim), np.float32), []
+            -1,
+            -1,
+            0,
+            np.zeros((0, dim), np.float32),
+            [],
         )
 
     @property
@@ -194,11 +198,19 @@ class FaceIndex:
                     rng = np.random.default_rng(len(labels))
                     labels = [labels[i] for i in sorted(rng.choice(len(labels), size=size, replace=False))]
                 vectors = (
-                    np.stack([np.asarray(state.index.reconstruct(int(label)), np.float32) for label in labels])
+                    np.stack(
+                        [np.asarray(state.index.reconstruct(int(label)), np.float32) for label in labels]
+                    )
                     if labels
                     else np.zeros((0, self._dim), np.float32)
                 )
-                self._cohort = (id(state), version, size, vectors, [state.person_of[label] for label in labels])
+                self._cohort = (
+                    id(state),
+                    version,
+                    size,
+                    vectors,
+                    [state.person_of[label] for label in labels],
+                )
             return self._cohort[3], self._cohort[4]
 
     def faces_per_person(self) -> Mapping[str, int]:

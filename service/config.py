@@ -99,7 +99,8 @@ class Settings(BaseSettings):
     # How a session pools its views (service.active.fusion) and when it stops (PolicyConfig.stop).
     fusion: Literal["max", "mean_distance", "sum_similarity", "evidence"] = "evidence"
     stop: Literal["paper", "settled"] = "settled"
-    # stop="settled": give up as "unknown" once the best confidence is below this (the move-cost knob).
+    # stop="settled": give up as "unknown" once the best person's likelihood ratio against "someone else" is
+    # below this (0.02: 50 to 1 against; the move-cost knob). A ratio, not a posterior: see PolicyConfig.
     unknown_below: float = Field(0.02, ge=0.0, le=1.0)
 
     # Active policy defaults (overridable per session).

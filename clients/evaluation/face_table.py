@@ -107,7 +107,9 @@ class _Image:
     box: tuple[int, int, int, int] | None
 
 
-def lfw_sample(root: Path, *, per_person: int = 4, singles: int = 2000, seed: int = 0) -> list[tuple[str, str]]:
+def lfw_sample(
+    root: Path, *, per_person: int = 4, singles: int = 2000, seed: int = 0
+) -> list[tuple[str, str]]:
     """``(relative path, identity)`` of an LFW sample: up to ``per_person`` photos of every person with
     two or more (sorted, first ones), and ``singles`` people with exactly one (seeded), who can only
     ever be strangers. Sampling per person keeps a few politicians from dominating (LFW's README)."""
@@ -141,12 +143,17 @@ def _images(dataset: str, root: Path) -> list[_Image]:
         ]
     if dataset == LFW:
         return [
-            _Image(root / rel, rel, ident, "", float("nan"), float("nan"), None) for rel, ident in lfw_sample(root)
+            _Image(root / rel, rel, ident, "", float("nan"), float("nan"), None)
+            for rel, ident in lfw_sample(root)
         ]
     raise ValueError(f"unknown dataset {dataset!r}; known: {POINTING04}, {LFW}")
 
 
-def _analyse(pipeline: VisionPipeline, image: _Image, condition: str, centre: bool) -> tuple | None:
+#: One analysed face: unit embedding, raw norm, detector score, face side, yaw, pitch.
+_Analysis = tuple[np.ndarray, float, float, float, float, float]
+
+
+def _analyse(pipeline: VisionPipeline, image: _Image, condition: str, centre: bool) -> _Analysis | None:
     pixels = cv2.imread(str(image.path), cv2.IMREAD_COLOR)
     if pixels is None:
         return None
@@ -185,12 +192,18 @@ def face_table(
         raise ValueError(f"unknown condition {condition!r}; known: {', '.join(DEGRADATIONS)}")
     base = datasets_root or dataset_root()
     root = base / dataset
-    digest = hashlib.sha256(f"{_TABLE_VERSION}|{dataset}|{vision_key(pipeline, condition)}".encode()).hexdigest()[:12]
+    digest = hashlib.sha256(
+        f"{_TABLE_VERSION}|{dataset}|{vision_key(pipeline, condition)}".encode()
+    ).hexdigest()[:12]
     cache = None if cache_dir is None else cache_dir / f"faces-{dataset}-{condition}-{digest}.npz"
     if cache is not None and cache.is_file():
         data = np.load(cache, allow_pickle=False)
-        return FaceTable(dataset=dataset, condition=condition, images=int(data["images"]),
-                         **{k: data[k] for k in data.files if k != "images"})
+        return FaceTable(
+            dataset=dataset,
+            condition=condition,
+            images=int(data["images"]),
+            **{k: data[k] for k in data.files if k != "images"},
+        )
     images = _images(dataset, root)
     logger.info("analysing %d %s images (%s)", len(images), dataset, condition)
     table = _table(pipeline, dataset, condition, images, centre=dataset == LFW, threads=threads)
@@ -217,12 +230,28 @@ def folder_table(pipeline: VisionPipeline, root: Path, *, threads: int = 1) -> t
 
 
 _COLUMNS = (
-    "keys", "identities", "series", "tilt", "pan", "embeddings", "norm", "det_score", "face_size", "yaw", "pitch"
+    "keys",
+    "identities",
+    "series",
+    "tilt",
+    "pan",
+    "embeddings",
+    "norm",
+    "det_score",
+    "face_size",
+    "yaw",
+    "pitch",
 )
 
 
 def _table(
-    pipeline: VisionPipeline, dataset: str, condition: str, images: Sequence[_Image], *, centre: bool, threads: int
+    pipeline: VisionPipeline,
+    dataset: str,
+    condition: str,
+    images: Sequence[_Image],
+    *,
+    centre: bool,
+    threads: int,
 ) -> FaceTable:
     with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
         results = list(pool.map(lambda im: _analyse(pipeline, im, condition, centre), images))
@@ -241,4 +270,4 @@ def _table(
         "yaw": np.array([r[4] for _, r in found], dtype=np.float64),
         "pitch": np.array([r[5] for _, r in found], dtype=np.float64),
     }
-    return FaceTable(dataset=dataset, condition=condition, images=len(images), **arrays)
+    return FaceTable(dataset=dataset, condition=condition, images=len(images), **arrays)  # type: ignore[arg-type]

@@ -6,7 +6,8 @@ the labelled :class:`~service.calibration.fit.Event` lists that fit it and check
 
 * a **split** says which rows may be enrolled and which may be queries (:class:`Split`): Pointing'04
   enrols near-frontal photos (|pan|, |tilt| ≤ 15) of one series and queries the other series (or the
-  rest of the same one, for a fit); LFW (and an operator's folder, :func:`photo_split`) enrols up to three photos of a person and queries
+  rest of the same one, for a fit); LFW (and an operator's folder, :func:`photo_split`) enrols up to
+  three photos of a person and queries
   the rest;
 * each **round** enrols ``size`` random identities that have a query left, and queries every query row
   of the enrolled identities (genuine) and of the others (strangers), capped per round;
@@ -57,7 +58,7 @@ class Split:
 
 
 def identity_part(identity: str) -> str:
-    """"fit" or "test": a stable, identity-disjoint half of a population (by a digest of the name)."""
+    """ "fit" or "test": a stable, identity-disjoint half of a population (by a digest of the name)."""
     return "fit" if hashlib.sha256(identity.encode()).digest()[0] % 2 == 0 else "test"
 
 
@@ -123,7 +124,9 @@ class _Listing:
 class _Gallery:
     """The enrolment photos of ``enrolled`` identities, scored as the service scores a face."""
 
-    def __init__(self, clean: FaceTable, split: Split, enrolled: npt.NDArray[np.str_], rng: np.random.Generator):
+    def __init__(
+        self, clean: FaceTable, split: Split, enrolled: npt.NDArray[np.str_], rng: np.random.Generator
+    ):
         self.in_gallery = np.isin(clean.identities, enrolled)
         rows = np.flatnonzero(split.enrol & self.in_gallery)
         self.owners, owner_index = np.unique(clean.identities[rows], return_inverse=True)
@@ -163,7 +166,9 @@ class _Gallery:
             )
             out.append(
                 _Listing(
-                    distances=tuple(float(d) for d in np.sqrt(np.maximum(0.0, 2.0 - 2.0 * np.clip(best, -1, 1)))),
+                    distances=tuple(
+                        float(d) for d in np.sqrt(np.maximum(0.0, 2.0 - 2.0 * np.clip(best, -1, 1)))
+                    ),
                     persons=tuple(str(p) for p in self.owners[listed]),
                     samples=tuple(int(c) for c in self.per_owner[listed]),
                     ctx=ctx,
@@ -243,7 +248,10 @@ def draw_episodes(
         listed = dict(zip(rows.tolist(), gallery.listings(degraded, to_degraded[rows]), strict=True))
         for start in np.flatnonzero(split.query & (to_degraded >= 0) & np.isfinite(clean.pan)):
             ident, series, tilt, pan = (
-                str(clean.identities[start]), str(clean.series[start]), float(clean.tilt[start]), float(clean.pan[start])
+                str(clean.identities[start]),
+                str(clean.series[start]),
+                float(clean.tilt[start]),
+                float(clean.pan[start]),
             )
             towards = -1.0 if pan > 0 else 1.0
             for path in ((towards, 2 * towards), (-towards, -2 * towards), (None,)):
@@ -257,7 +265,10 @@ def draw_episodes(
                 if len(views) >= 2 and not (path[0] is None and pan == 0.0):
                     out.append(
                         Episode(
-                            views=tuple(EpisodeView(tuple(zip(v.persons, v.distances, strict=True)), v.ctx, v.samples) for v in views),
+                            views=tuple(
+                                EpisodeView(tuple(zip(v.persons, v.distances, strict=True)), v.ctx, v.samples)
+                                for v in views
+                            ),
                             identity=ident if gallery.in_gallery[start] else None,
                             enrolled=gallery.size,
                         )

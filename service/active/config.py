@@ -82,11 +82,15 @@ class PolicyConfig:
             episodes (:mod:`service.calibration.fit`) such that moving adds no false names there.
         stop: ``"paper"`` (each policy's own rule, FRC > t) or ``"settled"``: every moving policy
             also stops as soon as the answer is settled — named (confidence ≥ ``min_confidence``)
-            or confidently unknown (confidence < ``unknown_below``) — and otherwise follows its rule.
-        unknown_below: ``stop="settled"``: the trade-off knob. A higher value gives up sooner on
-            faces that look like nobody enrolled (fewer moves, and fewer enrolled people found from
-            bad first views); 0 never stops for "unknown".
-        evidence_weight, prior: the ``evidence`` fusion's α and π (from the calibration model).
+            or confidently nobody (the fused evidence, the best person's likelihood ratio against
+            "someone else", below ``unknown_below``) — and otherwise follows its rule.
+        unknown_below: ``stop="settled"``: the trade-off knob, a likelihood ratio. A higher value gives
+            up sooner on faces that look like nobody enrolled (fewer moves, and fewer enrolled people
+            found from bad first views); 0 never stops for "unknown". A ratio, not a posterior: in a
+            large gallery even a weak view has a low posterior, and a weak view should move.
+        evidence_weight, prior: the ``evidence`` fusion's α, and the prior of one enrolled person against
+            "nobody" (from the calibration model and the gallery's size,
+            :meth:`service.calibration.ConfidenceModel.person_prior`).
         axes: ``"yaw"`` (the robot only circles the person) or ``"yaw,pitch"`` (its camera can also
             move up/down). Only ``pose-steps`` uses pitch; the other policies ignore it.
         pitch_theta: the pitch step θp in degrees of observed pitch, 1 ≤ θp ≤ 90; a face whose

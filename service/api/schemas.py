@@ -7,6 +7,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
+from gallery._checks import BIDI_CONTROLS, INVISIBLE
 from service.active import (
     MAX_MAX_STEPS,
     MAX_STEP_DEG,
@@ -244,10 +245,12 @@ class PosePublic(BaseModel):
     roll: float = Field(description="Degrees; positive for a clockwise tilt in the image.")
 
 
-#: As the gallery checks a name (gallery._checks.check_name): no NUL, and a character that is not
-#: whitespace in Python's sense (str.strip; a JSON Schema \s differs: U+001C..U+001F, U+0085).
+#: As the gallery checks a name (gallery._checks.check_name): no NUL, no bidirectional control, and a
+#: character that is neither whitespace in Python's sense (str.strip; a JSON Schema \s differs:
+#: U+001C..U+001F, U+0085) nor invisible.
 _WHITESPACE = "".join(f"\\u{ord(c):04x}" for c in map(chr, range(0x3001)) if c.isspace())
-_NAME_PATTERN = f"^[^\\u0000]*[^{_WHITESPACE}\\u0000][^\\u0000]*$"
+_NOT_IN_NAMES = "\\u0000" + "".join(f"\\u{ord(c):04x}" for c in BIDI_CONTROLS)
+_NAME_PATTERN = f"^[^{_NOT_IN_NAMES}]*[^{_WHITESPACE}{INVISIBLE}{_NOT_IN_NAMES}][^{_NOT_IN_NAMES}]*$"
 #: A person's name: 1..200 characters, not all whitespace, no NUL.
 Name = Annotated[str, Field(min_length=1, max_length=200, pattern=_NAME_PATTERN)]
 

@@ -15,12 +15,14 @@ Procedure (documented in ``docs/results/open-set.md``):
    listed sample, and the evidence (log-likelihood ratio) is that minus the log of the genuine : impostor
    ratio among ALL pairs of the events (one genuine pair per enrolled face, every other enrolled person
    an impostor pair), since the listing keeps the nearest persons whatever their label.
-3. **Operating table**: for each FAR on a log grid, the lowest posterior at which, in EVERY group of
-   the fit data (image condition × gallery size), the "should not be named" events (strangers, and
-   enrolled faces whose nearest listed person is someone else) that still reach it are few enough that
-   the 95 % upper (Wilson) bound of their share stays within the FAR. Per condition and size, because a
-   robot's camera may produce any of them and a deployment may enrol any number of people: pooled, the
-   many easy negatives of one group would pay for the false names of another.
+3. **Operating table**: for each FAR on a log grid, the lowest posterior at which, in EVERY population
+   of the fit data (``Event.condition`` may read ``"population/condition"``), the share of "should not
+   be named" events (strangers, and enrolled faces whose nearest listed person is someone else) that
+   still reach it, averaged over that population's image conditions × gallery sizes with each group
+   weighing the same, stays within the FAR. Balanced over groups, because a robot's camera may produce
+   any condition and a deployment may enrol any number of people: pooled, the many easy negatives of
+   one group would pay for the false names of another. Held in every population, because a studio of
+   look-alike multi-view photos and in-the-wild photos are different deployments.
 4. **Session table**, from **episodes** (:class:`Episode`: the views a virtual robot would see of one
    face, in order). Among the episodes whose first view is NOT named at a FAR's per-frame cut (the
    sessions that move), the session cut is the lowest posterior that at most a tenth of that FAR's
@@ -204,7 +206,7 @@ def answer_confidences(model: ConfidenceModel, events: Sequence[Event]) -> tuple
 
 def _size_group(enrolled: int) -> int:
     """Gallery sizes grouped by powers of 4 (8, 32, 128, 512, ...) for the operating table."""
-    return int(round(math.log(max(enrolled, 1), 4)))
+    return round(math.log(max(enrolled, 1), 4))
 
 
 def fit_model(
@@ -246,9 +248,18 @@ def fit_model(
     listed = [e for e in events if e.distances]
     condition = np.asarray([e.condition for e in listed])
     size = np.asarray([_size_group(e.enrolled) for e in listed])
-    groups = [(~right) & (condition == c) & (size == g) for c in sorted(set(condition)) for g in sorted(set(size))]
-    groups = [g for g in groups if g.any()]
-    table = [(float(far), _balanced_cut([conf[g] for g in groups], far)) for far in sorted(far_grid)]
+    population = np.asarray([c.split("/", 1)[0] if "/" in c else "" for c in condition])
+    table = []
+    for far in sorted(far_grid):
+        cuts = [0.0]
+        for pop in sorted(set(population.tolist())):
+            groups = [
+                (~right) & (condition == c) & (size == g)
+                for c in sorted(set(condition[population == pop].tolist()))
+                for g in sorted(set(size.tolist()))
+            ]
+            cuts.append(_balanced_cut([conf[g] for g in groups if g.any()], far))
+        table.append((float(far), max(cuts)))
     # Confidences must not increase with FAR (ties at the top of a small negative set).
     for i in range(1, len(table)):
         table[i] = (table[i][0], min(table[i][1], table[i - 1][1]))
@@ -295,7 +306,7 @@ def _session_table(model: ConfidenceModel, episodes: Sequence[Episode]) -> list[
         # that move (their first view named nobody): the cut is the lowest above all but that many.
         moving = np.sort(worst_arr[(first_arr < cut) & (worst_arr > 0.0)])
         n_moving = int((first_arr < cut).sum())
-        allowed = int(math.floor(far * SESSION_SHARE * n_moving))
+        allowed = math.floor(far * SESSION_SHARE * n_moving)
         top = float(moving[len(moving) - allowed - 1]) if allowed < len(moving) else 0.0
         table.append((far, min(1.0, max(cut, float(np.nextafter(top, 2.0))))))
     # Keep the table non-increasing in FAR like the per-frame one.
@@ -309,8 +320,10 @@ def _balanced_cut(negatives: Sequence[np.ndarray], far: float) -> float:
     weighing the same however many events it has), stays within ``far``."""
     candidates = np.unique(np.concatenate([n for n in negatives if len(n)] + [np.array([0.0, 1.0])]))
     lo, hi = 0, len(candidates) - 1
+
     def rate(cut: float) -> float:
         return float(np.mean([np.mean(n >= cut) for n in negatives if len(n)]))
+
     while lo < hi:  # the named share only falls as the cut rises
         mid = (lo + hi) // 2
         if rate(float(np.nextafter(candidates[mid], 2.0))) <= far:
@@ -318,20 +331,6 @@ def _balanced_cut(negatives: Sequence[np.ndarray], far: float) -> float:
         else:
             lo = mid + 1
     return float(min(1.0, np.nextafter(candidates[lo], 2.0))) if rate(0.0) > far else 0.0
-
-
-def _allowed(n: int, far: float, *, z: float = 1.645) -> int:
-    """The most of ``n`` negatives that may be accepted while the one-sided 95 % Wilson upper bound of
-    the accepted share stays ≤ ``far``."""
-    best = 0
-    for k in range(n + 1):
-        p = k / n
-        centre = p + z * z / (2 * n)
-        spread = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-        if (centre + spread) / (1 + z * z / n) > far:
-            break
-        best = k
-    return best
 
 
 def reliability(

@@ -53,12 +53,13 @@ Usage::
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from statistics import NormalDist
 from pathlib import Path
+from statistics import NormalDist
 from typing import Any
 
 import numpy as np
@@ -68,10 +69,10 @@ __all__ = [
     "DEFAULT_ASSET",
     "FEATURE_NAMES",
     "MODEL_FORMAT",
-    "best_of",
     "ConfidenceModel",
     "FaceContext",
     "ModelError",
+    "best_of",
     "features",
     "load_model",
 ]
@@ -233,7 +234,7 @@ class ConfidenceModel:
                 raise ValueError(f"{name} FARs must increase strictly within (0, 1)")
             if not all(0.0 <= c <= 1.0 for c in confs):
                 raise ValueError(f"{name} confidences must be in [0, 1]")
-            if any(b > a for a, b in zip(confs, confs[1:], strict=False)):
+            if any(b > a for a, b in itertools.pairwise(confs)):
                 raise ValueError(f"{name} confidences must not increase with the FAR")
         if [f for f, _ in self.session_table] != [f for f, _ in self.far_table]:
             raise ValueError("session_table must hold far_table's FARs")
@@ -287,7 +288,8 @@ class ConfidenceModel:
         """Log-likelihood ratio per listed person: this person versus someone else (see the module
         docstring). ``samples``: each listed person's enrolled sample count (None: one each)."""
         x = features(_similarity(distances), ctx, self.cohort(ctx), samples)
-        return np.clip(x @ self._w[:-1] + self._w[-1], -_LLR_CAP, _LLR_CAP)
+        llr: np.ndarray = np.clip(x @ self._w[:-1] + self._w[-1], -_LLR_CAP, _LLR_CAP)
+        return llr
 
     def stranger_odds(self, enrolled: int) -> float:
         """S = N·(1 − π)/π: the prior odds of "nobody enrolled" against one given enrolled person."""

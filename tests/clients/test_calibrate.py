@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from clients.calibrate import choose_threshold, pair_distances, refit_model
-from clients.evaluation.face_table import folder_table
 from clients.cli import main
+from clients.evaluation.face_table import folder_table
 from common.errors import EmbedderMismatch
 from gallery.service import Gallery
 from gallery.store import open_store
@@ -58,7 +58,9 @@ def test_calibrate_on_real_faces(pipeline: VisionPipeline, tmp_path: Path) -> No
     assert genuine.max() < result.threshold < impostor.min()
 
 
-def test_refit_on_a_folder_keeps_the_procedure_and_its_guarantees(pipeline: VisionPipeline, tmp_path: Path) -> None:
+def test_refit_on_a_folder_keeps_the_procedure_and_its_guarantees(
+    pipeline: VisionPipeline, tmp_path: Path
+) -> None:
     for person in sorted(p.name for p in P04_FIXTURE.iterdir() if p.is_dir()):
         (tmp_path / person).mkdir()
         for image in sorted((P04_FIXTURE / person).glob("*.jpg")):

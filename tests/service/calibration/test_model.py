@@ -51,7 +51,9 @@ def _events(n: int, seed: int = 0, *, enrolled: int = 8, condition: str = "") ->
         order = np.argsort(-sims)[:5]
         listed = _distance(sims[order])
         index = None if truth is None else (int(np.flatnonzero(order == 0)[0]) if 0 in order else None)
-        out.append(Event(tuple(float(d) for d in listed), FACE, index, condition=condition, enrolled=enrolled))
+        out.append(
+            Event(tuple(float(d) for d in listed), FACE, index, condition=condition, enrolled=enrolled)
+        )
     return out
 
 
@@ -219,10 +221,14 @@ def test_session_cut_keeps_moving_sessions_within_the_far(fitted: ConfidenceMode
     assert fitted.session_min_confidence(far) == cut  # no episodes: the per-frame table
     # Strangers whose first view is undecided and whose later views look like "a": pooled past the cut.
     first = next(
-        float(d) for d in np.linspace(0.8, 1.3, 501) if fitted.confidences([d, 1.35], FACE, enrolled=8)[0] < cut / 2
+        float(d)
+        for d in np.linspace(0.8, 1.3, 501)
+        if fitted.confidences([d, 1.35], FACE, enrolled=8)[0] < cut / 2
     )
     strangers = [
-        Episode(tuple(EpisodeView((("a", a), ("b", 1.35)), FACE) for a in (first, 0.62, 0.6)), None, enrolled=8)
+        Episode(
+            tuple(EpisodeView((("a", a), ("b", 1.35)), FACE) for a in (first, 0.62, 0.6)), None, enrolled=8
+        )
         for _ in range(5)
     ]
     pooled = fuse(
@@ -233,7 +239,10 @@ def test_session_cut_keeps_moving_sessions_within_the_far(fitted: ConfidenceMode
     )
     assert pooled is not None and pooled.confidence >= cut  # the guard is needed here
     refit = fit_model(
-        _events(3000) + _events(3000, seed=5, enrolled=64), background=BACKGROUND, version="t", episodes=strangers
+        _events(3000) + _events(3000, seed=5, enrolled=64),
+        background=BACKGROUND,
+        version="t",
+        episodes=strangers,
     )
     assert refit.min_confidence(far) == cut
     assert refit.session_min_confidence(far) > pooled.confidence
