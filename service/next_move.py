@@ -191,12 +191,6 @@ class NextMoveService:
         if request.policy is not None or request.options:
             raise Unprocessable("policy settings can only be given on a session's first frame")
         policy = policy_from_config(record.policy, PolicyConfig.from_dict(record.config))
-        if request.moved_pitch_deg is not None and not policy.config.moves_pitch:
-            # A yaw-only session never asks a pitch move; "axes=yaw answers exactly as before".
-            raise Unprocessable(
-                "moved_pitch_deg is only for a session started with axes=yaw,pitch",
-                detail={"fields": ["moved_pitch_deg"], "axes": policy.config.axes},
-            )
         state = SessionState.from_dict(record.state)
         if state.done:
             raise SessionDone(
@@ -251,12 +245,16 @@ class NextMoveService:
             previous_box,  # type: ignore[arg-type]
         )
         face = analysis.faces[index] if index is not None else None
+        # A yaw-only session never asks a pitch move and answers exactly as before the pitch axis: a
+        # pitch report is ignored (documented on the field). Ignored, not refused, because whether it
+        # applies depends on the session, which the request's schema cannot know.
+        moved_pitch = request.moved_pitch_deg if policy.config.moves_pitch else None
         t1 = time.perf_counter()
         if face is None:
             observation = Observation.no_face(
                 moved_deg=request.moved_deg,
                 could_not_move=request.could_not_move,
-                moved_pitch_deg=request.moved_pitch_deg,
+                moved_pitch_deg=moved_pitch,
             )
         else:
             observation = Observation(
@@ -265,7 +263,7 @@ class NextMoveService:
                 pitch=face.pose.pitch,
                 moved_deg=request.moved_deg,
                 could_not_move=request.could_not_move,
-                moved_pitch_deg=request.moved_pitch_deg,
+                moved_pitch_deg=moved_pitch,
             )
         timings["search"] = (time.perf_counter() - t1) * 1e3
         synth_reasons: dict[float, str] = {}

@@ -153,6 +153,13 @@ class NextMoveFields(FrameFields):
                         {"properties": {name: {"const": 0} for name in _MOVE_REPORTS}},
                     ]
                 },
+                # A first frame (no session_id) reports no move: nothing was asked yet.
+                {
+                    "anyOf": [
+                        {"required": ["session_id"]},
+                        {"properties": dict.fromkeys(_MOVE_REPORTS, False)},
+                    ]
+                },
             ]
         }
     )
@@ -201,8 +208,8 @@ class NextMoveFields(FrameFields):
     )
     moved_pitch_deg: Angle | None = Field(
         None,
-        description="Observed-pitch change actually made since the last frame (pose.pitch sign); only on "
-        "a session started with axes=yaw,pitch, never on a first frame (otherwise 422).",
+        description="Observed-pitch change actually made since the last frame (pose.pitch sign); never on "
+        "a first frame (422); ignored on a session started with axes=yaw.",
     )
     k: Candidates = DEFAULT_CANDIDATES
 

@@ -332,7 +332,11 @@ def test_rules_over_several_next_move_fields_are_in_the_document_and_enforced(
     schema = document["paths"]["/v1/next-move"]["post"]["requestBody"]["content"]["multipart/form-data"][
         "schema"
     ]
-    first_frame, stayed = (rule["anyOf"] for rule in schema["allOf"])
+    first_frame, stayed, no_move_yet = (rule["anyOf"] for rule in schema["allOf"])
+    assert no_move_yet == [
+        {"required": ["session_id"]},
+        {"properties": {"moved_deg": False, "moved_pitch_deg": False}},
+    ]
     assert first_frame == [
         {"properties": {"session_id": False}},
         {"properties": dict.fromkeys(FIRST_FRAME_ONLY, False)},

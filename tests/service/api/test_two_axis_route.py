@@ -75,9 +75,11 @@ def test_sdk_sends_the_pitch_fields(client: TestClient) -> None:
         assert second.total_pitch_change_deg == first.pitch_change_deg and second.step == 1
 
 
-def test_a_move_reported_where_none_was_asked_is_422(client: TestClient) -> None:
-    # A first frame asked nothing yet; a yaw-only session never asks a pitch move. Both used to be
-    # counted (total_yaw_change_deg=90 after one frame; moved_pitch_deg in a yaw-only session's totals).
+def test_a_move_reported_where_none_was_asked_is_422_or_ignored(client: TestClient) -> None:
+    # A first frame asked nothing yet (422: the document says so too); a yaw-only session never asks a
+    # pitch move (ignored, documented: whether it applies depends on the session, which a request's
+    # schema cannot know). Both used to be counted (total_yaw_change_deg=90 after one frame;
+    # moved_pitch_deg in a yaw-only session's totals).
     frame = _upload("person02143+0-45.jpg")
     for data in ({"moved_deg": "90"}, {"moved_pitch_deg": "-90"}, {"moved_deg": "0", "moved_pitch_deg": "0"}):
         first = client.post("/v1/next-move", files=frame, data={"stop": "paper", **data})
@@ -88,11 +90,5 @@ def test_a_move_reported_where_none_was_asked_is_422(client: TestClient) -> None
     pitch = client.post(
         "/v1/next-move", files=frame, data={"session_id": started["session_id"], "moved_pitch_deg": "30"}
     )
-    assert pitch.status_code == 422, pitch.text
-    assert pitch.json()["error"]["detail"] == {"fields": ["moved_pitch_deg"], "axes": "yaw"}
-    # Nothing was applied: the session still answers its second frame as before.
-    second = client.post(
-        "/v1/next-move", files=frame, data={"session_id": started["session_id"], "moved_deg": "15"}
-    )
-    assert second.status_code == 200, second.text
-    assert second.json()["total_pitch_change_deg"] == 0.0 and second.json()["step"] == 1
+    assert pitch.status_code == 200, pitch.text
+    assert pitch.json()["total_pitch_change_deg"] == 0.0
