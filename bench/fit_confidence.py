@@ -28,7 +28,14 @@ import numpy as np
 
 from clients.evaluation.degradations import DEGRADATIONS
 from clients.evaluation.face_table import LFW, POINTING04, FaceTable, face_table
-from clients.evaluation.openset import Split, draw_episodes, draw_events, photo_split, pointing04_split
+from clients.evaluation.openset import (
+    Split,
+    draw_episodes,
+    draw_events,
+    open_set_rates,
+    photo_split,
+    pointing04_split,
+)
 from clients.evaluation.plots import line_chart
 from service.calibration import DEFAULT_ASSET, ConfidenceModel
 from service.calibration.fit import (
@@ -36,7 +43,6 @@ from service.calibration.fit import (
     Event,
     answer_confidences,
     background_statistics,
-    ece,
     fit_model,
     reliability,
 )
@@ -112,20 +118,12 @@ def check_rows(
         ("LFW test half", LFW, lfw, photo_split(lfw, part="test"), CHECK_SIZES_LFW),
     ]
     out = []
-    cut = model.min_confidence(target_far)
     for name, dataset, base, split, sizes in sides:
         for condition, table in tables[dataset].items():
             for size in sizes:
                 events, known = draw_events(base, table, split, size=size, rounds=2, seed=1000 + size)
+                metrics = {"events": float(len(events)), **open_set_rates(model, events, known, target_far)}
                 conf, right = answer_confidences(model, events)
-                named = conf >= cut
-                metrics = {
-                    "events": float(len(events)),
-                    "strangers_named": float(named[~known].mean()),
-                    "named_right": float((named & right)[known].mean()),
-                    "ceiling": float(right[known].mean()),
-                    "ece": ece(conf, right),
-                }
                 out.append((name, condition, size, metrics, reliability(conf, right)))
     return out
 

@@ -31,9 +31,9 @@ from pathlib import Path
 import numpy as np
 
 from clients.evaluation.face_table import LFW, POINTING04, FaceTable, face_table
-from clients.evaluation.openset import Split, draw_events, photo_split, pointing04_split
+from clients.evaluation.openset import Split, draw_events, open_set_rates, photo_split, pointing04_split
 from service.calibration import ConfidenceModel
-from service.calibration.fit import Event, answer_confidences, background_statistics, ece, fit_model
+from service.calibration.fit import Event, background_statistics, fit_model
 from service.config import Settings
 from service.core import build_pipeline
 
@@ -94,28 +94,6 @@ def fit_on(side: Side, clean: FaceTable, tables: dict[str, FaceTable], *, seed: 
     return fit_model(events, background=background, version=f"bench-{side.name}", fitted_on=side.name)
 
 
-def measure(
-    model: ConfidenceModel, events: list[Event], known: np.ndarray, target_far: float
-) -> dict[str, float]:
-    conf, right = answer_confidences(model, events)
-    cut = model.min_confidence(target_far)
-    named = conf >= cut
-    strangers = ~known
-    sums = [
-        sum(model.posterior(e.distances, e.ctx, enrolled=e.enrolled, samples=e.samples)[0])
-        for e in events[:500]
-    ]
-    return {
-        "strangers_named": float(named[strangers].mean()) if strangers.any() else float("nan"),
-        "named_right": float((named & right)[known].mean()) if known.any() else float("nan"),
-        "ceiling": float(right[known].mean()) if known.any() else float("nan"),
-        "ece": ece(conf, right),
-        "max_sum": float(max(sums)) if sums else 0.0,
-        "strangers": int(strangers.sum()),
-        "enrolled": int(known.sum()),
-    }
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--conditions", default="clean,grey_tight", help="comma-separated degradations")
@@ -155,7 +133,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.rounds,
             args.seed + 1000,
         ):
-            m = measure(model, events, known, args.target_far)
+            m = open_set_rates(model, events, known, args.target_far)
             row = {
                 "fit": fit_side.name,
                 "test": test_side.name,

@@ -33,8 +33,8 @@ import numpy as np
 import numpy.typing as npt
 
 from clients.evaluation.face_table import FaceTable
-from service.calibration import FaceContext
-from service.calibration.fit import Episode, EpisodeView, Event
+from service.calibration import ConfidenceModel, FaceContext
+from service.calibration.fit import Episode, EpisodeView, Event, answer_confidences, ece
 from service.recognition import COHORT_FACES, SCORED_PERSONS
 
 __all__ = [
@@ -43,6 +43,7 @@ __all__ = [
     "draw_episodes",
     "draw_events",
     "identity_part",
+    "open_set_rates",
     "photo_split",
     "pointing04_split",
     "query_rows",
@@ -274,3 +275,27 @@ def draw_episodes(
                         )
                     )
     return out
+
+
+def open_set_rates(
+    model: ConfidenceModel, events: list[Event], known: npt.NDArray[np.bool_], target_far: float
+) -> dict[str, float]:
+    """Single-frame open-set rates of ``events`` at ``target_far``: strangers named, enrolled named
+    right and its ceiling (the nearest person is right), ECE of the nearest person's posterior, and the
+    largest sum of a face's candidates' confidences (over the first 500 events; never above 1)."""
+    conf, right = answer_confidences(model, events)
+    named = conf >= model.min_confidence(target_far)
+    strangers = ~known
+    sums = [
+        sum(model.posterior(e.distances, e.ctx, enrolled=e.enrolled, samples=e.samples)[0])
+        for e in events[:500]
+    ]
+    return {
+        "strangers_named": float(named[strangers].mean()) if strangers.any() else float("nan"),
+        "named_right": float((named & right)[known].mean()) if known.any() else float("nan"),
+        "ceiling": float(right[known].mean()) if known.any() else float("nan"),
+        "ece": ece(conf, right),
+        "max_sum": float(max(sums)) if sums else 0.0,
+        "strangers": int(strangers.sum()),
+        "enrolled": int(known.sum()),
+    }
