@@ -62,6 +62,7 @@ __all__ = [
     "SessionConflict",
     "SessionDone",
     "SessionNotFound",
+    "SessionSettingsConflict",
     "TooManyFaces",
     "Unauthorized",
     "Unprocessable",
@@ -156,6 +157,12 @@ class SessionDone(Conflict):
     """The session already answered; start a new one."""
 
     code = "session_done"
+
+
+class SessionSettingsConflict(Conflict):
+    """A later frame of a session names a policy setting other than the one its first frame fixed."""
+
+    code = "session_settings_conflict"
 
 
 class FrameOutOfOrder(Conflict):

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from common.errors import FrameOutOfOrder, SessionDone, Unprocessable
+from common.errors import FrameOutOfOrder, SessionDone, SessionSettingsConflict, Unprocessable
 from service.active import (
     Decision,
     DetectedFace,
@@ -102,7 +102,8 @@ class NextMoveRequest:
     seq: int | None = None
     # Key id of the caller: a new session belongs to it, an existing one must.
     owner: str = "anonymous"
-    # First frame only: policy and its options (theta, max_steps, threshold_t, fusion, side, axes, ...).
+    # Set by the first frame: policy and its options (theta, max_steps, threshold_t, fusion, side, axes,
+    # ...); a later frame may repeat them (checked against the session) or omit them.
     policy: str | None = None
     options: dict[str, Any] = dataclasses.field(default_factory=dict)
 
@@ -135,6 +136,26 @@ class NextMoveOutcome:
 
 #: Builds the JSON answer to a frame; it is stored with the session, so a retry gets the same bytes.
 Render = Callable[[NextMoveResult], dict[str, Any]]
+
+
+def _check_same_settings(request: NextMoveRequest, record: SessionRecord) -> None:
+    """A later frame may repeat the settings its session's first frame fixed (a client that sends its
+    options with every frame), never change them: a session runs one policy from start to end."""
+    given = dict(request.options)
+    if request.policy is not None:
+        given["policy"] = request.policy
+    fixed = {**record.config, "policy": record.policy}
+    differ = {
+        name: {"given": value, "session": fixed.get(name)}
+        for name, value in given.items()
+        if fixed.get(name) != value
+    }
+    if differ:
+        raise SessionSettingsConflict(
+            f"session {record.id} was started with other settings ({', '.join(sorted(differ))}); "
+            "they are fixed by its first frame: omit them or start a new session",
+            detail={"settings": differ},
+        )
 
 
 class NextMoveService:
@@ -188,8 +209,7 @@ class NextMoveService:
             policy = policy_from_config(name, config)
             return None, policy, policy.start(seed=secrets.randbits(32))
         record = owned(self.sessions.get(session_id=request.session_id), key_id=request.owner)
-        if request.policy is not None or request.options:
-            raise Unprocessable("policy settings can only be given on a session's first frame")
+        _check_same_settings(request, record)
         policy = policy_from_config(record.policy, PolicyConfig.from_dict(record.config))
         state = SessionState.from_dict(record.state)
         if state.done:

@@ -118,35 +118,17 @@ def _canonical_axes(value: Any) -> Any:
     return "yaw,pitch" if names == {"yaw", "pitch"} else ",".join(sorted(names)) or value
 
 
-#: The fields only a session's first frame may carry (its policy and options); refused with session_id.
-FIRST_FRAME_ONLY = (
-    "policy",
-    "theta_deg",
-    "max_steps",
-    "threshold_t",
-    "fusion",
-    "side",
-    "stop",
-    "unknown_below",
-    "axes",
-    "pitch_theta_deg",
-)
 #: The observed-move reports, which moved=false requires to be 0 or absent.
 _MOVE_REPORTS = ("moved_deg", "moved_pitch_deg")
 
 
 class NextMoveFields(FrameFields):
-    # The two rules over several fields (_rules below), in the document's terms; `false` = absent. Written
-    # without not/if/then, which generators can only meet by filtering.
+    # The rules over several fields (_rules below and the first-frame check), in the document's terms;
+    # `false` = absent. Written without not/if/then, which generators can only meet by filtering. That a
+    # later frame's settings equal its session's depends on the session, so the document cannot say it.
     model_config = ConfigDict(
         json_schema_extra={
             "allOf": [
-                {
-                    "anyOf": [
-                        {"properties": {"session_id": False}},
-                        {"properties": dict.fromkeys(FIRST_FRAME_ONLY, False)},
-                    ]
-                },
                 {
                     "anyOf": [
                         {"properties": {"moved": {"const": True}}},
@@ -164,7 +146,12 @@ class NextMoveFields(FrameFields):
         }
     )
 
-    session_id: Text | None = Field(None, description="Omit on the first frame: a session is started.")
+    session_id: Text | None = Field(
+        None,
+        description="Omit on the first frame: a session is started. Its first frame fixes the session "
+        "settings (the fields so described); a later frame omits them or repeats the same values "
+        "(another value: 409 session_settings_conflict).",
+    )
     seq: Integer | None = Field(
         None,
         ge=1,
@@ -182,29 +169,29 @@ class NextMoveFields(FrameFields):
         description="false when the robot could not make the asked move (one axis per answer: the yaw or "
         "the pitch move asked); moved_deg and moved_pitch_deg must then be 0 or absent.",
     )
-    theta_deg: Step | None = Field(None, description="First frame only: step θ in degrees.")
+    theta_deg: Step | None = Field(None, description="Session setting: step θ in degrees.")
     max_steps: Integer | None = Field(
-        None, ge=0, le=MAX_MAX_STEPS, description="First frame only: at most this many moves."
+        None, ge=0, le=MAX_MAX_STEPS, description="Session setting: at most this many moves."
     )
-    threshold_t: Share | None = Field(None, description="First frame only: FRC that ends the session.")
-    policy: PolicyName | None = Field(None, description="First frame only: policy (default from settings).")
+    threshold_t: Share | None = Field(None, description="Session setting: FRC that ends the session.")
+    policy: PolicyName | None = Field(None, description="Session setting: policy (default from settings).")
     fusion: Fusion | None = Field(
-        None, description="First frame only: how the real views' evidence is pooled."
+        None, description="Session setting: how the real views' evidence is pooled."
     )
-    side: Side | None = Field(None, description="First frame only: how `synthesis` picks its first side.")
+    side: Side | None = Field(None, description="Session setting: how `synthesis` picks its first side.")
     stop: Stop | None = Field(
-        None, description="First frame only: settled (stop once named or confidently unknown) | paper."
+        None, description="Session setting: settled (stop once named or confidently unknown) | paper."
     )
     unknown_below: Share | None = Field(
-        None, description="First frame only: stop as unknown once the best confidence is below this."
+        None, description="Session setting: stop as unknown once the best confidence is below this."
     )
     axes: Annotated[Axes, BeforeValidator(_canonical_axes)] | None = Field(
         None,
-        description="First frame only: the axes the robot can move: yaw (default: it circles the person) | "
+        description="Session setting: the axes the robot can move: yaw (default: it circles the person) | "
         "yaw,pitch (its camera can also go up/down).",
     )
     pitch_theta_deg: Step | None = Field(
-        None, description="First frame only: pitch step θp in degrees (axes=yaw,pitch)."
+        None, description="Session setting: pitch step θp in degrees (axes=yaw,pitch)."
     )
     moved_pitch_deg: Angle | None = Field(
         None,
@@ -215,12 +202,6 @@ class NextMoveFields(FrameFields):
 
     @model_validator(mode="after")
     def _rules(self) -> NextMoveFields:
-        # Options belong to the session (fixed by its first frame): a later frame cannot change them.
-        given = [name for name in FIRST_FRAME_ONLY if getattr(self, name) is not None]
-        if self.session_id is not None and given:
-            raise ValueError(
-                f"policy settings can only be given on a session's first frame (got {', '.join(given)})"
-            )
         # One axis per answer: moved=false refers to whichever move was asked, so both reports must be 0.
         for name in _MOVE_REPORTS:
             if not self.moved and getattr(self, name) not in (None, 0.0):

@@ -165,6 +165,32 @@ def test_next_move_no_face_frame_keeps_session(client: TestClient, enrolled: dic
     assert body["identity"]["person_id"] == enrolled["person03"]
 
 
+def test_a_later_frame_may_repeat_its_sessions_settings_but_not_change_them(
+    client: TestClient, enrolled: dict[str, str]
+) -> None:
+    settings = {"policy": "random", "stop": "paper", "theta_deg": "15", "max_steps": "3"}
+    first = client.post("/v1/next-move", files=_upload("person03144+0-30.jpg"), data=settings).json()
+    assert not first["done"]
+    sid, moved = first["session_id"], str(first["yaw_change_deg"])
+    changed = client.post(
+        "/v1/next-move",
+        files=_upload("person03145+0-15.jpg"),
+        data={**settings, "session_id": sid, "seq": "2", "moved_deg": moved, "theta_deg": "10"},
+    )
+    assert changed.status_code == 409, changed.text
+    error = changed.json()["error"]
+    assert error["code"] == "session_settings_conflict"
+    assert error["detail"]["settings"] == {"theta": {"given": 10.0, "session": 15.0}}
+    # Refused means not applied: the same frame with the session's own settings is frame 2.
+    same = client.post(
+        "/v1/next-move",
+        files=_upload("person03145+0-15.jpg"),
+        data={**settings, "session_id": sid, "seq": "2", "moved_deg": moved},
+    )
+    assert same.status_code == 200, same.text
+    assert same.json()["seq"] == 2
+
+
 def test_session_view_never_names_a_stranger(
     client: TestClient, enrolled: dict[str, str], astronaut: np.ndarray
 ) -> None:

@@ -44,7 +44,6 @@ from service.api.frames import (
     Text,
 )
 from service.api.schemas import (
-    FIRST_FRAME_ONLY,
     EnrollFields,
     NextMoveFields,
     RecognizeFields,
@@ -332,28 +331,22 @@ def test_rules_over_several_next_move_fields_are_in_the_document_and_enforced(
     schema = document["paths"]["/v1/next-move"]["post"]["requestBody"]["content"]["multipart/form-data"][
         "schema"
     ]
-    first_frame, stayed, no_move_yet = (rule["anyOf"] for rule in schema["allOf"])
+    stayed, no_move_yet = (rule["anyOf"] for rule in schema["allOf"])
     assert no_move_yet == [
         {"required": ["session_id"]},
         {"properties": {"moved_deg": False, "moved_pitch_deg": False}},
     ]
-    assert first_frame == [
-        {"properties": {"session_id": False}},
-        {"properties": dict.fromkeys(FIRST_FRAME_ONLY, False)},
-    ]
     assert stayed[0] == {"properties": {"moved": {"const": True}}}
     assert set(stayed[1]["properties"]) == {"moved_deg", "moved_pitch_deg"}
     image = {"image": ("f.jpg", IMAGE, "image/jpeg")}
-    for option in FIRST_FRAME_ONLY:
-        value = {"policy": "random", "fusion": "max", "side": "pose", "stop": "paper", "axes": "yaw"}.get(
-            option, "1"
-        )
-        response = api.post("/next-move", files=image, data={"session_id": "s", option: value})
-        assert response.status_code == 422, (option, response.text)
-        assert "first frame" in response.json()["error"]["message"]
-    assert (
-        api.post("/next-move", files=image, data={"session_id": "s", "k": "2", "seq": "2"}).status_code == 200
+    response = api.post(
+        "/next-move", files=image, data={"session_id": "s", "moved": "false", "moved_deg": "3"}
     )
+    assert response.status_code == 422, response.text
+    # Session settings with a session_id are the session's business (tests/service/api/test_active_routes.py):
+    # whether they equal the first frame's depends on stored state, which no schema can state.
+    data = {"session_id": "s", "k": "2", "seq": "2", "policy": "random", "theta_deg": "10"}
+    assert api.post("/next-move", files=image, data=data).status_code == 200
 
 
 def _literal_values(kind: Any) -> list[Any]:

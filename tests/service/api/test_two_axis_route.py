@@ -56,12 +56,17 @@ def test_two_axis_bad_input(client: TestClient) -> None:
         {"pitch_theta_deg": "0"},
         {"moved_pitch_deg": "nan"},
         {"moved": "false", "moved_pitch_deg": "5"},
-        {"session_id": first["session_id"], "axes": "yaw,pitch"},  # options on a later frame
     ]
     for data in cases:
         response = client.post("/v1/next-move", files=ok, data=data)
         assert response.status_code == 422, (data, response.text)
         assert response.json()["error"]["code"] == "unprocessable"
+    # A later frame cannot turn a yaw-only session into a two-axis one: its axes are the session's.
+    later = client.post(
+        "/v1/next-move", files=ok, data={"session_id": first["session_id"], "axes": "yaw,pitch"}
+    )
+    assert later.status_code == 409, later.text
+    assert later.json()["error"]["code"] == "session_settings_conflict"
 
 
 def test_sdk_sends_the_pitch_fields(client: TestClient) -> None:
