@@ -30,6 +30,8 @@ COPY common ./common
 COPY service ./service
 COPY gallery ./gallery
 COPY clients ./clients
+# The operator commands calibrate and eval (activeface calibrate DIR in the container) live here.
+COPY evaluation ./evaluation
 # A venv, so the same steps work on the slim image and on a distribution Python (Debian's refuses
 # system-wide pip installs, PEP 668).
 # [scale]: psycopg (and psycopg-pool) and redis-py, without which ACTIVEFACE_GALLERY_URL=postgresql://... and

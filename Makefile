@@ -22,8 +22,8 @@ test: install
 	$(BIN)/python -m pytest -q
 
 lint: install
-	$(BIN)/ruff check common service gallery clients tests bench
-	$(BIN)/ruff format --check common service gallery clients tests bench
+	$(BIN)/ruff check common service gallery clients evaluation tests bench
+	$(BIN)/ruff format --check common service gallery clients evaluation tests bench
 	$(BIN)/mypy
 
 # Speed and quality tables (print markdown); each script's docstring says what it measures.

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from clients.datasets import load_dataset
+from evaluation.datasets import load_dataset
 from service.config import Settings
 from service.core import build_pipeline
 

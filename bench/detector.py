@@ -10,7 +10,7 @@ What it measures, with the service's own detector (``YuNetDetector`` on the ship
 
 * **recall**: share of Pointing'04 frames (15 people × 93 frames per series) in which a detection lies on
   the labelled head (centre within half the head's size of the label, size within ×2), under every
-  degradation of ``clients/evaluation/degradations.py`` plus ``grey+tight_crop`` (the maintainers'
+  degradation of ``evaluation/degradations.py`` plus ``grey+tight_crop`` (the maintainers'
   held-out recipe: tight 100 px greyscale crops, upscaled 2× and padded). ``top`` is the share whose
   *largest* detection is the labelled head (the one ``/v1/next-move`` follows);
 * **false positives**: share of face-free frames (``tests/fixtures/face_free``: 26 images, each as the
@@ -60,7 +60,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from clients.evaluation.degradations import (
+from evaluation.degradations import (
     DEGRADATIONS,
     LOW_RES_FACTOR,
     TIGHT_CROP_PAD,

@@ -5,12 +5,12 @@
 
 One enrollment image per identity: the most frontal image of its first series (protocol (b)'s gallery).
 Every candidate view set renders that image with the service's own enrollment code
-(:class:`service.enrollment.ViewAugmenter`: :class:`ViewSynthesizer` + the pipeline's embedder) and adds
+(:class:`service.enrollment_views.ViewAugmenter`: :class:`ViewSynthesizer` + the pipeline's embedder) and adds
 the views to the person's gallery entry. Queries are |yaw| 30..90°, tilt −30..+30°:
 
 * **choose** on series 1 (the enrollment series, other images), clean;
 * **report** on series 2 (protocol (d): both sides; (b) is its yaw > 0 half), clean and under every
-  degradation of :mod:`clients.evaluation.degradations` (the gallery stays clean, as enrollment
+  degradation of :mod:`evaluation.degradations` (the gallery stays clean, as enrollment
   photos are).
 
 Closed set: the nearest person is right and within the service's threshold (1.128). Open set ("half
@@ -38,14 +38,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from clients.datasets import DatasetImage, load_dataset
-from clients.evaluation.degradations import DEGRADATIONS
-from clients.evaluation.protocols import PROTOCOLS, select
 from common.recognition import SFACE_L2_THRESHOLD
+from evaluation.datasets import DatasetImage, load_dataset
+from evaluation.degradations import DEGRADATIONS
+from evaluation.protocols import PROTOCOLS, select
 from gallery.store.sqlite import SqliteStore
 from service.config import Settings
 from service.core import build_pipeline
-from service.enrollment import ViewAugmenter
+from service.enrollment_views import ViewAugmenter
 from service.vision.pipeline import VisionPipeline
 from service.vision.pose import HeadPoseEstimator
 from service.vision.synthesis import ViewSynthesizer

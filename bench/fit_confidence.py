@@ -3,7 +3,7 @@
     OMP_NUM_THREADS=1 .venv/bin/python bench/fit_confidence.py [--conditions C,..] [--write]
 
 * Fit (:func:`service.calibration.fit.fit_model`): events of galleries drawn from the fit side
-  (:mod:`clients.evaluation.openset`): Pointing'04 series 1 (near-frontal photos enrolled, the rest of
+  (:mod:`evaluation.openset`): Pointing'04 series 1 (near-frontal photos enrolled, the rest of
   series 1 queried; 7 of its 15 people enrolled per gallery) and the "fit" half of LFW's identities
   (galleries of 8, 32, 128 and 512 people), every query under every ``--conditions`` image condition,
   the gallery clean. The cohort background is the identity-balanced mean and covariance of both fit
@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from clients.evaluation.degradations import DEGRADATIONS
-from clients.evaluation.face_table import LFW, POINTING04, FaceTable, face_table
-from clients.evaluation.openset import (
+from evaluation.degradations import DEGRADATIONS
+from evaluation.face_table import LFW, POINTING04, FaceTable, face_table
+from evaluation.openset import (
     Split,
     draw_episodes,
     draw_events,
@@ -36,7 +36,7 @@ from clients.evaluation.openset import (
     photo_split,
     pointing04_split,
 )
-from clients.evaluation.plots import line_chart
+from evaluation.plots import line_chart
 from service.calibration import DEFAULT_ASSET, ConfidenceModel
 from service.calibration.fit import (
     Episode,

@@ -5,7 +5,7 @@
 For each fit → test pair (leave one dataset out: Pointing'04 series 1 → LFW, LFW (fit half of the
 identities) → Pointing'04 series 2; and the identity-disjoint LFW halves), each image condition and each
 gallery size, the model fitted on the fit side (every listed condition, gallery sizes of the fit data)
-is applied to galleries drawn from the test side (:mod:`clients.evaluation.openset`), and the script
+is applied to galleries drawn from the test side (:mod:`evaluation.openset`), and the script
 prints, at ``--target-far`` (default 0.01, the service's):
 
 * ``strangers named``: share of stranger faces given a name (the FAR actually reached);
@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from clients.evaluation.face_table import LFW, POINTING04, FaceTable, face_table
-from clients.evaluation.openset import Split, draw_events, open_set_rates, photo_split, pointing04_split
+from evaluation.face_table import LFW, POINTING04, FaceTable, face_table
+from evaluation.openset import Split, draw_events, open_set_rates, photo_split, pointing04_split
 from service.calibration import ConfidenceModel
 from service.calibration.fit import Event, background_statistics, fit_model
 from service.config import Settings

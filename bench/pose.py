@@ -34,8 +34,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from clients.evaluation.degradations import DEGRADATIONS, Box
 from common.pose import Pose
+from evaluation.degradations import DEGRADATIONS, Box
 from service.config import Settings
 from service.vision.detector import YuNetDetector
 from service.vision.models import DETECTOR, prepare_model

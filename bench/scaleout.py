@@ -45,7 +45,7 @@ from pathlib import Path
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from clients.datasets import Dataset
+from evaluation.datasets import Dataset
 from tests.scaleout import scenarios as sc
 from tests.scaleout.fleet import RobotSpec, Step, load_fixture_dataset, robot_specs
 from tests.scaleout.harness import (

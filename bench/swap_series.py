@@ -13,7 +13,7 @@ import argparse
 import csv
 from pathlib import Path
 
-from clients.datasets import dataset_root
+from evaluation.datasets import dataset_root
 
 
 def main() -> int:

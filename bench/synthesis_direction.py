@@ -4,7 +4,7 @@ and when compared with a view rendered at Δ = 0 (so the rendering loss cancels)
     OMP_NUM_THREADS=1 python bench/synthesis_direction.py [--theta 15] [--threads 2]
 
 Gallery: protocol (b)'s — one frontal series-1 image per identity — either as enrolled today (real
-sample only) or pose-augmented (plus the views :class:`service.enrollment.ViewAugmenter` renders at
+sample only) or pose-augmented (plus the views :class:`service.enrollment_views.ViewAugmenter` renders at
 yaw ±10/20/30 and pitch ±10, the best set of ``bench/enrollment_views.py``). Queries: series 2,
 yaw +15..+75, tilt −30..+30, whose real neighbours at ±θ exist. A view's FRC is the service's
 (nearest gallery sample, threshold 1.128). Measures, per gallery:
@@ -26,14 +26,14 @@ from pathlib import Path
 
 import numpy as np
 
-from clients.datasets import DatasetImage, load_dataset
-from clients.evaluation.analysis import AnalysisCache
-from clients.evaluation.protocols import PROTOCOLS, select
 from common.recognition import SFACE_L2_THRESHOLD
+from evaluation.analysis import AnalysisCache
+from evaluation.datasets import DatasetImage, load_dataset
+from evaluation.protocols import PROTOCOLS, select
 from service.active import frc_from_distance
 from service.config import Settings
 from service.core import build_pipeline
-from service.enrollment import ViewAugmenter
+from service.enrollment_views import ViewAugmenter
 from service.vision.synthesis import ViewSynthesizer
 
 VIEWS = {"yaw_deltas": (-30.0, -20.0, -10.0, 10.0, 20.0, 30.0), "pitch_deltas": (-10.0, 10.0)}

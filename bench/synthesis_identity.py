@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from clients.datasets import Dataset, DatasetImage, load_dataset
-from clients.evaluation.analysis import AnalysisCache
 from common.recognition import SFACE_L2_THRESHOLD
+from evaluation.analysis import AnalysisCache
+from evaluation.datasets import Dataset, DatasetImage, load_dataset
 from service.active import frc_from_distance
 from service.config import Settings
 from service.core import build_pipeline

@@ -19,7 +19,7 @@
   reward; Q(move, r) regresses the return the fitted greedy policy then actually gets with r - 1 moves
   left from where the move leads (so Q is never fitted to its own optimistic maximum).
 * Prints, per split and N: accuracy (named right + strangers "unknown"), enrolled named right,
-  strangers named, closed-set accuracy and mean moves (``clients.evaluation.metrics``) of static,
+  strangers named, closed-set accuracy and mean moves (``evaluation.metrics``) of static,
   pose-steps and the fitted policy on the TRAINING episodes (held-out numbers come from
   ``activeface eval``; see docs/results/learned-policy.md). ``--write`` saves the parameters to
   ``service/active/assets/learned_policy.json``.
@@ -39,13 +39,15 @@ from pathlib import Path
 
 import numpy as np
 
-from clients.datasets import Dataset, DatasetImage, load_dataset
-from clients.evaluation.analysis import AnalysisCache
-from clients.evaluation.degradations import DEGRADATIONS
-from clients.evaluation.metrics import accuracy, open_set
-from clients.evaluation.protocols import DegreeRange, EvalProtocol, select
-from clients.evaluation.runner import CachedScorer, EvalConfig, PolicySpec, enroll, play
-from clients.simulator import VirtualRobot
+from evaluation.analysis import AnalysisCache
+from evaluation.datasets import Dataset, DatasetImage, load_dataset
+from evaluation.degradations import DEGRADATIONS
+from evaluation.metrics import accuracy, open_set
+from evaluation.protocols import DegreeRange, EvalProtocol, select
+from evaluation.runner import play
+from evaluation.scorer import CachedScorer, enroll
+from evaluation.simulator import VirtualRobot
+from evaluation.specs import EvalConfig, PolicySpec
 from service.active import Decision, Observation, Policy, PolicyConfig, Reason, SessionState
 from service.active.learned import (
     FEATURES,

@@ -28,8 +28,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from service.config import get_settings
-
 if TYPE_CHECKING:
     import httpx
 
@@ -61,9 +59,10 @@ def _cmd_new_key(args: argparse.Namespace) -> int:
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     import datetime as dt
 
-    from clients.calibrate import choose_threshold, pair_distances, refit_model
-    from clients.evaluation.face_table import folder_table
+    from evaluation.calibrate import choose_threshold, pair_distances, refit_model
+    from evaluation.face_table import folder_table
     from service.calibration import load_model
+    from service.config import get_settings
     from service.core import build_pipeline
 
     settings = get_settings()
@@ -105,8 +104,9 @@ def _cmd_reembed(args: argparse.Namespace) -> int:
     its synthetic samples again with the configured views."""
     from gallery.service import reembed_store
     from gallery.store import open_store
+    from service.config import get_settings
     from service.core import build_pipeline
-    from service.enrollment import ViewAugmenter, reembedder, view_renderer
+    from service.enrollment_views import ViewAugmenter, reembedder, view_renderer
     from service.vision.pose import HeadPoseEstimator
 
     settings = get_settings()
@@ -144,6 +144,7 @@ def _cmd_reembed(args: argparse.Namespace) -> int:
 
 def _cmd_augment(args: argparse.Namespace) -> int:
     """Offline: give every enrolled sample the synthetic samples the configured views call for."""
+    from service.config import get_settings
     from service.core import build_pipeline
     from service.enrollment import augment_gallery
 
@@ -164,9 +165,10 @@ def _progress_printer(every: int) -> Callable[[int, int], None]:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from clients.evaluation.cli import run_eval
+    # The evaluation parses its own options (evaluation.cli), so this CLI loads it only when it runs.
+    from evaluation.cli import main as run_eval
 
-    return int(run_eval(args))
+    return run_eval(args.eval_argv)
 
 
 # -- SDK commands --------------------------------------------------------------------------------
@@ -478,30 +480,15 @@ def build_parser() -> argparse.ArgumentParser:
     augment.add_argument("--progress-every", type=_positive_int, default=50, help="samples per progress line")
     augment.set_defaults(func=_cmd_augment)
 
-    evaluate = sub.add_parser("eval", help="evaluate recognition policies on a manifest.csv dataset")
-    add_eval_arguments: Callable[[argparse.ArgumentParser], None] | None
-    try:
-        from clients.evaluation.cli import add_eval_arguments as _add_eval
-
-        add_eval_arguments = _add_eval
-    except ModuleNotFoundError as exc:
-        # Only while clients/evaluation/cli.py is not written yet; other missing imports still fail loudly.
-        if exc.name not in ("clients.evaluation", "clients.evaluation.cli"):
-            raise
-        add_eval_arguments = None
-    if add_eval_arguments is not None:
-        add_eval_arguments(evaluate)
-        evaluate.set_defaults(func=_cmd_eval)
-    else:
-        evaluate.set_defaults(func=_eval_missing)
+    evaluate = sub.add_parser(
+        "eval",
+        add_help=False,
+        help="evaluate recognition policies on a manifest.csv dataset (activeface eval --help)",
+    )
+    evaluate.set_defaults(func=_cmd_eval)
 
     _add_sdk_commands(sub)
     return parser
-
-
-def _eval_missing(args: argparse.Namespace) -> int:
-    print("activeface eval: clients.evaluation.cli is not available in this build", file=sys.stderr)
-    return 2
 
 
 def main(argv: Sequence[str] | None = None, *, http_client: httpx.Client | None = None) -> int:
@@ -510,7 +497,12 @@ def main(argv: Sequence[str] | None = None, *, http_client: httpx.Client | None 
     SDK errors are printed as one line (status, code, message, request id) with exit status 1.
     """
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s %(message)s")
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    # Only eval takes options this parser does not know: they are the evaluation's own (evaluation.cli).
+    args, extra = parser.parse_known_args(argv)
+    if extra and args.command != "eval":
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    args.eval_argv = extra
     args._http_client = http_client
     try:
         return int(args.func(args))

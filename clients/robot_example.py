@@ -1,6 +1,6 @@
 """A short robot controller: drive ``/v1/next-move`` through the SDK until the service answers.
 
-The "robot" is a :class:`~clients.simulator.VirtualRobot` over a ``manifest.csv`` dataset: its camera
+The "robot" is a :class:`~evaluation.simulator.VirtualRobot` over a ``manifest.csv`` dataset: its camera
 frame is the dataset image at its current position, and a move of Δ yields the neighbouring view. On a
 real robot, replace ``robot.current`` with the camera frame and ``robot.move`` with the motion command
 (turn ``yaw_change_deg`` into an arc around the person: ``action`` names the robot's own side).
@@ -15,9 +15,9 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from clients.datasets import Dataset, load_manifest
 from clients.sdk import ActiveFaceClient, NextMoveResponse
-from clients.simulator import VirtualRobot
+from evaluation.datasets import Dataset, load_manifest
+from evaluation.simulator import VirtualRobot
 
 __all__ = ["control_loop", "main"]
 

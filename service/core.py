@@ -16,7 +16,7 @@ from gallery.index import set_search_threads
 from gallery.service import Gallery
 from gallery.store import open_store
 from service.config import Settings
-from service.enrollment import ViewAugmenter
+from service.enrollment_views import ViewAugmenter
 from service.recognition import Recognizer
 from service.sessions import SessionStore, open_session_store
 from service.vision.detector import YuNetDetector

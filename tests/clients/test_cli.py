@@ -134,10 +134,10 @@ def test_existing_commands_still_parse(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_robot_example_drives_a_session_to_done(
     client: TestClient, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from clients.datasets import load_manifest
     from clients.robot_example import control_loop
     from clients.sdk import ActiveFaceClient
-    from clients.simulator import VirtualRobot
+    from evaluation.datasets import load_manifest
+    from evaluation.simulator import VirtualRobot
 
     dataset = load_manifest(P04_FIXTURE / "manifest.csv")
     with ActiveFaceClient("http://testserver", http_client=client) as sdk:

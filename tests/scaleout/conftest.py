@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from clients.datasets import Dataset
+from evaluation.datasets import Dataset
 from tests.scaleout import scenarios as sc
 from tests.scaleout.fleet import RobotSpec, Step, load_fixture_dataset
 from tests.scaleout.harness import (

@@ -1,6 +1,6 @@
 """Virtual robots driving sessions over several replicas, each frame to the next replica (round robin).
 
-A robot is a :class:`~clients.simulator.VirtualRobot` over the Pointing'04 fixture manifest; it talks to
+A robot is a :class:`~evaluation.simulator.VirtualRobot` over the Pointing'04 fixture manifest; it talks to
 the replicas through the SDK, one :class:`~clients.sdk.ActiveFaceClient` per replica. The SDK binds a
 client to one URL and never replays ``next_move`` (each frame advances the session), so failing over to
 another replica is done here, the way a robot (or a load balancer) has to:
@@ -26,9 +26,9 @@ from typing import Any
 
 import httpx
 
-from clients.datasets import Dataset, DatasetImage, load_manifest
 from clients.sdk import ActiveFaceClient, Conflict, RetryPolicy, ServerError, TransportError
-from clients.simulator import VirtualRobot
+from evaluation.datasets import Dataset, DatasetImage, load_manifest
+from evaluation.simulator import VirtualRobot
 from service.api.schemas import NextMoveResponse
 from tests.scaleout.harness import REPO
 

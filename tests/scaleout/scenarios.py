@@ -36,8 +36,8 @@ import cv2
 import httpx
 import numpy as np
 
-from clients.datasets import Dataset
 from clients.sdk import ActiveFaceClient, APIError, RetryPolicy, TransportError
+from evaluation.datasets import Dataset
 from tests.scaleout.fleet import (
     GALLERY_IMAGES,
     Fleet,

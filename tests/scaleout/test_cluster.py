@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import pytest
 
-from clients.datasets import Dataset
+from evaluation.datasets import Dataset
 from tests.scaleout import scenarios as sc
 from tests.scaleout.fleet import RobotSpec, Step, robot_specs
 

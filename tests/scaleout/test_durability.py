@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.datasets import Dataset
+from evaluation.datasets import Dataset
 from gallery.models import Pose
 from gallery.store.sqlite import SqliteStore
 from tests.scaleout import scenarios as sc

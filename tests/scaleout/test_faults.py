@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from clients.datasets import Dataset
+from evaluation.datasets import Dataset
 from service.config import Settings
 from tests.scaleout import scenarios as sc
 

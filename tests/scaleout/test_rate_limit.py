@@ -13,7 +13,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from clients.datasets import Dataset
+from evaluation.datasets import Dataset
 from tests.scaleout.fleet import GALLERY_IMAGES
 from tests.scaleout.harness import RedisPrefix, RedisServer, Replica
 

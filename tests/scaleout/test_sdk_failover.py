@@ -16,9 +16,9 @@ import threading
 
 import pytest
 
-from clients.datasets import Dataset
 from clients.sdk import ActiveFaceClient, RetryPolicy
-from clients.simulator import VirtualRobot
+from evaluation.datasets import Dataset
+from evaluation.simulator import VirtualRobot
 from service.api.schemas import NextMoveResponse
 from tests.scaleout import scenarios as sc
 from tests.scaleout.fleet import RobotSpec, Step, robot_specs

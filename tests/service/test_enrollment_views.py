@@ -14,7 +14,8 @@ from gallery.store import open_store
 from service.app import create_app
 from service.config import Settings
 from service.core import Core, build_core
-from service.enrollment import ViewAugmenter, augment_gallery, enroll_face, reembedder, view_renderer
+from service.enrollment import augment_gallery, enroll_face
+from service.enrollment_views import ViewAugmenter, reembedder, view_renderer
 from service.vision.pipeline import VisionPipeline
 from tests.conftest import fixture_image
 from tests.gallery.conftest import postgres_schema, postgres_url  # noqa: F401 (fixtures)

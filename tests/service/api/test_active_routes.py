@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from clients.datasets import load_manifest
-from clients.simulator import VirtualRobot
+from evaluation.datasets import load_manifest
+from evaluation.simulator import VirtualRobot
 from tests.conftest import P04_FIXTURE, fixture_image
 
 

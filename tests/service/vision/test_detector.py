@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from clients.evaluation.degradations import (
+from evaluation.degradations import (
     DEGRADATIONS,
     LOW_RES_FACTOR,
     TIGHT_CROP_SIDE,

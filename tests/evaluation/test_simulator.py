@@ -8,8 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from clients.datasets import Dataset, DatasetImage, load_manifest
-from clients.simulator import VirtualRobot, run_episode
+from evaluation.datasets import Dataset, DatasetImage, load_manifest
+from evaluation.episode import run_episode
+from evaluation.simulator import VirtualRobot
 from service.active import Candidate, Observation, ViewScore, get_policy, policy_names
 
 

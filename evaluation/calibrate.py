@@ -5,7 +5,7 @@
 
 * refits the open-set model (:mod:`service.calibration`) with the shipped procedure
   (:func:`service.calibration.fit.fit_model`) on galleries drawn from the folder
-  (:mod:`clients.evaluation.openset`: half of the people who have two or more photos enrolled, up to
+  (:mod:`evaluation.openset`: half of the people who have two or more photos enrolled, up to
   three photos each, every other photo queried, so the rest are strangers). The cohort background is
   ``--background`` (a folder of other people's photos, e.g. the site's visitors) when given, otherwise
   the shipped model's; the session table stays the shipped model's (a folder has no views to move
@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from clients.evaluation.face_table import FaceTable
-from clients.evaluation.openset import draw_events, photo_split
+from evaluation.face_table import FaceTable
+from evaluation.openset import draw_events, photo_split
 from service.calibration import ConfidenceModel
 from service.calibration.fit import Background, Event, background_statistics, fit_model
 

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from clients.evaluation.degradations import DEGRADATIONS, NAMES, Box
+from evaluation.degradations import DEGRADATIONS, NAMES, Box
 from tests.conftest import fixture_image
 
 EXPECTED = (

@@ -32,12 +32,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from clients.datasets import Dataset, DatasetImage
-from clients.evaluation.metrics import Outcome
-from clients.evaluation.protocols import Split
-from clients.evaluation.runner import EvalConfig, PolicySpec, ProtocolResult, evaluate_backend
 from clients.sdk import ActiveFaceClient, APIError, InvalidInput
-from clients.simulator import VirtualRobot
+from evaluation.datasets import Dataset, DatasetImage
+from evaluation.episode import reported
+from evaluation.metrics import Outcome
+from evaluation.protocols import Split
+from evaluation.runner import ProtocolResult, evaluate_backend
+from evaluation.simulator import VirtualRobot
+from evaluation.specs import EvalConfig, PolicySpec
 from service.active import Observation
 
 __all__ = ["REMOTE_OPTIONS", "RemoteBackend", "RemoteUnavailableError", "check_url", "run_remote"]
@@ -60,7 +62,7 @@ def check_url(url: str) -> None:
 
 
 class RemoteBackend:
-    """One protocol's episodes over HTTP (an :class:`clients.evaluation.runner.EpisodeBackend`).
+    """One protocol's episodes over HTTP (an :class:`evaluation.runner.EpisodeBackend`).
 
     Usage::
 
@@ -175,7 +177,7 @@ class RemoteBackend:
             result = robot.act(yaw_change_deg=reply.yaw_change_deg, pitch_change_deg=reply.pitch_change_deg)
             if result is not None:
                 image = result.image
-                report = result.reported(report)
+                report = reported(result, report)
             reply = self._client.next_move(
                 self._frame(image),
                 session_id=reply.session_id,

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.calibrate import choose_threshold, pair_distances, refit_model
 from clients.cli import main
-from clients.evaluation.face_table import folder_table
 from common.errors import EmbedderMismatch
+from evaluation.calibrate import choose_threshold, pair_distances, refit_model
+from evaluation.face_table import folder_table
 from gallery.service import Gallery
 from gallery.store import open_store
 from service.calibration import FaceContext, load_model

@@ -1,7 +1,7 @@
 """The in-process evaluation: enroll a protocol's gallery, run every policy's episodes, score them.
 
-All vision is precomputed by :class:`~clients.evaluation.analysis.AnalysisCache`; what runs per episode
-is the policy state machine (:func:`clients.simulator.run_episode`), a virtual robot over the dataset
+All vision is precomputed by :class:`~evaluation.analysis.AnalysisCache`; what runs per episode
+is the policy state machine (:func:`evaluation.episode.run_episode`), a virtual robot over the dataset
 grid and gallery searches (memoised per view), so dozens of policy configurations cost seconds.
 
 Usage::
@@ -15,7 +15,6 @@ Usage::
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import math
 import time
@@ -27,9 +26,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from clients.datasets import Dataset, DatasetImage
-from clients.evaluation.analysis import AnalysisCache, ViewRecord, record_context
-from clients.evaluation.metrics import (
+from evaluation.analysis import AnalysisCache
+from evaluation.datasets import Dataset, DatasetImage
+from evaluation.episode import run_episode
+from evaluation.metrics import (
     MoveSummary,
     OpenSet,
     Outcome,
@@ -40,391 +40,33 @@ from clients.evaluation.metrics import (
     oracle_correct,
     percent,
 )
-from clients.evaluation.protocols import DEFAULT_STEPS, Split
-from clients.simulator import VirtualRobot, run_episode
-from common.recognition import SFACE_L2_THRESHOLD
-from gallery.service import Gallery
-from gallery.store import open_store
+from evaluation.protocols import Split
+from evaluation.scorer import CachedScorer, EnrolledGallery, enroll
+from evaluation.simulator import VirtualRobot
+from evaluation.specs import EvalConfig, PolicySpec, moves_pitch
 from service.active import (
-    DEFAULT_THRESHOLD_T,
-    POLICIES,
-    Decision,
-    Identity,
-    Observation,
     Policy,
     PolicyConfig,
-    ViewScore,
     delta_key,
     policy_from_config,
 )
-from service.config import Settings
-from service.enrollment import ViewAugmenter
-from service.next_move import calibrated_options, session_defaults
-from service.recognition import Recognizer
-from service.vision.pipeline import VisionPipeline
-from service.vision.pose import HeadPoseEstimator
 
 __all__ = [
-    "DEFAULT_POLICIES",
-    "DEFAULT_STEPS",
-    "CachedScorer",
-    "EnrolledGallery",
     "EpisodeBackend",
-    "EvalConfig",
     "InProcessBackend",
     "PolicyRow",
-    "PolicySpec",
     "ProtocolResult",
     "SynthRow",
     "YawRow",
-    "enroll",
     "evaluate_backend",
     "evaluate_split",
     "limit_queries",
     "play",
     "prepare",
     "seed_for",
-    "synthesis_variants",
-    "two_axis_twins",
 ]
 
 logger = logging.getLogger(__name__)
-
-
-def _cached_image_digest(img: DatasetImage) -> str:
-    """The digest of a gallery face enrolled from a cached embedding (no upload to hash): one per dataset
-    image, so a person's several images are several samples (the store keeps one per digest and person)."""
-    return hashlib.sha256(f"activeface-eval:{img.path}".encode()).hexdigest()
-
-
-@dataclass(frozen=True, slots=True)
-class PolicySpec:
-    """One policy configuration to evaluate.
-
-    ``options`` are :func:`service.active.get_policy` keywords (without ``theta``/``max_steps``, which
-    the run sets). ``uses_steps`` is False for the policies that never move (static and the synthetic
-    baselines): they run once and their result holds for every N.
-    """
-
-    label: str
-    name: str
-    options: tuple[tuple[str, Any], ...] = ()
-    uses_steps: bool = True
-
-    def option_dict(self) -> dict[str, Any]:
-        return dict(self.options)
-
-
-DEFAULT_POLICIES: tuple[PolicySpec, ...] = (
-    PolicySpec("static", "static", uses_steps=False),
-    PolicySpec("synthesis", "synthesis"),
-    PolicySpec("random", "random"),
-    PolicySpec("frontal-jump", "frontal-jump"),
-    PolicySpec("pose-steps", "pose-steps"),
-    PolicySpec("synthetic-frontal", "synthetic-frontal", uses_steps=False),
-    PolicySpec("static+synthetic", "static+synthetic", uses_steps=False),
-    PolicySpec("learned", "learned"),
-)
-
-
-def synthesis_variants(thresholds: Sequence[float] = (0.3, 0.5, 0.7)) -> tuple[PolicySpec, ...]:
-    """The paper's policy with one option changed at a time, plus ``threshold_t`` × ``early_stop``.
-
-    ``threshold_t`` only acts after a move (and at step 0 with ``early_stop``), so both are swept
-    together; fusion and side are varied from the paper's defaults.
-    """
-    specs: list[PolicySpec] = [PolicySpec("synthesis (paper defaults)", "synthesis")]
-    for fusion in ("mean_distance", "sum_similarity"):
-        specs.append(PolicySpec(f"synthesis fusion={fusion}", "synthesis", (("fusion", fusion),)))
-    for side in ("pose", "combined"):
-        specs.append(PolicySpec(f"synthesis side={side}", "synthesis", (("side", side),)))
-    for t in thresholds:
-        if t != DEFAULT_THRESHOLD_T:
-            specs.append(PolicySpec(f"synthesis t={t:g}", "synthesis", (("threshold_t", t),)))
-    for t in thresholds:
-        specs.append(
-            PolicySpec(
-                f"synthesis early_stop t={t:g}", "synthesis", (("early_stop", True), ("threshold_t", t))
-            )
-        )
-    return tuple(specs)
-
-
-#: The label suffix of a policy configuration run by a robot that also moves in pitch.
-TWO_AXIS_SUFFIX = " +pitch"
-
-
-def two_axis_twins(specs: Sequence[PolicySpec]) -> tuple[PolicySpec, ...]:
-    """``specs`` followed by each one whose policy moves in pitch (:attr:`Policy.uses_pitch`) again
-    with ``axes="yaw,pitch"`` (labelled ``"<label> +pitch"``): issue 15's pan-only vs two-axis
-    comparison in one run. The other policies ignore the axis, so their two-axis run IS their row."""
-    twins = tuple(
-        PolicySpec(spec.label + TWO_AXIS_SUFFIX, spec.name, (*spec.options, ("axes", "yaw,pitch")))
-        for spec in specs
-        if spec.uses_steps and POLICIES[spec.name].uses_pitch
-    )
-    return (*specs, *twins)
-
-
-def _moves_pitch(spec: PolicySpec) -> bool:
-    return spec.option_dict().get("axes") == "yaw,pitch"
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class EvalConfig:
-    """What every protocol shares.
-
-    Parameters:
-        theta: the policies' step θ (degrees of observed yaw).
-        threshold: recognition threshold on the L2 distance (FRC = 1 - d / threshold).
-        steps: the N (max moves) values to evaluate.
-        settings: the service settings whose session defaults (fusion, stop rule, ``unknown_below``,
-            target FAR, confidence model) the episodes use, exactly as ``/v1/next-move`` would;
-            None = read from the environment like the service.
-        threads: worker threads of the precomputation.
-        policies: the main table's policies.
-        variants: extra configurations (options of ``synthesis``), reported in their own table.
-        tradeoff: ``unknown_below`` values (the settled stop rule's knob) at which every moving policy
-            is also run, for the accuracy-vs-moves curves.
-        synth_views: ``static+synthetic``'s k (views at ±θ … ±kθ).
-        by_yaw_steps: the N at which accuracy by start yaw is reported per policy.
-    """
-
-    theta: float
-    threshold: float = SFACE_L2_THRESHOLD
-    steps: tuple[int, ...] = DEFAULT_STEPS
-    settings: Settings | None = None
-    threads: int = 2
-    policies: tuple[PolicySpec, ...] = DEFAULT_POLICIES
-    variants: tuple[PolicySpec, ...] = ()
-    synth_views: int = 4
-    by_yaw_steps: int = 2
-    tradeoff: tuple[float, ...] = ()
-
-    def __post_init__(self) -> None:
-        if not self.steps or any(n < 1 for n in self.steps):
-            raise ValueError(f"steps must be positive move counts, got {self.steps!r}")
-        object.__setattr__(self, "steps", tuple(sorted(set(self.steps))))
-
-    @property
-    def max_steps(self) -> int:
-        return max(self.steps)
-
-    @property
-    def service_settings(self) -> Settings:
-        return self.settings if self.settings is not None else Settings()
-
-    def enrollment_views(self, pipeline: VisionPipeline) -> ViewAugmenter:
-        """The service's pose-augmented enrollment under these settings (``enrollment_view_*``)."""
-        pose = pipeline.pose if isinstance(pipeline.pose, HeadPoseEstimator) else None
-        return ViewAugmenter.from_settings(self.service_settings, pose_estimator=pose)
-
-    def recognizer(self, *, pipeline: VisionPipeline, gallery: Gallery) -> Recognizer:
-        """The service's scorer over ``gallery``, configured as the service would configure it."""
-        return Recognizer.from_settings(
-            self.service_settings, pipeline=pipeline, gallery=gallery, threshold=self.threshold
-        )
-
-    def policy_options(self, recognizer: Recognizer, spec: PolicySpec) -> dict[str, Any]:
-        """A session's options as ``/v1/next-move`` builds them, with ``spec``'s overrides."""
-        options = session_defaults(self.service_settings)
-        options.update(spec.option_dict())
-        options.update(calibrated_options(recognizer))
-        options.update(theta=self.theta)
-        return options
-
-    def tradeoff_specs(self) -> tuple[PolicySpec, ...]:
-        """Every moving policy once per ``tradeoff`` value (labelled ``"<label> u=<value>"``)."""
-        return tuple(
-            PolicySpec(f"{spec.label} u={u:g}", spec.name, (*spec.options, ("unknown_below", u)))
-            for spec in self.policies
-            if spec.uses_steps
-            for u in self.tradeoff
-        )
-
-    def all_specs(self) -> tuple[PolicySpec, ...]:
-        return self.policies + self.variants + self.tradeoff_specs()
-
-
-# --- gallery and scorer ---------------------------------------------------------------------------
-
-
-@dataclass(slots=True)
-class EnrolledGallery:
-    """An in-memory gallery enrolled from cached embeddings, and which dataset identity each person is."""
-
-    gallery: Gallery
-    identity_of: dict[str, str]
-    faces: int
-    without_face: tuple[DatasetImage, ...]
-
-    @property
-    def persons(self) -> int:
-        return len(self.identity_of)
-
-    @property
-    def enrolled_identities(self) -> frozenset[str]:
-        return frozenset(self.identity_of.values())
-
-    def close(self) -> None:
-        self.gallery.close()
-
-
-def enroll(
-    images: Sequence[DatasetImage], cache: AnalysisCache, *, views: ViewAugmenter | None = None
-) -> EnrolledGallery:
-    """Enroll ``images`` (their real embeddings) into a fresh in-memory gallery, one person per identity.
-
-    With ``views`` (the service's pose-augmented enrollment, ``ViewAugmenter.from_settings``), each image
-    also gets the synthetic samples ``POST /v1/persons/{id}/faces`` would store, rendered by the same code.
-    Images without a detected face are skipped (and listed); a person all of whose images lack a face is
-    still created, so its queries count as errors instead of silently disappearing.
-    """
-    embedder = cache.pipeline.embedder
-    gallery = Gallery.open(
-        store=open_store("memory://"), embedder_fingerprint=embedder.fingerprint, dim=embedder.dim
-    )
-    identity_of: dict[str, str] = {}
-    person_of: dict[str, str] = {}
-    faces = 0
-    without: list[DatasetImage] = []
-    for img in images:
-        if img.identity not in person_of:
-            person = gallery.create_person(name=img.identity)
-            person_of[img.identity] = person.id
-            identity_of[person.id] = img.identity
-        record = cache.real(img)
-        if not record.found:
-            without.append(img)
-            continue
-        sample = gallery.add_face(
-            person_id=person_of[img.identity],
-            embedding=record.embedding,
-            pose=record.pose,
-            image_digest=_cached_image_digest(img),
-        )
-        faces += 1
-        if views is not None:
-            pixels = cache.read_pixels(img)
-            # The largest face, as the cache's record is (enrollment itself insists on exactly one).
-            face = cache.pipeline.analyze(pixels).faces[0]
-            gallery.add_synthetic_faces(
-                source_face_id=sample.id, views=views.render(cache.pipeline, pixels, face)
-            )
-    if without:
-        logger.warning("%d gallery images show no face and were not enrolled", len(without))
-    return EnrolledGallery(gallery=gallery, identity_of=identity_of, faces=faces, without_face=tuple(without))
-
-
-class CachedScorer:
-    """A :class:`clients.simulator.FrameScorer` over an :class:`AnalysisCache` and an enrolled gallery.
-
-    Scoring is the service's own (:class:`service.recognition.Recognizer` over the enrolled gallery:
-    same search, FRC, calibrated confidence and operating point); this class only memoises each view's
-    result. A synthesized view the synthesizer refused scores as "no candidate" (FRC 0), so it never
-    looks better than a real frame.
-
-    Usage::
-
-        scorer = CachedScorer(cache=cache, enrolled=enrolled, recognizer=recognizer)
-        episode = run_episode(policy, VirtualRobot(dataset, start=query), scorer)
-    """
-
-    def __init__(self, *, cache: AnalysisCache, enrolled: EnrolledGallery, recognizer: Recognizer) -> None:
-        self._cache = cache
-        self._enrolled = enrolled
-        self.recognizer = recognizer
-        self._scores: dict[tuple[str, float | None], ViewScore] = {}
-
-    @property
-    def threshold(self) -> float:
-        return self.recognizer.threshold
-
-    def cache_key(self, image: DatasetImage) -> str:
-        return self._cache.key(image)
-
-    def identity_of(self, identity: Identity | None) -> str | None:
-        """The dataset identity of a decision's gallery identity."""
-        return None if identity is None else self._enrolled.identity_of.get(identity.person_id)
-
-    def is_enrolled(self, identity: str) -> bool:
-        """Whether the dataset identity has a person in the gallery (False: a stranger)."""
-        return identity in self._enrolled.enrolled_identities
-
-    def _score_batch(self, records: Sequence[ViewRecord]) -> list[ViewScore]:
-        if not records or self._enrolled.faces == 0:
-            return [ViewScore() for _ in records]
-        return self.recognizer.score(
-            np.stack([r.embedding for r in records]), [record_context(r) for r in records]
-        )
-
-    def _score(self, record: ViewRecord) -> ViewScore:
-        if not record.found:
-            return ViewScore()
-        return self._score_batch([record])[0]
-
-    def prime(self, images: Sequence[DatasetImage]) -> int:
-        """Search every view the cache holds for ``images`` in one batch; returns the views searched.
-
-        One batched search costs about as much as a few single ones (faiss's per-call overhead
-        dominates on a gallery this small), so priming makes the episodes search-free.
-        """
-        pending: list[tuple[tuple[str, float | None], ViewRecord]] = []
-        for img in dict.fromkeys(images):
-            base = self._cache.key(img)
-            for delta, record in self._cache.stored(img):
-                key = (base, delta)
-                if key in self._scores:
-                    continue
-                if delta is None and not record.found:
-                    continue  # real frame without a face: real_score answers None
-                if not record.found:
-                    self._scores[key] = ViewScore()
-                else:
-                    pending.append((key, record))
-        if pending:
-            for (key, _), score in zip(pending, self._score_batch([r for _, r in pending]), strict=True):
-                self._scores[key] = score
-        return len(pending)
-
-    def real_score(self, image: DatasetImage) -> ViewScore | None:
-        """Scores of the real frame, None when it shows no face."""
-        key = (self._cache.key(image), None)
-        if key not in self._scores:
-            record = self._cache.real(image)
-            if not record.found:
-                return None
-            self._scores[key] = self._score(record)
-        return self._scores[key]
-
-    def observe(self, image: DatasetImage) -> Observation:
-        score = self.real_score(image)
-        if score is None:
-            return Observation.no_face()
-        pose = self._cache.real(image).pose
-        return Observation(real=score, yaw=pose.yaw, pitch=pose.pitch)
-
-    def synthesize(self, image: DatasetImage, deltas: tuple[float, ...]) -> Mapping[float, ViewScore]:
-        out: dict[float, ViewScore] = {}
-        base = self._cache.key(image)
-        for delta in deltas:
-            d = delta_key(delta)
-            key = (base, d)
-            if key not in self._scores:
-                self._scores[key] = self._score(self._cache.synth(image, d))
-            out[d] = self._scores[key]
-        return out
-
-    def judge(self, score: ViewScore | None, identity: str) -> tuple[bool, bool]:
-        """(named right at the operating point, correct as nearest identity) for one view's scores."""
-        if score is None or score.best is None:
-            return False, False
-        closed = self._enrolled.identity_of.get(score.best.person_id) == identity
-        return closed and self.recognizer.named(score) is not None, closed
-
-    def judge_decision(self, decision: Decision, identity: str) -> tuple[bool, bool]:
-        closed = decision.identity is not None and self.identity_of(decision.identity) == identity
-        return closed and decision.recognized, closed
 
 
 # --- preparing the caches -------------------------------------------------------------------------
@@ -470,7 +112,7 @@ def _reachable(dataset: Dataset, queries: Sequence[DatasetImage], config: EvalCo
     """Every image an episode can visit: the queries' rows within reach, and with a policy moving in
     pitch also those positions at the other recorded tilts (moves in pitch and yaw interleave)."""
     rows = _reachable_row_images(dataset, queries, _reach(dataset, config))
-    if any(_moves_pitch(s) for s in config.all_specs()):
+    if any(moves_pitch(s) for s in config.all_specs()):
         rows += _other_tilt_images(dataset, rows)
     return rows
 
@@ -519,7 +161,7 @@ def prepare(
         rows = _reachable_row_images(dataset, queries, reach)
         cache.precompute(gallery_images, threads=config.threads)
         cache.precompute(rows, deltas=(-theta, theta) if moving else (), threads=config.threads)
-        if any(_moves_pitch(s) for s in config.all_specs()):
+        if any(moves_pitch(s) for s in config.all_specs()):
             # Only pose-steps moves in pitch, and it renders nothing: real frames suffice there.
             cache.precompute(_other_tilt_images(dataset, rows), threads=config.threads)
         start_deltas = (
@@ -721,7 +363,7 @@ class EpisodeBackend(Protocol):
 
 
 class InProcessBackend:
-    """Episodes with :func:`clients.simulator.run_episode` over a :class:`CachedScorer`.
+    """Episodes with :func:`evaluation.episode.run_episode` over a :class:`CachedScorer`.
 
     Usage: ``InProcessBackend(dataset=ds, scorer=scorer, enrolled=enrolled, theta=15.0)``.
     """

@@ -1,7 +1,7 @@
 """One frame scorer: the evaluation harness and the HTTP API give the same decisions, episode by episode.
 
 Protocol (f) on the 24-image Pointing'04 fixture (person01 and person03 enrolled, person02 a stranger):
-every query is played in-process (:func:`clients.simulator.run_episode` over the cached analysis) and as
+every query is played in-process (:func:`evaluation.episode.run_episode` over the cached analysis) and as
 a robot session on ``/v1/next-move``; identities, confidences, reasons and every move asked must agree.
 Then the open-set guarantees the issue asks for are checked on the same episodes. ``learned`` is among the
 policies: the service and the evaluation load the same parameters and decide alike, frame by frame.
@@ -12,13 +12,16 @@ from __future__ import annotations
 import pytest
 from fastapi.testclient import TestClient
 
-from clients.datasets import Dataset, load_manifest
-from clients.evaluation.analysis import AnalysisCache
-from clients.evaluation.protocols import PROTOCOLS, select
-from clients.evaluation.remote import RemoteBackend
-from clients.evaluation.runner import CachedScorer, EvalConfig, PolicySpec, enroll, seed_for
 from clients.sdk import ActiveFaceClient
-from clients.simulator import VirtualRobot, run_episode
+from evaluation.analysis import AnalysisCache
+from evaluation.datasets import Dataset, load_manifest
+from evaluation.episode import run_episode
+from evaluation.protocols import PROTOCOLS, select
+from evaluation.remote import RemoteBackend
+from evaluation.runner import seed_for
+from evaluation.scorer import CachedScorer, enroll
+from evaluation.simulator import VirtualRobot
+from evaluation.specs import EvalConfig, PolicySpec
 from service.active import PolicyConfig, policy_from_config
 from service.config import Settings
 from service.vision.pipeline import VisionPipeline

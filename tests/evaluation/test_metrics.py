@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from clients.evaluation.metrics import (
+from evaluation.metrics import (
     Outcome,
     accuracy,
     best_by,

@@ -29,9 +29,9 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from clients.datasets import DatasetImage
-from clients.evaluation.degradations import DEGRADATIONS
 from common.pose import Pose
+from evaluation.datasets import DatasetImage
+from evaluation.degradations import DEGRADATIONS
 from service.active import DetectedFace, delta_key, select_target
 from service.calibration import FaceContext
 from service.recognition import face_side
@@ -179,7 +179,7 @@ class AnalysisCache:
         scale: images are downscaled by this factor before analysis (protocol (c): a distant robot);
             synthesized views are rendered from the downscaled frame.
         root: dataset folder; keys are paths relative to it (absolute paths otherwise).
-        degradation: a name of :data:`clients.evaluation.degradations.DEGRADATIONS`, applied to every
+        degradation: a name of :data:`evaluation.degradations.DEGRADATIONS`, applied to every
             frame after the downscale, with a generator seeded by the image's key (reproducible) and the
             dataset's labelled face box when it has one (``face_center_x`` … columns).
 

@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import pytest
 
-from clients.datasets import Dataset, load_manifest
-from clients.evaluation.analysis import AnalysisCache
-from clients.evaluation.degradations import DEGRADATIONS
-from clients.evaluation.protocols import PROTOCOLS, select
-from clients.evaluation.runner import DEFAULT_POLICIES, EvalConfig, evaluate_split, prepare
+from evaluation.analysis import AnalysisCache
+from evaluation.datasets import Dataset, load_manifest
+from evaluation.degradations import DEGRADATIONS
+from evaluation.protocols import PROTOCOLS, select
+from evaluation.runner import evaluate_split, prepare
+from evaluation.specs import DEFAULT_POLICIES, EvalConfig
 from service.config import Settings
 from service.vision.pipeline import VisionPipeline
 from tests.conftest import P04_FIXTURE

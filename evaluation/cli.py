@@ -16,21 +16,22 @@ import argparse
 import logging
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from clients.evaluation.analysis import Synthesizer
-    from clients.evaluation.protocols import Split
-    from clients.evaluation.report import Evaluation
-    from clients.evaluation.runner import EvalConfig
+    from evaluation.analysis import Synthesizer
+    from evaluation.protocols import Split
+    from evaluation.report import Evaluation
+    from evaluation.specs import EvalConfig
     from service.vision.pipeline import VisionPipeline
 
-from clients.datasets import Dataset, load_dataset, load_manifest
-from clients.evaluation.protocols import DEFAULT_STEPS, PROTOCOLS, select
+from evaluation.datasets import Dataset, load_dataset, load_manifest
+from evaluation.protocols import DEFAULT_STEPS, PROTOCOLS, select
 from service.active import DEFAULT_THETA, policy_names
 
-__all__ = ["add_eval_arguments", "run_eval"]
+__all__ = ["add_eval_arguments", "main", "run_eval"]
 
 logger = logging.getLogger(__name__)
 
@@ -122,22 +123,26 @@ def _load(args: argparse.Namespace) -> Dataset:
     return load_dataset(args.dataset)
 
 
+def main(argv: Sequence[str] | None = None) -> int:
+    """``activeface eval [options]``: parse ``argv`` (default: the process's) and run the evaluation."""
+    parser = argparse.ArgumentParser(
+        prog="activeface eval", description="evaluate recognition policies on a manifest.csv dataset"
+    )
+    add_eval_arguments(parser)
+    return run_eval(parser.parse_args(argv))
+
+
 def run_eval(args: argparse.Namespace) -> int:
     """Run ``activeface eval``; returns the process exit code (2 for a usage or setup error)."""
     # The evaluation machinery (models, gallery, service) is imported only when eval runs, so the
     # other ``activeface`` commands start fast.
-    from clients.evaluation.remote import RemoteUnavailableError, check_url, run_remote
-    from clients.evaluation.report import Evaluation, to_markdown, write_outputs
-    from clients.evaluation.runner import (
-        DEFAULT_POLICIES,
-        EvalConfig,
-        limit_queries,
-        synthesis_variants,
-        two_axis_twins,
-    )
+    from evaluation.remote import RemoteUnavailableError, check_url, run_remote
+    from evaluation.report import Evaluation, to_markdown, write_outputs
+    from evaluation.runner import limit_queries
+    from evaluation.specs import DEFAULT_POLICIES, EvalConfig, synthesis_variants, two_axis_twins
 
     if not args.quiet:
-        logging.getLogger("clients.evaluation").setLevel(logging.INFO)
+        logging.getLogger("evaluation").setLevel(logging.INFO)
     if args.url:
         try:
             check_url(args.url)
@@ -229,7 +234,7 @@ def _splits(dataset: Dataset, asked: list[str] | None) -> list[Split]:
 
 def _degradation_names(values: list[str] | None) -> tuple[str, ...] | None:
     """The degradations asked for (without ``clean``, which is the main run); None if one is unknown."""
-    from clients.evaluation.degradations import DEGRADATIONS
+    from evaluation.degradations import DEGRADATIONS
 
     names: list[str] = []
     for value in values or []:
@@ -247,9 +252,9 @@ def _in_process(
     started: float,
     degradations: tuple[str, ...] = (),
 ) -> Evaluation:
-    from clients.evaluation.analysis import AnalysisCache
-    from clients.evaluation.report import Evaluation
-    from clients.evaluation.runner import ProtocolResult, evaluate_split, prepare
+    from evaluation.analysis import AnalysisCache
+    from evaluation.report import Evaluation
+    from evaluation.runner import ProtocolResult, evaluate_split, prepare
     from service.config import get_settings
     from service.core import build_pipeline
 

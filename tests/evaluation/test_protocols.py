@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from clients.datasets import Dataset, DatasetImage, load_manifest
-from clients.evaluation.protocols import PROTOCOLS, DegreeRange, select
+from evaluation.datasets import Dataset, DatasetImage, load_manifest
+from evaluation.protocols import PROTOCOLS, DegreeRange, select
 
 YAWS = range(-90, 91, 15)
 TILTS = (-60, -30, 0, 30)

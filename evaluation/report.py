@@ -17,9 +17,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from clients.evaluation.metrics import best_by
-from clients.evaluation.plots import line_chart
-from clients.evaluation.runner import EvalConfig, PolicyRow, ProtocolResult
+from evaluation.metrics import best_by
+from evaluation.plots import line_chart
+from evaluation.runner import PolicyRow, ProtocolResult
+from evaluation.specs import EvalConfig
 
 __all__ = ["Evaluation", "best_variant", "to_json", "to_markdown", "write_outputs"]
 

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Literal
 
-from clients.datasets import Dataset, DatasetImage
+from evaluation.datasets import Dataset, DatasetImage
 
 __all__ = ["DEFAULT_STEPS", "PROTOCOLS", "DegreeRange", "EvalProtocol", "Split", "protocol_names", "select"]
 

@@ -2,7 +2,7 @@
 
 The open-set model must hold on people and cameras it never saw, at any gallery size. This module makes
 the labelled :class:`~service.calibration.fit.Event` lists that fit it and check it, from
-:class:`~clients.evaluation.face_table.FaceTable` rows (one vision pass per image and condition):
+:class:`~evaluation.face_table.FaceTable` rows (one vision pass per image and condition):
 
 * a **split** says which rows may be enrolled and which may be queries (:class:`Split`): Pointing'04
   enrols near-frontal photos (|pan|, |tilt| ≤ 15) of one series and queries the other series (or the
@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from clients.evaluation.face_table import FaceTable
+from evaluation.face_table import FaceTable
 from service.calibration import ConfidenceModel, FaceContext
 from service.calibration.fit import Episode, EpisodeView, Event, answer_confidences, ece
 from service.recognition import COHORT_FACES, SCORED_PERSONS

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from clients.datasets import DATASETS_ENV, ManifestError, dataset_root, load_dataset, load_manifest
+from evaluation.datasets import DATASETS_ENV, ManifestError, dataset_root, load_dataset, load_manifest
 
 HEADER = ["path", "identity", "pan_deg", "tilt_deg", "series", "nose_points_to"]
 # Physical poses (nose side, |pan|) shared by both conventions below.

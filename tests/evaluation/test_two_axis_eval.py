@@ -8,11 +8,12 @@ from pathlib import Path
 
 import pytest
 
-from clients.datasets import Dataset, DatasetImage, load_manifest
-from clients.evaluation.metrics import Outcome, move_summary
-from clients.evaluation.protocols import PROTOCOLS, select
-from clients.evaluation.runner import DEFAULT_POLICIES, two_axis_twins
-from clients.simulator import NO_VIEW_THAT_WAY, VirtualRobot, run_episode
+from evaluation.datasets import Dataset, DatasetImage, load_manifest
+from evaluation.episode import reported, run_episode
+from evaluation.metrics import Outcome, move_summary
+from evaluation.protocols import PROTOCOLS, select
+from evaluation.simulator import NO_VIEW_THAT_WAY, VirtualRobot
+from evaluation.specs import DEFAULT_POLICIES, two_axis_twins
 from service.active import Candidate, Observation, ViewScore, get_policy
 
 TILTS = (-90, -60, -30, -15, 0, 15, 30, 60, 90)
@@ -59,7 +60,7 @@ def test_no_recorded_view_that_way_is_said_and_refused(dataset: Dataset) -> None
     refused = robot.move_pitch(+15.0)  # tilt 90 exists only at pan 0
     assert refused.could_not_move and refused.note == NO_VIEW_THAT_WAY and refused.moved_deg == 0.0
     assert robot.history == (at(dataset, 30, 60),)
-    obs = refused.reported(Observation())
+    obs = reported(refused, Observation())
     assert (obs.could_not_move, obs.moved_deg, obs.moved_pitch_deg) == (True, None, None)
     frontal = VirtualRobot(dataset, start=at(dataset, 0, 60))
     assert frontal.move_pitch(+15.0).image.tilt_deg == 90.0

@@ -1,4 +1,4 @@
-"""A virtual robot over a multi-view dataset, and the loop that runs one policy session on it.
+"""A virtual robot over a multi-view dataset (the in-process session loop on it: :mod:`evaluation.episode`).
 
 The robot stands where a query image was taken. A move of Δ (observed-yaw change, the policy's
 ``yaw_change_deg``) brings it to the image of the same identity, series and tilt at ``yaw + Δ``,
@@ -19,21 +19,16 @@ Usage::
     robot = VirtualRobot(ds, start=ds.lookup("person01", "1", tilt_deg=0, yaw_deg=45))
     robot.move(-15.0)        # MoveResult(image=<yaw 30>, moved_deg=-15.0, could_not_move=False, ...)
     robot.move_pitch(-20.0)  # from tilt 0 to the next recorded tilt down the pitch: -15
-
-    episode = run_episode(get_policy("synthesis"), robot, scorer, seed=7)
-    episode.final.identity, episode.final.step
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import dataclass, replace
-from typing import Literal, Protocol
+from dataclasses import dataclass
+from typing import Literal
 
-from clients.datasets import Dataset, DatasetImage
-from service.active import Decision, Observation, Policy, SessionState, ViewScore
+from evaluation.datasets import Dataset, DatasetImage
 
-__all__ = ["NO_VIEW_THAT_WAY", "Episode", "FrameScorer", "MoveResult", "VirtualRobot", "run_episode"]
+__all__ = ["NO_VIEW_THAT_WAY", "MoveResult", "VirtualRobot"]
 
 #: :attr:`MoveResult.note` of a refused move: the dataset has no view in the asked direction.
 NO_VIEW_THAT_WAY = "no recorded view that way"
@@ -44,7 +39,7 @@ class MoveResult:
     """Outcome of one move: where the robot is now and the observed-yaw (``axis="yaw"``) or
     observed-pitch (``axis="pitch"``) change it really made.
 
-    Usage: ``obs = r.reported(obs)`` is what a robot would report.
+    What a robot reports after it (odometry, not the request): :func:`evaluation.episode.reported`.
     """
 
     image: DatasetImage
@@ -53,16 +48,6 @@ class MoveResult:
     could_not_move: bool
     axis: Literal["yaw", "pitch"] = "yaw"
     note: str | None = None
-
-    def reported(self, obs: Observation) -> Observation:
-        """``obs`` with what a robot sends after this move (odometry, not the request)."""
-        moved = None if self.could_not_move else self.moved_deg
-        return replace(
-            obs,
-            moved_deg=moved if self.axis == "yaw" else None,
-            moved_pitch_deg=moved if self.axis == "pitch" else None,
-            could_not_move=self.could_not_move,
-        )
 
 
 class VirtualRobot:
@@ -152,80 +137,3 @@ class VirtualRobot:
         if pitch_change_deg != 0:
             return self.move_pitch(pitch_change_deg)
         return None
-
-
-class FrameScorer(Protocol):
-    """What :func:`run_episode` needs from the caller's vision stack (detector, pose, gallery)."""
-
-    def observe(self, image: DatasetImage) -> Observation:
-        """The real frame's fields (``real``, ``yaw``, ``face_found``); move fields are filled in."""
-        ...
-
-    def synthesize(self, image: DatasetImage, deltas: tuple[float, ...]) -> Mapping[float, ViewScore]:
-        """Scores of views synthesized from ``image`` at each Δ in ``deltas``."""
-        ...
-
-
-@dataclass(frozen=True, slots=True)
-class Episode:
-    """One finished session: the frame scored at each step, the answers, and the final state.
-
-    ``images[i]`` is the frame behind ``decisions[i]``; ``view_images[j]`` is the frame of
-    ``state.views[j]`` (frames showing the face), so ``best_image`` is the photo that answered.
-
-    Usage: ``episode.final.identity == query.identity``, ``episode.best_image.yaw_deg``.
-    """
-
-    images: tuple[DatasetImage, ...]
-    decisions: tuple[Decision, ...]
-    state: SessionState
-    view_images: tuple[DatasetImage, ...]
-
-    @property
-    def final(self) -> Decision:
-        return self.decisions[-1]
-
-    @property
-    def best_image(self) -> DatasetImage | None:
-        """The real frame the final identity comes from (None if none, or if it was synthetic)."""
-        index = self.final.best_view
-        return None if index is None else self.view_images[index]
-
-
-def run_episode(
-    policy: Policy,
-    robot: VirtualRobot,
-    scorer: FrameScorer,
-    *,
-    seed: int | None = None,
-    max_frames: int = 64,
-) -> Episode:
-    """Drive ``policy`` on ``robot`` until it is done; the evaluation's in-process loop.
-
-    Raises RuntimeError if the policy is not done after ``max_frames`` frames (a policy bug).
-    """
-    state = policy.start(seed=seed)
-    image = robot.current
-    last: MoveResult | None = None
-    images: list[DatasetImage] = []
-    view_images: list[DatasetImage] = []
-    decisions: list[Decision] = []
-    for _ in range(max_frames):
-        obs = scorer.observe(image)
-        if last is not None:
-            obs = last.reported(obs)
-        deltas = policy.views_needed(state, obs)
-        if deltas:
-            obs = obs.with_synth(scorer.synthesize(image, deltas))
-        state, decision = policy.step(state, obs)
-        images.append(image)
-        if obs.face_found:  # the policy records exactly these frames as views
-            view_images.append(image)
-        decisions.append(decision)
-        if decision.done:
-            return Episode(tuple(images), tuple(decisions), state, tuple(view_images))
-        # The robot reports the snapped angle, as a real robot reports its odometry.
-        last = robot.act(yaw_change_deg=decision.yaw_change_deg, pitch_change_deg=decision.pitch_change_deg)
-        if last is not None:
-            image = last.image
-    raise RuntimeError(f"policy {policy.name!r} not done after {max_frames} frames")

@@ -13,25 +13,16 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from clients.datasets import Dataset, load_manifest
-from clients.evaluation.analysis import AnalysisCache
-from clients.evaluation.cli import add_eval_arguments, run_eval
-from clients.evaluation.protocols import PROTOCOLS, select
-from clients.evaluation.remote import run_remote
-from clients.evaluation.report import Evaluation, best_variant, to_json, to_markdown, write_outputs
-from clients.evaluation.runner import (
-    DEFAULT_POLICIES,
-    CachedScorer,
-    EvalConfig,
-    PolicySpec,
-    ProtocolResult,
-    enroll,
-    evaluate_split,
-    limit_queries,
-    prepare,
-    synthesis_variants,
-)
 from clients.sdk import ActiveFaceClient
+from evaluation.analysis import AnalysisCache
+from evaluation.cli import add_eval_arguments, run_eval
+from evaluation.datasets import Dataset, load_manifest
+from evaluation.protocols import PROTOCOLS, select
+from evaluation.remote import run_remote
+from evaluation.report import Evaluation, best_variant, to_json, to_markdown, write_outputs
+from evaluation.runner import ProtocolResult, evaluate_split, limit_queries, prepare
+from evaluation.scorer import CachedScorer, enroll
+from evaluation.specs import DEFAULT_POLICIES, EvalConfig, PolicySpec, synthesis_variants
 from service.config import Settings
 from service.vision.pipeline import VisionPipeline
 from service.vision.synthesis import ViewSynthesizer

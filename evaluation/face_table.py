@@ -1,11 +1,11 @@
 """One row per detected face of a dataset, under one image condition, for open-set fits and checks.
 
 The open-set model (:mod:`service.calibration`) is fitted and checked across datasets (Pointing'04 and
-LFW), image conditions (:mod:`clients.evaluation.degradations`) and gallery sizes. All of that only
+LFW), image conditions (:mod:`evaluation.degradations`) and gallery sizes. All of that only
 needs, per image, the subject's unit embedding and what the service knows about the face (pose,
 detector score, face size, the embedding's raw norm), so the vision models run once per image and
 condition and the rest is numpy. Rows are made with the service's own pipeline; the file cache is keyed
-by the dataset, the condition and :func:`clients.evaluation.analysis.vision_key` (the vision code and
+by the dataset, the condition and :func:`evaluation.analysis.vision_key` (the vision code and
 settings), so a model or code change never reuses stale rows.
 
 Which face: Pointing'04 shows one person (the largest face, as a first frame is read); LFW labels the
@@ -32,9 +32,9 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from clients.datasets import dataset_root, load_dataset
-from clients.evaluation.analysis import labelled_box, vision_key
-from clients.evaluation.degradations import DEGRADATIONS
+from evaluation.analysis import labelled_box, vision_key
+from evaluation.datasets import dataset_root, load_dataset
+from evaluation.degradations import DEGRADATIONS
 from service.recognition import face_side
 from service.vision.align import align_face
 from service.vision.pipeline import VisionPipeline
