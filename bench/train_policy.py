@@ -55,10 +55,11 @@ from service.active.learned import (
     STAY,
     LearnedAction,
     LearnedParameters,
+    LearnedPolicy,
     features,
     yaw_change,
 )
-from service.active.policies import LearnedPolicy, policy_from_config
+from service.active.registry import policy_from_config
 from service.config import get_settings
 from service.core import build_pipeline
 

@@ -1,11 +1,12 @@
 """Active recognition core: pure state machines that decide where the robot should move.
 
 No FastAPI, ONNX or I/O here: the caller scores frames (see :mod:`service.active.observation`) and
-feeds the numbers to a policy (see :mod:`service.active.policies` for the driving loop, the
+feeds the numbers to a policy (see :mod:`service.active.policy` for the driving loop, the
 messy-robot rules and the baselines). :mod:`service.active.direction` maps yaw changes to the
 robot's "left"/"right" and pitch changes to its camera's "up"/"down".
 """
 
+from service.active.baselines import FrontalJumpPolicy, PoseStepsPolicy, RandomPolicy, StaticPolicy
 from service.active.config import (
     AXES,
     DEFAULT_MAX_STEPS,
@@ -33,6 +34,7 @@ from service.active.direction import (
     yaw_change_sign,
 )
 from service.active.fusion import Fused, fuse
+from service.active.learned import LearnedPolicy
 from service.active.observation import (
     Candidate,
     Decision,
@@ -43,23 +45,11 @@ from service.active.observation import (
     delta_key,
     frc_from_distance,
 )
-from service.active.policies import (
-    POLICIES,
-    FrontalJumpPolicy,
-    LearnedPolicy,
-    Policy,
-    PolicyName,
-    PoseStepsPolicy,
-    RandomPolicy,
-    StaticPolicy,
-    StaticSyntheticPolicy,
-    SynthesisPolicy,
-    SyntheticFrontalPolicy,
-    get_policy,
-    policy_from_config,
-    policy_names,
-)
+from service.active.paper import SynthesisPolicy
+from service.active.policy import Policy
+from service.active.registry import POLICIES, PolicyName, get_policy, policy_from_config, policy_names
 from service.active.state import RealView, SessionState
+from service.active.synthetic_answer import StaticSyntheticPolicy, SyntheticFrontalPolicy
 from service.active.target import Box, DetectedFace, box_iou, select_target
 
 __all__ = [

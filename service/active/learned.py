@@ -1,7 +1,7 @@
-"""The ``learned`` policy's parameters and features: fitted Q-values over what a session knows.
+"""The ``learned`` policy: fitted Q-values over what a session knows.
 
-The policy itself (:class:`service.active.policies.LearnedPolicy`) is a state machine like the others;
-this module holds what it is given: :class:`LearnedParameters` (read once from a JSON file, by default
+The policy itself (:class:`LearnedPolicy`) is a state machine like the others; the rest of this module
+is what it is given: :class:`LearnedParameters` (read once from a JSON file, by default
 the packaged ``assets/learned_policy.json`` that ``bench/train_policy.py`` writes) and
 :func:`features`, the numbers the Q-values are linear in. Training and serving call the same
 :func:`features`, so a retrained file is used exactly as it was fitted.
@@ -31,7 +31,8 @@ from typing import Any
 
 from service.active.config import PolicyConfig
 from service.active.fusion import fuse
-from service.active.observation import Observation
+from service.active.observation import Decision, Observation, Reason
+from service.active.policy import Policy
 from service.active.state import SessionState
 
 __all__ = [
@@ -41,6 +42,7 @@ __all__ = [
     "STAY",
     "LearnedAction",
     "LearnedParameters",
+    "LearnedPolicy",
     "features",
     "frame_sign",
     "load_parameters",
@@ -239,3 +241,45 @@ def features(config: PolicyConfig, state: SessionState, obs: Observation) -> tup
         gain,
         confidence * abs_yaw,
     )
+
+
+class LearnedPolicy(Policy):
+    """Fitted Q-values (:mod:`service.active.learned`): stay, or move θ towards / away from frontal.
+
+    Each frame showing the face is summarised by :func:`service.active.learned.features` (session
+    confidence, margin, operating point, pose, moves so far, ...); the action with the highest Q among
+    those allowed (moves only while fewer than N were made) is taken, ties going to ``stay``. It keeps
+    every safety rule of the other policies: the identity comes from the real frames (the base class's
+    fusion), it is named only at the operating point, and ``stop="settled"`` still stops first.
+
+    ``parameters`` default to the packaged file, read once per process; the policy never reads disk
+    while deciding. A refused move finishes the session (``cannot_move``), as mid-chain for the others.
+
+    Usage: ``get_policy("learned", max_steps=2)`` or ``LearnedPolicy(config, parameters=load_parameters(p))``.
+    """
+
+    name = "learned"
+
+    def __init__(
+        self, config: PolicyConfig | None = None, *, parameters: LearnedParameters | None = None
+    ) -> None:
+        super().__init__(config)
+        self._parameters = parameters if parameters is not None else packaged_parameters()
+
+    @property
+    def parameters(self) -> LearnedParameters:
+        return self._parameters
+
+    def q_values(self, state: SessionState, obs: Observation) -> dict[str, float]:
+        """Q of each allowed action for a frame showing the face (``state`` holds it as its last view)."""
+        moves_left = self._config.max_steps - state.moves
+        return self._parameters.q_values(features(self._config, state, obs), moves_left=moves_left)
+
+    def _decide(self, state: SessionState, obs: Observation) -> tuple[SessionState, Decision]:
+        q = self.q_values(state, obs)
+        best = max(q, key=lambda name: (q[name], name == STAY))
+        if best == STAY:
+            reason = Reason.MAX_STEPS if len(q) == 1 else Reason.LEARNED_STAY
+            return self._finish(state, obs, reason)
+        action = next(a for a in self._parameters.move_actions if a.name == best)
+        return self._move(state, obs, yaw_change(action, state, obs, self._config.theta), Reason.LEARNED_MOVE)

@@ -185,7 +185,10 @@ class TestScores:
 
 def test_exported_members_match_all() -> None:
     exported = {name for name in dir(active) if not name.startswith("_")}
-    modules = {"config", "direction", "fusion", "learned", "observation", "policies", "state", "target"}
+    modules = {
+        *("baselines", "config", "direction", "fusion", "learned", "observation", "paper", "policy"),
+        *("registry", "state", "synthetic_answer", "target"),
+    }
     assert exported - modules == set(active.__all__)
 
 
