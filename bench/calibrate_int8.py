@@ -32,7 +32,6 @@ import onnxruntime as ort
 from service.config import Settings
 from service.core import build_pipeline
 from service.vision.align import align_face
-from service.vision.convert import quantize_model, scales_as_depthwise
 from service.vision.models import (
     ASSETS,
     CONVERTER_VERSION,
@@ -42,6 +41,8 @@ from service.vision.models import (
     shipped_path,
 )
 from service.vision.pipeline import VisionPipeline
+from service.vision.quantize import quantize_model
+from service.vision.rewrite import scales_as_depthwise
 
 REPO = Path(__file__).resolve().parents[1]
 # Layers the int8 build keeps in float (output-name prefixes), chosen by the sensitivity sweep in

@@ -27,7 +27,9 @@ from pathlib import Path
 import onnx
 
 from common.errors import ModelError
-from service.vision.convert import dequantize_model, optimize_model, quantize_model
+from service.vision.convert import dequantize_model
+from service.vision.quantize import quantize_model
+from service.vision.rewrite import optimize_model
 
 __all__ = [
     "DETECTOR",
@@ -59,9 +61,9 @@ class ModelSpec:
     sha256: str
     dynamic_batch: bool = False
     dynamic_spatial: bool = False
-    optimize: bool = True  # graph rewrites exact up to float rounding (convert.optimize_model)
+    optimize: bool = True  # graph rewrites exact up to float rounding (rewrite.optimize_model)
     int8_gemm: bool = False  # block-quantized Gemm weights run as int8 MatMulNBits (not exact)
-    # Statically quantized to int8 (convert.quantize_model) with the activation ranges of this asset in
+    # Statically quantized to int8 (quantize.quantize_model) with the activation ranges of this asset in
     # service/vision/assets/ (written by bench/calibrate_int8.py from real aligned crops). Not exact.
     int8_ranges: str | None = None
 

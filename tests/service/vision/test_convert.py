@@ -1,4 +1,5 @@
-"""Graph rewrites of service.vision.convert: each one computes what the graph it replaces computes."""
+"""ONNX graph conversions (service.vision.convert, service.vision.rewrite): each computes what the
+graph it replaces computes."""
 
 from __future__ import annotations
 
@@ -12,8 +13,9 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from service.vision.convert import dequantize_model, optimize_model
+from service.vision.convert import dequantize_model
 from service.vision.models import DETECTOR, EMBEDDER, ModelSpec, convert_model, shipped_path
+from service.vision.rewrite import optimize_model
 from tests.conftest import P04_FIXTURE
 
 RNG = np.random.default_rng(0)
