@@ -35,8 +35,7 @@ import shutil
 import tempfile
 import threading
 import time
-from collections import Counter
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -109,6 +108,9 @@ class _State:
     # by (persons, their label count, tombstone count). Within a build labels are only appended and
     # tombstones only added, so the counts change whenever the excluded set does.
     exclusions: dict[tuple[tuple[str, ...], int, int], tuple[Any, ...]] = field(default_factory=dict)
+    # Live faces of each person with any, kept with every add and remove: the open-set posterior reads it
+    # on every search, and a recount after each change would cost a pass over a million labels.
+    face_counts: dict[str, int] = field(default_factory=dict)
     # Labels of synthetic samples (rendered views): few next to the faces, so a set, not a per-face flag.
     synthetic: set[int] = field(default_factory=set)
 
@@ -152,8 +154,6 @@ class FaceIndex:
         self._state = self._empty_state(self._config.kind_for(0))
         # Bumped by every change; save() records it so a caller can tell whether a snapshot is stale.
         self._version = 0
-        # (state, version) -> live faces per person; recounted only after a change.
-        self._faces_per_person: tuple[int, int, dict[str, int]] = (-1, -1, {})
         self._cohort: tuple[int, int, int, npt.NDArray[np.float32], list[str]] = (
             -1,
             -1,
@@ -213,16 +213,17 @@ class FaceIndex:
                 )
             return self._cohort[3], self._cohort[4]
 
-    def faces_per_person(self) -> Mapping[str, int]:
-        """Indexed faces of each person with any: what the open-set posterior weighs a stranger
-        against (how many persons, and how many chances each had to match). Counted once per change
-        (a pass over the labels), not per search; do not modify the mapping."""
+    def person_count(self) -> int:
+        """Persons with any indexed face: how many a stranger could be mistaken for."""
         with self._lock:
-            state, version = self._state, self._version
-            if self._faces_per_person[:2] != (id(state), version):
-                counts = Counter(state.person_of[label] for label in state.label_of.values())
-                self._faces_per_person = (id(state), version, dict(counts))
-            return self._faces_per_person[2]
+            return len(self._state.face_counts)
+
+    def face_counts(self, person_ids: Sequence[str]) -> list[int]:
+        """Indexed faces of each of ``person_ids`` (0 for a person with none): how many chances each had
+        to match, which the open-set posterior weighs. Kept with every change, not counted per call."""
+        with self._lock:
+            counts = self._state.face_counts
+            return [counts.get(person_id, 0) for person_id in person_ids]
 
     def __contains__(self, face_id: object) -> bool:
         with self._lock:
@@ -276,6 +277,11 @@ class FaceIndex:
                 state.face_of[label] = None
                 state.synthetic.discard(label)
                 del state.label_of[face_id]
+                person_id = state.person_of[label]
+                if state.face_counts[person_id] == 1:
+                    del state.face_counts[person_id]
+                else:
+                    state.face_counts[person_id] -= 1
                 if state.kind == "hnsw":
                     owned = state.labels_of_person[state.person_of[label]]
                     owned.remove(label)
@@ -560,6 +566,7 @@ class FaceIndex:
             state.label_of[face_id] = first + offset
             state.face_of.append(face_id)
             state.person_of.append(state.persons.setdefault(person_id, person_id))
+            state.face_counts[state.person_of[-1]] = state.face_counts.get(state.person_of[-1], 0) + 1
             if state.kind == "hnsw":
                 state.labels_of_person.setdefault(state.person_of[-1], []).append(first + offset)
         state.synthetic.update(first + i for i, flag in enumerate(synthetic) if flag)
@@ -647,6 +654,7 @@ def _read_snapshot(path: Path, meta: dict[str, Any], *, dim: int) -> _State:
         if face_id:
             state.face_of.append(face_id)
             state.label_of[face_id] = label
+            state.face_counts[person_of[label]] = state.face_counts.get(person_of[label], 0) + 1
             if kind == "hnsw":
                 state.labels_of_person.setdefault(person_of[label], []).append(label)
         else:

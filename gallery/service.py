@@ -529,11 +529,14 @@ class Gallery:
         """Up to ``size`` random searchable faces and their persons (see :meth:`FaceIndex.cohort_sample`)."""
         return self._index.cohort_sample(size)
 
-    def faces_per_person(self) -> Mapping[str, int]:
-        """Searchable faces of each person that has any (the in-memory index; reads no backend)."""
-        return self._index.faces_per_person()
+    def person_count(self) -> int:
+        """Persons with any searchable face (see :meth:`FaceIndex.person_count`)."""
+        return self._index.person_count()
 
-    @property
+    def face_counts(self, person_ids: Sequence[str]) -> list[int]:
+        """Searchable faces of each of ``person_ids`` (see :meth:`FaceIndex.face_counts`)."""
+        return self._index.face_counts(person_ids)
+
     def index_kind(self) -> str:
         """Which index answers searches now: ``"exact"`` or ``"hnsw"`` (see :class:`IndexConfig`)."""
         return self._index.kind

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Protocol
 
@@ -61,7 +61,9 @@ DEFAULT_CANDIDATES = 3
 class Searchable(Protocol):
     def search_persons(self, *, embeddings: np.ndarray, k: int = 1) -> list[list[Match]]: ...
 
-    def faces_per_person(self) -> Mapping[str, int]: ...
+    def person_count(self) -> int: ...
+
+    def face_counts(self, person_ids: Sequence[str]) -> list[int]: ...
 
     def cohort_sample(self, size: int) -> tuple[np.ndarray, list[str]]: ...
 
@@ -202,8 +204,7 @@ class Recognizer:
         rows = self.gallery.search_persons(
             embeddings=np.asarray(embeddings, dtype=np.float32), k=max(k, SCORED_PERSONS)
         )
-        counts = self.gallery.faces_per_person()
-        enrolled = len(counts)
+        enrolled = self.gallery.person_count()
         cohort_vectors, cohort_persons = self.gallery.cohort_sample(COHORT_FACES)
         cohort_sims = np.asarray(embeddings, dtype=np.float64) @ cohort_vectors.T.astype(np.float64)
         owners = np.asarray(cohort_persons, dtype=object)
@@ -230,7 +231,8 @@ class Recognizer:
                     [d for _, _, d in scored],
                     ctx,
                     enrolled=enrolled,
-                    samples=[counts.get(pid, 1) for pid, _, _ in scored],
+                    # A person found has a face, even one removed since the search: at least 1.
+                    samples=[max(1, n) for n in self.gallery.face_counts([pid for pid, _, _ in scored])],
                 )
                 if scored
                 else []
@@ -241,7 +243,7 @@ class Recognizer:
     def person_prior(self) -> float:
         """The prior of one enrolled person against "nobody" in the gallery as it is now (what a
         session's evidence fusion weighs each view against)."""
-        return self.model.person_prior(len(self.gallery.faces_per_person()))
+        return self.model.person_prior(self.gallery.person_count())
 
     def named(self, score: ViewScore) -> Identity | None:
         """The identity ``score`` names at the operating point, None when it names nobody."""

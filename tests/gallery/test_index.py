@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Iterator
 from datetime import UTC, datetime
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
@@ -237,3 +239,39 @@ def test_concurrent_add_remove_search(rng: np.random.Generator) -> None:
     assert len(index) == 8 * 40
     hits = index.search(queries=vectors[49:50], k=1)[0]  # w0-49 survived
     assert hits[0].face_id == "w0-49"
+
+
+def test_face_counts_follow_every_add_remove_rebuild_and_snapshot(
+    loaded: tuple[FaceIndex, npt.NDArray[np.float32], list[str]],
+    rng: np.random.Generator,
+    tmp_path: Path,
+) -> None:
+    # Kept with each change (the posterior reads them on every search); always what a recount gives.
+    index, _, persons = loaded
+    live = {f"f{i}": person for i, person in enumerate(persons)}
+
+    def check(index: FaceIndex) -> None:
+        truth = Counter(live.values())
+        assert index.person_count() == len(truth)
+        names = [*sorted(truth), "nobody"]
+        assert index.face_counts(names) == [truth[name] for name in names]
+
+    check(index)
+    # Every face of p0 and some of p1 go; p0 is then no longer a person a stranger could be taken for.
+    gone = [f for f, person in live.items() if person == "p0"] + ["f1", "f38"]
+    assert index.remove(face_ids=gone) == len(gone)
+    for face_id in gone:
+        del live[face_id]
+    assert index.face_counts(["p0"]) == [0]
+    check(index)
+    index.add(faces=samples(unit_embeddings(rng, 3), ["p0", "new", "new"], prefix="g"))
+    live.update({"g0": "p0", "g1": "new", "g2": "new"})
+    check(index)
+    index.save(tmp_path / "snap", fingerprint="m")
+    reloaded = FaceIndex.load(tmp_path / "snap", dim=128, fingerprint="m")
+    assert reloaded is not None
+    check(reloaded)
+    vectors = unit_embeddings(rng, 5)
+    index.rebuild(faces=samples(vectors, ["a", "a", "b", "c", "c"], prefix="r"))
+    live = {"r0": "a", "r1": "a", "r2": "b", "r3": "c", "r4": "c"}
+    check(index)
