@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from datetime import datetime
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -20,11 +20,14 @@ from common.pose import Pose
 __all__ = [
     "NAME_MAX_LENGTH",
     "PERSON_ID_PATTERN",
+    "QUALITY_MEASURES",
     "FaceBatch",
+    "FaceQuality",
     "FaceSample",
     "Match",
     "Person",
     "Pose",
+    "QualityShortfall",
     "SyntheticView",
 ]
 
@@ -54,6 +57,90 @@ class Person:
     synthetic_face_count: int = 0
 
 
+#: The measures of a :class:`FaceQuality` report, in the order it lists them.
+QUALITY_MEASURES = (
+    "eye_distance_px",
+    "face_px",
+    "sharpness",
+    "yaw_deg",
+    "pitch_deg",
+    "detector_score",
+    "embedding_norm",
+)
+
+
+@dataclass(frozen=True, slots=True)
+class QualityShortfall:
+    """One measure of a :class:`FaceQuality` report on the wrong side of the enrolment bar.
+
+    ``rule`` says how ``value`` is held against ``bar``: ``"min"`` needs ``value >= bar``, ``"max_abs"``
+    needs ``|value| <= bar``.
+    """
+
+    measure: str
+    value: float
+    bar: float
+    rule: Literal["min", "max_abs"]
+
+
+@dataclass(frozen=True, slots=True)
+class FaceQuality:
+    """What enrolment measured about a sample's face (``service.quality`` measures it).
+
+    Sizes are in pixels of the uploaded image: ``eye_distance_px`` between the eye landmarks,
+    ``face_px`` the detector box's side √(w·h). ``sharpness`` is the variance of the Laplacian of the
+    aligned grey crop over the crop's own grey-level variance (the crop has one size whatever the face's,
+    and the ratio ignores contrast and exposure). ``yaw_deg``/``pitch_deg`` the estimated head pose,
+    ``detector_score`` the detector's, ``embedding_norm`` the recognizer's face-quality estimate (the
+    embedding's length before normalisation). ``shortfalls`` lists the measures that missed the bar in
+    force when the sample was stored (it was enrolled anyway, with ``force``): empty = not flagged.
+    """
+
+    eye_distance_px: float
+    face_px: float
+    sharpness: float
+    yaw_deg: float
+    pitch_deg: float
+    detector_score: float
+    embedding_norm: float
+    shortfalls: tuple[QualityShortfall, ...] = ()
+
+    @property
+    def flagged(self) -> bool:
+        return bool(self.shortfalls)
+
+    def measures(self) -> dict[str, float]:
+        """Every measure by name (:data:`QUALITY_MEASURES`)."""
+        return {name: float(getattr(self, name)) for name in QUALITY_MEASURES}
+
+    def to_json(self) -> dict[str, Any]:
+        """The report as stored (a JSON object); :meth:`from_json` reads it back."""
+        return {
+            **self.measures(),
+            "shortfalls": [
+                {"measure": s.measure, "value": s.value, "bar": s.bar, "rule": s.rule} for s in self.shortfalls
+            ],
+        }
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> FaceQuality:
+        return cls(
+            eye_distance_px=float(data["eye_distance_px"]),
+            face_px=float(data["face_px"]),
+            sharpness=float(data["sharpness"]),
+            yaw_deg=float(data["yaw_deg"]),
+            pitch_deg=float(data["pitch_deg"]),
+            detector_score=float(data["detector_score"]),
+            embedding_norm=float(data["embedding_norm"]),
+            shortfalls=tuple(
+                QualityShortfall(
+                    measure=str(s["measure"]), value=float(s["value"]), bar=float(s["bar"]), rule=s["rule"]
+                )
+                for s in data.get("shortfalls", ())
+            ),
+        )
+
+
 @dataclass(frozen=True, slots=True)
 class FaceSample:
     """One enrolled face: a unit-length ``float32`` embedding of shape ``(dim,)`` and where it came from.
@@ -66,6 +153,10 @@ class FaceSample:
     ``(yaw, pitch)`` change in degrees it was rendered at, ``pose`` the rendered pose and
     ``image_digest`` the source image's. The store deletes it with its source and keeps no image for it
     (re-embedding renders it again from the source's image). Real samples have ``source_face_id=None``.
+
+    ``quality`` is the report measured at enrolment (:class:`FaceQuality`); ``None`` for synthetic
+    samples, for samples stored before reports existed (schema 4) and for callers that store embeddings
+    without measuring (the evaluation's in-process galleries).
     """
 
     id: str
@@ -78,6 +169,7 @@ class FaceSample:
     has_image: bool = False
     source_face_id: str | None = None
     view_delta: tuple[float, float] | None = None
+    quality: FaceQuality | None = None
 
     @property
     def synthetic(self) -> bool:

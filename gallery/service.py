@@ -45,7 +45,7 @@ from gallery._checks import (
 )
 from gallery.index import FaceIndex, Hit, LoadProgress
 from gallery.index_config import IndexConfig
-from gallery.models import FaceSample, Match, Person, Pose, SyntheticView
+from gallery.models import FaceQuality, FaceSample, Match, Person, Pose, SyntheticView
 from gallery.store._common import duplicate_face, face_not_found
 from gallery.store.base import GalleryStore
 
@@ -411,14 +411,16 @@ class Gallery:
         pose: Pose,
         image_digest: str,
         image_bytes: bytes | None = None,
+        quality: FaceQuality | None = None,
     ) -> FaceSample:
         """Add one sample to a person; searchable as soon as this returns.
 
         ``embedding`` is a ``(dim,)`` vector of finite numbers, stored unit length. ``image_digest`` is the
         SHA-256 hex of the uploaded image; ``image_bytes``, if given, must be exactly those bytes and is
         kept so the face can be re-embedded when the embedder changes (faces without it are deleted by a
-        re-embedding). ``DuplicateFace`` if the person already has a sample of these bytes (the store
-        checks it atomically with the insert).
+        re-embedding). ``quality``, if given, is the enrolment's report, stored with the sample.
+        ``DuplicateFace`` if the person already has a sample of these bytes (the store checks it
+        atomically with the insert).
         """
         check_digest(image_digest)
         checked_pose = check_pose(pose)
@@ -432,6 +434,7 @@ class Gallery:
                 pose=checked_pose,
                 image_digest=image_digest,
                 image_bytes=image_bytes,
+                quality=quality,
             )
             self._index_committed(face)
         return face

@@ -30,7 +30,7 @@ import numpy.typing as npt
 
 from common.errors import BackendUnavailable, DuplicateFace, ServiceError
 from gallery._checks import check_text, frozen_vector
-from gallery.models import FaceBatch, FaceSample, Person, Pose, SyntheticView
+from gallery.models import FaceBatch, FaceQuality, FaceSample, Person, Pose, SyntheticView
 from gallery.store._common import (
     batch_of,
     check_real_source,
@@ -78,11 +78,12 @@ _PERSON_COLUMNS = (
 FACE_COLUMNS = (
     "f.id, f.person_id, f.embedding, f.yaw, f.pitch, f.roll, f.image_digest, f.created_at, "
     "EXISTS (SELECT 1 FROM face_images i WHERE i.face_id = f.id), "
-    "f.source_face_id, f.view_yaw_delta, f.view_pitch_delta"
+    "f.source_face_id, f.view_yaw_delta, f.view_pitch_delta, CAST(f.quality AS text)"
 )
 _INSERT_FACE = (
     "INSERT INTO faces (id, person_id, embedding, yaw, pitch, roll, image_digest, created_at, "
-    "source_face_id, view_yaw_delta, view_pitch_delta) VALUES (?, ?, ?, ?, ?, ?, ?, {now}, ?, ?, ?)"
+    "source_face_id, view_yaw_delta, view_pitch_delta, quality) "
+    "VALUES (?, ?, ?, ?, ?, ?, ?, {now}, ?, ?, ?, ?::json)"
 )
 # A real sample: refused by the unique index (not an error: the statement reports it by returning no row)
 # when the person already has one of these bytes. DO NOTHING waits for a concurrent insert of the same
@@ -220,7 +221,7 @@ class RelationalStore(GalleryStore):
                 inserted = tx.row(
                     _INSERT_REAL_FACE,
                     (face.id, face.person_id, _blob(face.embedding), pose.yaw, pose.pitch, pose.roll,
-                     face.image_digest, None, None, None),
+                     face.image_digest, None, None, None, _quality_json(face.quality)),
                 )  # fmt: skip
             except self._dialect.foreign_key_violation as exc:
                 raise person_not_found(face.person_id) from exc
@@ -456,7 +457,7 @@ class RelationalStore(GalleryStore):
 
 def face_of(row: Sequence[Any], dialect: Dialect) -> FaceSample:
     """The sample in a row of :data:`FACE_COLUMNS`."""
-    face_id, person_id, blob, yaw, pitch, roll, digest, created_at, has_image, source, dyaw, dpitch = row
+    face_id, person_id, blob, yaw, pitch, roll, digest, created_at, has_image, source, dyaw, dpitch, q = row
     return FaceSample(
         id=face_id,
         person_id=person_id,
@@ -467,6 +468,7 @@ def face_of(row: Sequence[Any], dialect: Dialect) -> FaceSample:
         has_image=bool(has_image),
         source_face_id=source,
         view_delta=None if source is None else (float(dyaw), float(dpitch)),
+        quality=None if q is None else FaceQuality.from_json(json.loads(q)),
     )
 
 
@@ -490,11 +492,15 @@ def _insert_views(tx: Tx, source: FaceSample, views: Sequence[SyntheticView]) ->
         _INSERT_FACE,
         [
             (face_id, source.person_id, _blob(v.embedding), v.pose.yaw, v.pose.pitch, v.pose.roll,
-             source.image_digest, source.id, float(v.yaw_delta), float(v.pitch_delta))
+             source.image_digest, source.id, float(v.yaw_delta), float(v.pitch_delta), None)
             for face_id, v in zip(ids, views, strict=True)
         ],
     )  # fmt: skip
     return ids
+
+
+def _quality_json(quality: FaceQuality | None) -> str | None:
+    return None if quality is None else json.dumps(quality.to_json())
 
 
 def _blob(vector: npt.NDArray[np.float32]) -> bytes:

@@ -38,7 +38,7 @@ __all__ = [
 
 #: The schema this code writes. ``MIGRATIONS[v]`` takes a database from version ``v`` to ``v + 1``;
 #: add a tuple to migrate, never change what a released one renders to.
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 MIGRATIONS: tuple[tuple[str, ...], ...] = (
     (
@@ -99,6 +99,9 @@ MIGRATIONS: tuple[tuple[str, ...], ...] = (
         "CREATE UNIQUE INDEX faces_real_digest ON faces (image_digest, person_id, digest_rank) "
         "WHERE source_face_id IS NULL",
     ),
+    # 3 -> 4: each real sample's enrolment quality report (gallery.models.FaceQuality as JSON). Samples
+    # stored before keep NULL: their images may be gone, so no report is invented for them.
+    ("ALTER TABLE faces ADD COLUMN quality {json}",),
 )
 
 #: The conflict target naming :data:`MIGRATIONS`' unique index of real samples (``ON CONFLICT`` needs the

@@ -29,7 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from gallery._checks import check_text, copy_metadata, frozen_vector
-from gallery.models import FaceBatch, FaceSample, Person, Pose, SyntheticView
+from gallery.models import FaceBatch, FaceQuality, FaceSample, Person, Pose, SyntheticView
 from gallery.store._common import check_batch_size, new_id
 
 __all__ = ["GalleryStore", "NewFace", "Vectors", "Views"]
@@ -54,6 +54,7 @@ class NewFace:
     pose: Pose
     image_digest: str
     image_bytes: bytes | None = field(default=None, repr=False)
+    quality: FaceQuality | None = None
 
 
 class GalleryStore(ABC):
@@ -127,8 +128,10 @@ class GalleryStore(ABC):
         pose: Pose,
         image_digest: str,
         image_bytes: bytes | None = None,
+        quality: FaceQuality | None = None,
     ) -> FaceSample:
-        """Store a sample (and its image bytes, if given) under a new id; ``IdentityNotFound`` if no person.
+        """Store a sample (and its image bytes and quality report, if given) under a new id;
+        ``IdentityNotFound`` if no person.
 
         ``DuplicateFace`` if the person already has a real sample of ``image_digest``: checked by the
         store itself, atomically with the insert, so concurrent uploads of one image (from any number of
@@ -142,6 +145,7 @@ class GalleryStore(ABC):
             pose=Pose(yaw=pose.yaw, pitch=pose.pitch, roll=pose.roll),
             image_digest=image_digest,
             image_bytes=None if image_bytes is None else bytes(image_bytes),
+            quality=quality,
         )
         return self._add_face(face)
 

@@ -130,7 +130,14 @@ class MemoryStore(GalleryStore):
             has_image = face.image_bytes is not None
             # Positional, in FaceSample's field order (id, person, vector, pose, digest, created_at, ...).
             sample = FaceSample(
-                face.id, face.person_id, face.embedding, face.pose, face.image_digest, utcnow(), has_image
+                face.id,
+                face.person_id,
+                face.embedding,
+                face.pose,
+                face.image_digest,
+                utcnow(),
+                has_image,
+                quality=face.quality,
             )
             self._faces[sample.id] = sample
             if face.image_bytes is not None:
