@@ -27,7 +27,8 @@ Anything that is not a ``ServiceError`` is a bug: it is logged with the request 
     ├── Unprocessable           422 unprocessable
     │   ├── RequestInvalid      422 validation_error
     │   ├── NoFace              422 no_face
-    │   └── TooManyFaces        422 too_many_faces
+    │   ├── TooManyFaces        422 too_many_faces
+    │   └── LowQuality          422 low_quality
     ├── RateLimited             429 rate_limited
     ├── EmbedderMismatch        409 embedder_mismatch
     ├── ModelError              503 model_unavailable
@@ -51,6 +52,7 @@ __all__ = [
     "IdentityExists",
     "IdentityNotFound",
     "InvalidImage",
+    "LowQuality",
     "ModelError",
     "NoFace",
     "NotFound",
@@ -205,6 +207,14 @@ class NoFace(Unprocessable):
 
 class TooManyFaces(Unprocessable):
     code = "too_many_faces"
+
+
+class LowQuality(Unprocessable):
+    """An enrolment face below the quality bar; ``detail.reasons`` lists each measure that missed it
+    (``measure``, ``value``, ``bar``, ``rule``) and ``detail.quality`` the whole report. Sent again with
+    ``force=true``, the photo is enrolled, flagged."""
+
+    code = "low_quality"
 
 
 class RateLimited(ServiceError):

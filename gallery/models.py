@@ -118,7 +118,8 @@ class FaceQuality:
         return {
             **self.measures(),
             "shortfalls": [
-                {"measure": s.measure, "value": s.value, "bar": s.bar, "rule": s.rule} for s in self.shortfalls
+                {"measure": s.measure, "value": s.value, "bar": s.bar, "rule": s.rule}
+                for s in self.shortfalls
             ],
         }
 

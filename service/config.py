@@ -166,6 +166,17 @@ class Settings(BaseSettings):
     # queries with the current confidence model (docs/results/enrollment_views.md §2b).
     enrollment_view_penalty: float = Field(0.015, ge=0.0, le=1.0)
 
+    # --- enrolment quality bar (issue 23) ---------------------------------------------------------------
+    # An enrolment photo whose face misses any of these is refused (422 low_quality, with the reasons)
+    # unless sent with force=true, which stores it flagged (service.quality). 0 (floors) or 90 (pose
+    # bounds) switches a measure off. PLACEHOLDER: chosen by bench/enrolment_quality.py.
+    enrollment_min_eye_distance_px: float = Field(0.0, ge=0.0)
+    enrollment_min_sharpness: float = Field(0.0, ge=0.0)
+    enrollment_max_abs_yaw_deg: float = Field(90.0, ge=0.0, le=90.0)
+    enrollment_max_abs_pitch_deg: float = Field(90.0, ge=0.0, le=90.0)
+    enrollment_min_detector_score: float = Field(0.0, ge=0.0, le=1.0)
+    enrollment_min_embedding_norm: float = Field(0.0, ge=0.0)
+
     # glibc malloc arenas for the server process (service.__main__.limit_malloc_arenas); 0 = glibc default.
     malloc_arenas: int = Field(2, ge=0, le=64)
 

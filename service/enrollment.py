@@ -16,12 +16,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from common.errors import FaceNotFound, NoFace, ServiceError, TooManyFaces
+from common.errors import FaceNotFound, LowQuality, NoFace, ServiceError, TooManyFaces
 from common.pose import Pose
-from gallery.models import FaceSample, SyntheticView
+from gallery.models import FaceQuality, FaceSample, SyntheticView
 from gallery.service import Gallery
 from gallery.store import open_store
 from service.config import Settings
+from service.quality import QualityBar, measure_quality
 from service.vision.image import decode_image
 from service.vision.pipeline import AnalyzedFace, VisionPipeline
 from service.vision.pose import HeadPoseEstimator
@@ -37,6 +38,7 @@ __all__ = [
     "ViewAugmenter",
     "augment_gallery",
     "enroll_face",
+    "low_quality",
     "reembedder",
     "single_face",
     "view_renderer",
@@ -188,8 +190,32 @@ def view_renderer(
     return render
 
 
-def enroll_face(core: Core, *, person_id: str, data: bytes, media_type: str | None = None) -> EnrolledFace:
-    """Decode, require exactly one face, embed it and store it under ``person_id``, then its views.
+def low_quality(report: FaceQuality, bar: QualityBar) -> LowQuality:
+    """The 422 for a face that misses ``bar``: each shortfall with its value and bar, and the report."""
+    said = "; ".join(
+        f"{s.measure} {s.value:.3g} " + (f"< {s.bar:g}" if s.rule == "min" else f"beyond ±{s.bar:g}")
+        for s in report.shortfalls
+    )
+    return LowQuality(
+        f"the face misses the enrolment quality bar ({said}); send it again with force=true to enrol it "
+        "anyway, flagged",
+        detail={
+            "reasons": [
+                {"measure": s.measure, "value": s.value, "bar": s.bar, "rule": s.rule}
+                for s in report.shortfalls
+            ],
+            "quality": report.measures(),
+            "bar": bar.as_dict(),
+        },
+    )
+
+
+def enroll_face(
+    core: Core, *, person_id: str, data: bytes, media_type: str | None = None, force: bool = False
+) -> EnrolledFace:
+    """Decode, require exactly one face, measure it, embed it and store it under ``person_id``, then its
+    views. The sample keeps its quality report; a face below the bar (``ACTIVEFACE_ENROLLMENT_*``) is
+    refused unless ``force``, which stores it with its shortfalls (flagged).
 
     Raises:
         IdentityNotFound: unknown person (checked before any model runs).
@@ -197,6 +223,7 @@ def enroll_face(core: Core, *, person_id: str, data: bytes, media_type: str | No
             also when an identical upload for this person wins a race with this one.
         InvalidImage / UnsupportedMediaType / PayloadTooLarge: unusable bytes.
         NoFace / TooManyFaces: the image does not show exactly one face (422, with the count).
+        LowQuality: the face misses the quality bar and ``force`` is false (422, with the reasons).
     """
     core.gallery.get_person(person_id=person_id)
     image = core.decode(data, media_type=media_type)
@@ -205,6 +232,10 @@ def enroll_face(core: Core, *, person_id: str, data: bytes, media_type: str | No
     # the store refuses the duplicate atomically with its insert, so concurrent uploads store it once.
     same_bytes = core.gallery.check_new_image(person_id=person_id, image_digest=image.sha256)
     face = single_face(core.pipeline, image.pixels)
+    bar = QualityBar.from_settings(core.settings)
+    report = bar.judge(measure_quality(image.pixels, face, crop_size=core.pipeline.embedder.input_size[0]))
+    if report.flagged and not force:
+        raise low_quality(report, bar)
     # Rendered before anything is stored, so a failure here leaves no half-enrolled sample.
     views = core.enrollment_views.render(core.pipeline, image.pixels, face)
     sample = core.gallery.add_face(
@@ -213,6 +244,7 @@ def enroll_face(core: Core, *, person_id: str, data: bytes, media_type: str | No
         pose=face.pose,
         image_digest=image.sha256,
         image_bytes=data if core.settings.store_face_images else None,
+        quality=report,
     )
     # A separate write: if the process dies in between, the real sample stands alone and
     # `activeface augment` renders its views later.

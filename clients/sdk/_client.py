@@ -186,11 +186,17 @@ class _Endpoints:
         return _Call("DELETE", path, _no_content, retry=True, ok=frozenset({204}))
 
     @staticmethod
-    def add_face(person_id: str, image: ImageInput) -> _Call[FacePublic]:
+    def add_face(person_id: str, image: ImageInput, force: bool) -> _Call[FacePublic]:
         path = f"/v1/persons/{_segment(person_id, 'person_id')}/faces"
         # Not idempotent: a replay after a lost answer would store the sample twice.
         return _Call(
-            "POST", path, _model(FacePublic), retry=False, ok=frozenset({201}), files=_image_files(image)
+            "POST",
+            path,
+            _model(FacePublic),
+            retry=False,
+            ok=frozenset({201}),
+            files=_image_files(image),
+            data=_form({"force": True}) if force else None,
         )
 
     @staticmethod
@@ -658,12 +664,15 @@ class ActiveFaceClient(_BaseClient):
 
     # -- faces -------------------------------------------------------------------------------------
 
-    def add_face(self, person_id: str, image: ImageInput) -> FacePublic:
-        """``POST /v1/persons/{id}/faces``: enroll the one face in ``image`` (never retried).
+    def add_face(self, person_id: str, image: ImageInput, *, force: bool = False) -> FacePublic:
+        """``POST /v1/persons/{id}/faces``: enroll the one face in ``image`` (never retried). The answer's
+        ``quality`` is the face's quality report; ``force=True`` enrols a face below the service's quality
+        bar, flagged.
 
-        Raises :class:`InvalidInput` with code ``no_face`` / ``too_many_faces`` / ``invalid_image``.
+        Raises :class:`InvalidInput` with code ``no_face`` / ``too_many_faces`` / ``low_quality`` (the
+        face misses the bar: ``detail["reasons"]``) / ``invalid_image``.
         """
-        return self._send(_Endpoints.add_face(person_id, image))
+        return self._send(_Endpoints.add_face(person_id, image, force))
 
     def list_faces(self, person_id: str) -> FacesPublic:
         """``GET /v1/persons/{id}/faces``."""
@@ -870,8 +879,8 @@ class AsyncActiveFaceClient(_BaseClient):
     async def delete_person(self, person_id: str) -> None:
         await self._send(_Endpoints.delete_person(person_id))
 
-    async def add_face(self, person_id: str, image: ImageInput) -> FacePublic:
-        return await self._send(_Endpoints.add_face(person_id, image))
+    async def add_face(self, person_id: str, image: ImageInput, *, force: bool = False) -> FacePublic:
+        return await self._send(_Endpoints.add_face(person_id, image, force))
 
     async def list_faces(self, person_id: str) -> FacesPublic:
         return await self._send(_Endpoints.list_faces(person_id))

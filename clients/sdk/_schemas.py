@@ -17,6 +17,7 @@ __all__ = [
     "ErrorBody",
     "ErrorResponse",
     "FacePublic",
+    "FaceQualityPublic",
     "FaceRefPublic",
     "FacesPublic",
     "HealthPublic",
@@ -28,6 +29,7 @@ __all__ = [
     "PersonUpdate",
     "PersonsPublic",
     "PosePublic",
+    "QualityShortfallPublic",
     "Reason",
     "RecognizeResponse",
     "RecognizedFacePublic",
@@ -110,9 +112,33 @@ class FacePublic(_Model):
     synthetic_samples: int | None = Field(
         default=None, description="On enrollment: how many synthetic samples were rendered from this one."
     )
+    quality: FaceQualityPublic | None = Field(
+        default=None,
+        description="The enrolment quality report; null for synthetic samples and for samples enrolled before quality reports existed.",
+    )
     same_image_elsewhere: list[FaceRefPublic] | None = Field(
         default=None,
         description="On enrollment, a warning: samples of OTHER persons enrolled from exactly these bytes (one photo filed under two names is usually a mistake). The enrollment itself succeeded; empty when there are none.",
+    )
+
+
+class FaceQualityPublic(_Model):
+    """What enrolment measured about the face (`service.quality`); the README's *Enrolment quality*."""
+
+    eye_distance_px: float = Field(description="Distance between the eye landmarks, in image pixels.")
+    face_px: float = Field(description="Side √(w·h) of the detector's face box, in image pixels.")
+    sharpness: float = Field(
+        description="Variance of the Laplacian of the aligned grey face crop over its grey-level variance (higher is sharper; comparable across face sizes and exposures)."
+    )
+    yaw_deg: float
+    pitch_deg: float
+    detector_score: float
+    embedding_norm: float = Field(
+        description="The recognizer's face-quality estimate: the embedding's length before normalisation."
+    )
+    flagged: bool = Field(description="Enrolled with `force=true` although it missed the bar.")
+    shortfalls: list[QualityShortfallPublic] = Field(
+        description="The measures that missed the bar in force at enrolment (empty unless flagged)."
     )
 
 
@@ -231,6 +257,17 @@ class PosePublic(_Model):
     roll: float = Field(description="Degrees; positive for a clockwise tilt in the image.")
 
 
+class QualityShortfallPublic(_Model):
+    measure: Literal[
+        "eye_distance_px", "sharpness", "yaw_deg", "pitch_deg", "detector_score", "embedding_norm"
+    ] = Field(description="The measure that missed the bar.")
+    value: float
+    bar: float
+    rule: Literal["min", "max_abs"] = Field(
+        description="`min`: the value must be at least the bar; `max_abs`: its absolute value at most the bar."
+    )
+
+
 class RecognizeResponse(_Model):
     faces: list[RecognizedFacePublic]
     image_size: list[int] = Field(description="[width, height]")
@@ -343,6 +380,7 @@ CandidatePublic.model_rebuild()
 ErrorBody.model_rebuild()
 ErrorResponse.model_rebuild()
 FacePublic.model_rebuild()
+FaceQualityPublic.model_rebuild()
 FaceRefPublic.model_rebuild()
 FacesPublic.model_rebuild()
 HealthPublic.model_rebuild()
@@ -354,6 +392,7 @@ PersonPublic.model_rebuild()
 PersonUpdate.model_rebuild()
 PersonsPublic.model_rebuild()
 PosePublic.model_rebuild()
+QualityShortfallPublic.model_rebuild()
 RecognizeResponse.model_rebuild()
 RecognizedFacePublic.model_rebuild()
 RootPublic.model_rebuild()

@@ -15,11 +15,12 @@ from collections.abc import Mapping, Sequence
 import cv2
 
 from common.pose import Pose
-from gallery.models import FaceSample, Person
+from gallery.models import FaceQuality, FaceSample, Person
 from service.active import Candidate, Identity, ViewScore
 from service.api.schemas import (
     CandidatePublic,
     FacePublic,
+    FaceQualityPublic,
     FaceRefPublic,
     FacesPublic,
     IdentityPublic,
@@ -278,10 +279,16 @@ def face_public(
         source_face_id=face.source_face_id,
         view_delta=list(face.view_delta) if face.view_delta is not None else None,
         synthetic_samples=synthetic_samples,
+        quality=None if face.quality is None else quality_public(face.quality),
         same_image_elsewhere=None
         if same_image_elsewhere is None
         else [FaceRefPublic(person_id=f.person_id, face_id=f.id) for f in same_image_elsewhere],
     )
+
+
+def quality_public(quality: FaceQuality) -> FaceQualityPublic:
+    # The stored JSON form has the public shape but for `flagged`, which is derived.
+    return FaceQualityPublic.model_validate({**quality.to_json(), "flagged": quality.flagged})
 
 
 def faces_public(faces: Sequence[FaceSample]) -> FacesPublic:

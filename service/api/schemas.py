@@ -30,6 +30,7 @@ __all__ = [
     "ErrorBody",
     "ErrorResponse",
     "FacePublic",
+    "FaceQualityPublic",
     "FacesPublic",
     "HealthPublic",
     "IdentityPublic",
@@ -41,6 +42,7 @@ __all__ = [
     "PersonUpdate",
     "PersonsPublic",
     "PosePublic",
+    "QualityShortfallPublic",
     "RecognizeFields",
     "RecognizeResponse",
     "RecognizedFacePublic",
@@ -60,7 +62,13 @@ __all__ = [
 
 
 class EnrollFields(FrameFields):
-    """``POST /v1/persons/{id}/faces``: the image only."""
+    """``POST /v1/persons/{id}/faces``: the image, and whether to enrol a face below the quality bar."""
+
+    force: Flag = Field(
+        False,
+        description="Enrol the face even if it misses the quality bar (else 422 `low_quality`); the sample "
+        "is then stored flagged, its shortfalls kept in `quality.shortfalls`.",
+    )
 
 
 #: ``k``: how many candidates an answer lists.
@@ -281,6 +289,39 @@ class FaceRefPublic(BaseModel):
     face_id: str
 
 
+class QualityShortfallPublic(BaseModel):
+    measure: Literal[
+        "eye_distance_px", "sharpness", "yaw_deg", "pitch_deg", "detector_score", "embedding_norm"
+    ] = Field(description="The measure that missed the bar.")
+    value: float
+    bar: float
+    rule: Literal["min", "max_abs"] = Field(
+        description="`min`: the value must be at least the bar; `max_abs`: its absolute value at most "
+        "the bar."
+    )
+
+
+class FaceQualityPublic(BaseModel):
+    """What enrolment measured about the face (`service.quality`); the README's *Enrolment quality*."""
+
+    eye_distance_px: float = Field(description="Distance between the eye landmarks, in image pixels.")
+    face_px: float = Field(description="Side √(w·h) of the detector's face box, in image pixels.")
+    sharpness: float = Field(
+        description="Variance of the Laplacian of the aligned grey face crop over its grey-level variance "
+        "(higher is sharper; comparable across face sizes and exposures)."
+    )
+    yaw_deg: float
+    pitch_deg: float
+    detector_score: float
+    embedding_norm: float = Field(
+        description="The recognizer's face-quality estimate: the embedding's length before normalisation."
+    )
+    flagged: bool = Field(description="Enrolled with `force=true` although it missed the bar.")
+    shortfalls: list[QualityShortfallPublic] = Field(
+        description="The measures that missed the bar in force at enrolment (empty unless flagged)."
+    )
+
+
 class FacePublic(BaseModel):
     id: str
     person_id: str
@@ -296,6 +337,11 @@ class FacePublic(BaseModel):
     )
     synthetic_samples: int | None = Field(
         default=None, description="On enrollment: how many synthetic samples were rendered from this one."
+    )
+    quality: FaceQualityPublic | None = Field(
+        default=None,
+        description="The enrolment quality report; null for synthetic samples and for samples enrolled "
+        "before quality reports existed.",
     )
     same_image_elsewhere: list[FaceRefPublic] | None = Field(
         default=None,

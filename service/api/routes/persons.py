@@ -88,9 +88,16 @@ async def add_face(
     The same image bytes twice for one person are refused: 409 `duplicate_face`, with the existing sample
     in `error.detail.existing_face`; of concurrent identical uploads exactly one is stored (the store checks
     atomically). Bytes already enrolled under *another* person are enrolled, with those samples listed in
-    `same_image_elsewhere` as a warning."""
+    `same_image_elsewhere` as a warning. Every sample gets a `quality` report; a face below the
+    enrolment quality bar is refused with 422 `low_quality` (`error.detail.reasons`: each measure that
+    missed, its value and the bar) unless `force=true`, which enrols it flagged."""
     enrolled = await run_in_threadpool(
-        enroll_face, core, person_id=person_id, data=frame.data, media_type=frame.media_type
+        enroll_face,
+        core,
+        person_id=person_id,
+        data=frame.data,
+        media_type=frame.media_type,
+        force=frame.fields.force,
     )
     return face_public(
         enrolled.sample,
@@ -109,7 +116,8 @@ def list_faces(
         False, description="Also list the synthetic samples (marked `synthetic`, with their source)."
     ),
 ) -> FacesPublic:
-    """Each sample's id, pose at enrolment and image digest; the image itself is `…/faces/{id}/image`.
+    """Each sample's id, pose at enrolment, image digest and quality report (null for samples enrolled
+    before reports existed, and for synthetic ones); the image itself is `…/faces/{id}/image`.
     Synthetic samples (views rendered from a real one at enrolment) are listed only on request."""
     faces = [f for f in gallery.list_faces(person_id=person_id) if include_synthetic or not f.synthetic]
     return faces_public(faces)

@@ -71,7 +71,9 @@ def test_a_report_without_shortfalls_is_not_flagged() -> None:
 # --- the 3 -> 4 migration: samples stored before reports existed read as "no report" ----------------------
 
 
-def _insert_v3_face(conn: sqlite3.Connection | psycopg.Connection, rng: np.random.Generator, mark: str) -> None:
+def _insert_v3_face(
+    conn: sqlite3.Connection | psycopg.Connection, rng: np.random.Generator, mark: str
+) -> None:
     stamp = "2026-01-01T00:00:00.000000+00:00"
     conn.execute(f"INSERT INTO persons VALUES ('p1', 'Old', '{{}}', {mark}, {mark})", (stamp, stamp))
     conn.execute(
@@ -116,7 +118,9 @@ def v3_postgres(
 
 
 @pytest.mark.postgres
-def test_a_version_3_postgres_gallery_migrates(v3_postgres: tuple[str, str], rng: np.random.Generator) -> None:
+def test_a_version_3_postgres_gallery_migrates(
+    v3_postgres: tuple[str, str], rng: np.random.Generator
+) -> None:
     from gallery.store.postgres import PostgresStore
 
     url, schema = v3_postgres
