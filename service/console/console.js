@@ -25,6 +25,7 @@ class ApiError extends Error {
     super(`${status} ${error.code || "error"}: ${error.message || "request failed"}`);
     this.status = status;
     this.code = error.code;
+    this.detail = error.detail || {};
   }
 }
 
@@ -202,7 +203,7 @@ async function fillFaces(person, card) {
   const faces = (await limited(() => api("GET", `v1/persons/${person.id}/faces`))).items;
   const items = await Promise.all(
     faces.map(async (face) => {
-      const img = el("img", { class: "thumb", alt: `sample of ${person.name}`, title: `yaw ${face.pose.yaw.toFixed(0)}°` });
+      const img = el("img", { class: "thumb", alt: `sample of ${person.name}`, title: qualityTitle(face) });
       try {
         img.src = await thumbnail(person.id, face);
       } catch (error) {
@@ -213,19 +214,62 @@ async function fillFaces(person, card) {
           await api("DELETE", `v1/persons/${person.id}/faces/${face.id}`);
           await loadPersons();
         }) }, "×");
-      return el("figure", { class: "face" }, img, remove);
+      const weak = Boolean(face.quality && face.quality.flagged);
+      return el("figure", { class: weak ? "face weak" : "face", "data-face-id": face.id },
+        img, remove, el("figcaption", { class: "quality" }, qualityCaption(face)));
     }),
   );
   box.replaceChildren(...items);
 }
 
+// A sample's quality report (GET /v1/persons/{id}/faces): a one-line caption under its thumbnail, every
+// measure in its tooltip; a sample enrolled below the bar (force=true) is marked weak with what it missed.
+const MEASURE_LABELS = {
+  eye_distance_px: "eyes", sharpness: "sharpness", yaw_deg: "yaw", pitch_deg: "pitch",
+  detector_score: "detector", embedding_norm: "norm",
+};
+
+function shortfallText(s) {
+  const value = Number.isInteger(s.value) ? s.value : s.value.toFixed(s.bar < 1 ? 3 : 1);
+  return s.rule === "min" ? `${MEASURE_LABELS[s.measure]} ${value} < ${s.bar}` : `${MEASURE_LABELS[s.measure]} ${value} beyond ±${s.bar}`;
+}
+
+function qualityCaption(face) {
+  const q = face.quality;
+  if (!q) return "no quality report";
+  if (q.flagged) return `weak: ${q.shortfalls.map((s) => MEASURE_LABELS[s.measure]).join(", ")}`;
+  return `eyes ${q.eye_distance_px.toFixed(0)} px · yaw ${q.yaw_deg.toFixed(0)}°`;
+}
+
+function qualityTitle(face) {
+  const q = face.quality;
+  if (!q) return `yaw ${face.pose.yaw.toFixed(0)}° · enrolled before quality reports`;
+  const lines = [
+    `eyes ${q.eye_distance_px.toFixed(1)} px apart, face ${q.face_px.toFixed(0)} px`,
+    `sharpness ${q.sharpness.toFixed(3)}`,
+    `yaw ${q.yaw_deg.toFixed(0)}°, pitch ${q.pitch_deg.toFixed(0)}°`,
+    `detector ${q.detector_score.toFixed(2)}, embedding norm ${q.embedding_norm.toFixed(1)}`,
+  ];
+  if (q.flagged) lines.push(`enrolled below the bar: ${q.shortfalls.map(shortfallText).join("; ")}`);
+  return lines.join("\n");
+}
+
 async function enrol(person, blob, filename) {
+  const send = (force) => api("POST", `v1/persons/${person.id}/faces`, { form: imageForm(blob, filename, force ? { force: "true" } : {}) });
   try {
-    await api("POST", `v1/persons/${person.id}/faces`, { form: imageForm(blob, filename) });
+    await send(false);
     say(`Enrolled a photo of ${person.name}.`, "ok");
   } catch (error) {
     if (error.code === "duplicate_face") say(`${person.name} already has this photo.`, "error");
-    else throw error;
+    else if (error.code === "low_quality") {
+      const reasons = (error.detail.reasons || []).map(shortfallText).join("; ");
+      if (window.confirm(`This photo of ${person.name} misses the enrolment quality bar (${reasons}). Enrol it anyway, marked weak?`)) {
+        await send(true);
+        say(`Enrolled a weak photo of ${person.name} (${reasons}).`, "ok");
+      } else {
+        say(`Not enrolled: the photo of ${person.name} misses the quality bar (${reasons}).`, "error");
+      }
+    } else throw error;
   }
 }
 
