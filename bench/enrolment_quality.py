@@ -51,7 +51,7 @@ from clients.evaluation.openset import identity_part
 from gallery.models import QUALITY_MEASURES, FaceQuality, Pose
 from gallery.service import Gallery
 from gallery.store import open_store
-from service.calibration import FaceContext
+from service.calibration import ConfidenceModel, FaceContext, load_model
 from service.config import Settings
 from service.core import build_pipeline
 from service.quality import QualityBar, measure_quality
@@ -232,59 +232,95 @@ def run_round(
     *,
     pipeline: VisionPipeline,
     settings: Settings,
+    model: ConfidenceModel,
     seed: int,
 ) -> dict[str, Outcome]:
     rng = np.random.default_rng(seed)
     enrolled, _strangers = _split(rows, dataset, rng)
     photos = {p: rng.permutation(np.flatnonzero(rows.identities == p)).tolist() for p in sorted(enrolled)}
     contexts = [rows.context(i) for i in range(len(rows.keys))]
+    passes = {
+        name: [not bar.shortfalls(rows.quality(i)) for i in range(len(rows.keys))]
+        for name, bar in bars.items()
+    }
     out: dict[str, Outcome] = {}
-    for name, bar in bars.items():
-        gallery = Gallery.open(
-            store=open_store("memory://"),
-            embedder_fingerprint=pipeline.embedder.fingerprint,
-            dim=pipeline.embedder.dim,
-        )
-        try:
-            used: set[int] = set()
-            refused = forced = 0
-            for person in sorted(enrolled):
-                takeable = [i for i in photos[person] if rows.faces[i] == 1]
-                if not takeable:
-                    continue
-                chosen = next((i for i in takeable if not bar.shortfalls(rows.quality(i))), None)
-                if chosen is None:  # none clears the bar: the operator forces the first one
-                    forced += 1
-                    refused += len(takeable)
-                    chosen = takeable[0]
-                else:
-                    refused += takeable.index(chosen)
-                pid = gallery.create_person(name=person).id
-                gallery.add_face(
-                    person_id=pid,
-                    embedding=rows.embeddings[chosen],
-                    pose=_pose(rows, chosen),
-                    image_digest=hashlib.sha256(str(rows.keys[chosen]).encode()).hexdigest(),
-                )
-                used.add(chosen)
-            recognizer = Recognizer.from_settings(settings, pipeline=pipeline, gallery=gallery)
-            queries = [i for i in range(len(rows.keys)) if i not in used]
-            scores = recognizer.score(rows.embeddings[queries], [contexts[i] for i in queries])
-            genuine = right = wrong = stranger = stranger_named = 0
-            for i, score in zip(queries, scores, strict=True):
-                who = recognizer.named(score)
-                truth = str(rows.identities[i])
-                if truth in enrolled:
-                    genuine += 1
-                    right += who is not None and who.name == truth
-                    wrong += who is not None and who.name != truth
-                else:
-                    stranger += 1
-                    stranger_named += who is not None
-            out[name] = Outcome(genuine, right, wrong, stranger, stranger_named, len(used), refused, forced)
-        finally:
-            gallery.close()
+    # Bars that pick the same photos give the same answers: each gallery is scored once.
+    scored: dict[tuple[int, ...], tuple[int, int, int, int, int]] = {}
+    for name in bars:
+        chosen_rows: list[int] = []
+        refused = forced = 0
+        for person in sorted(enrolled):
+            takeable = [i for i in photos[person] if rows.faces[i] == 1]
+            if not takeable:
+                continue
+            chosen = next((i for i in takeable if passes[name][i]), None)
+            if chosen is None:  # none clears the bar: the operator forces the first one
+                forced += 1
+                refused += len(takeable)
+                chosen = takeable[0]
+            else:
+                refused += takeable.index(chosen)
+            chosen_rows.append(chosen)
+        key = tuple(chosen_rows)
+        if key not in scored:
+            scored[key] = _score(
+                rows, enrolled, chosen_rows, contexts, pipeline=pipeline, settings=settings, model=model
+            )
+        out[name] = Outcome(*scored[key], len(chosen_rows), refused, forced)
     return out
+
+
+def _score(
+    rows: Rows,
+    enrolled: set[str],
+    chosen: Sequence[int],
+    contexts: Sequence[FaceContext],
+    *,
+    pipeline: VisionPipeline,
+    settings: Settings,
+    model: ConfidenceModel,
+) -> tuple[int, int, int, int, int]:
+    """``(genuine, named right, named wrong, strangers, strangers named)`` with ``chosen`` enrolled."""
+    gallery = Gallery.open(
+        store=open_store("memory://"),
+        embedder_fingerprint=pipeline.embedder.fingerprint,
+        dim=pipeline.embedder.dim,
+    )
+    try:
+        for i in chosen:
+            pid = gallery.create_person(name=str(rows.identities[i])).id
+            gallery.add_face(
+                person_id=pid,
+                embedding=rows.embeddings[i],
+                pose=_pose(rows, i),
+                image_digest=hashlib.sha256(str(rows.keys[i]).encode()).hexdigest(),
+            )
+        # Recognizer.from_settings, with the confidence model read once for the whole run.
+        recognizer = Recognizer(
+            pipeline=pipeline,
+            gallery=gallery,
+            threshold=settings.recognition_threshold,
+            model=model,
+            target_far=settings.target_far,
+            synthetic_penalty=settings.enrollment_view_penalty,
+        )
+        used = set(chosen)
+        queries = [i for i in range(len(rows.keys)) if i not in used]
+        scores = recognizer.score(rows.embeddings[queries], [contexts[i] for i in queries])
+        genuine = right = wrong = stranger = stranger_named = 0
+        for i, score in zip(queries, scores, strict=True):
+            who = recognizer.named(score)
+            truth = str(rows.identities[i])
+            if truth in enrolled:
+                genuine += 1
+                right += who is not None and who.name == truth
+                wrong += who is not None and who.name != truth
+            else:
+                stranger += 1
+                stranger_named += who is not None
+        return genuine, right, wrong, stranger, stranger_named
+    finally:
+        gallery.close()
 
 
 def _pose(rows: Rows, row: int) -> Pose:
@@ -308,13 +344,14 @@ def evaluate(
     settings: Settings,
 ) -> dict[str, dict[str, Outcome]]:
     """``{population: {bar: outcome summed over rounds}}``."""
+    model = load_model(settings.confidence_model_path)
     out: dict[str, dict[str, Outcome]] = {}
     for label, (rows, dataset) in populations.items():
         started = time.perf_counter()
         total: dict[str, list[int]] = {}
         for r in range(rounds):
             for name, o in run_round(
-                rows, dataset, bars, pipeline=pipeline, settings=settings, seed=r
+                rows, dataset, bars, pipeline=pipeline, settings=settings, model=model, seed=r
             ).items():
                 acc = total.setdefault(name, [0] * 8)
                 for j, v in enumerate(

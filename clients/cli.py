@@ -6,7 +6,7 @@
     activeface reembed
     activeface augment [--progress-every 50]                           offline: add synthetic samples
     activeface eval [--dataset pointing04] [--protocol a] [--out out/eval]
-    activeface enroll DIR [--new] [--progress-every 10] [--json]         DIR/<person>/<images>
+    activeface enroll DIR [--new] [--force] [--progress-every 10] [--json]  DIR/<person>/<images>
     activeface recognize IMAGE [--json]
     activeface persons [--json]
     activeface loadtest [--robots 2] (--duration S | --requests M) [--images DIR|GLOB]
@@ -245,7 +245,7 @@ def _cmd_enroll(args: argparse.Namespace) -> int:
                 results.append(result)
                 for image in images:
                     try:
-                        client.add_face(result.person_id, image)
+                        client.add_face(result.person_id, image, force=args.force)
                         result.enrolled += 1
                     except Conflict as exc:
                         if exc.code != "duplicate_face":
@@ -404,6 +404,11 @@ def _add_sdk_commands(sub: Any) -> None:
         "--new",
         action="store_true",
         help="always create a new person (default: add to the oldest existing person of the folder's name)",
+    )
+    enroll.add_argument(
+        "--force",
+        action="store_true",
+        help="enrol photos below the service's quality bar too, flagged (default: refused as low_quality)",
     )
     enroll.add_argument(
         "--progress-every", type=_positive_int, default=10, metavar="N", help="progress line every N"

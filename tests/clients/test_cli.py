@@ -13,7 +13,9 @@ import pytest
 from fastapi.testclient import TestClient
 
 from clients.cli import build_parser, main
-from tests.conftest import P04_FIXTURE, fixture_image
+from service.config import Settings
+from service.vision.pipeline import VisionPipeline
+from tests.conftest import P04_FIXTURE, app_client, fixture_image
 
 
 @pytest.fixture
@@ -159,3 +161,19 @@ def test_new_key_prints_a_key_and_the_line_that_accepts_it(capsys: pytest.Captur
     key, line = capsys.readouterr().out.split()
     principal = KeyRing.from_lines([line]).authenticate(key)
     assert (principal.key_id, principal.role) == ("robot-7", Role.robot)
+
+
+def test_enroll_lists_photos_below_the_quality_bar_and_force_enrols_them(
+    settings: Settings, pipeline: VisionPipeline, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "solo").mkdir()
+    shutil.copy(fixture_image("person03146+0+0.jpg"), tmp_path / "solo" / "a.jpg")
+    strict = settings.model_copy(update={"enrollment_min_eye_distance_px": 500.0})
+    with app_client(strict, pipeline) as (client, _):
+        assert main(["enroll", str(tmp_path), "--json"], http_client=client) == 1
+        [rejected] = json.loads(capsys.readouterr().out)["rejected"]
+        assert rejected["code"] == "low_quality" and "eye_distance_px" in rejected["message"]
+        assert main(["enroll", str(tmp_path), "--force"], http_client=client) == 0
+        [person] = client.get("/v1/persons").json()["items"]
+        [face] = client.get(f"/v1/persons/{person['id']}/faces").json()["items"]
+        assert face["quality"]["flagged"] is True
