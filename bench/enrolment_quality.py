@@ -23,7 +23,11 @@ Protocol, per population (identities × condition), ``--rounds`` seeded rounds:
 ``named right`` = genuine queries named as their person; ``strangers named`` = stranger queries named
 as anyone. The bar is **chosen** on Pointing'04 series 1 and LFW's ``fit`` identities
 (:func:`clients.evaluation.openset.identity_part`), and **reported** on series 2 and LFW's ``test``
-identities; the candidate bars are :data:`CANDIDATES`.
+identities. Among :data:`CANDIDATES`, *best* is the bar with the most named right (mean over the
+choosing populations) whose strangers named stay within ``--tolerance`` of no bar's; *chosen* is the
+same among the bars that refuse at most ``--max-refused`` of the ordinary studio photos (clean series-1
+photos within ±45° pan and ±30° tilt, the range the test fixtures and the evaluation protocols enrol):
+the service's default must not refuse those.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ import csv
 import hashlib
 import json
 import logging
+import re
 import sys
 import time
 import zlib
@@ -73,7 +78,16 @@ CANDIDATES: dict[str, QualityBar] = {
     **{f"|pitch|<={v:g}": QualityBar(max_abs_pitch_deg=v) for v in (15.0, 25.0, 35.0, 45.0)},
     **{f"det>={v:g}": QualityBar(min_detector_score=v) for v in (0.7, 0.8, 0.9)},
     **{f"norm>={v:g}": QualityBar(min_embedding_norm=v) for v in (6.0, 7.0, 8.0, 9.0, 10.0)},
+    "|yaw|<=30 eyes>=12": QualityBar(max_abs_yaw_deg=30.0, min_eye_distance_px=12.0),
+    "|yaw|<=45 eyes>=12": QualityBar(max_abs_yaw_deg=45.0, min_eye_distance_px=12.0),
+    "|yaw|<=60 eyes>=8": QualityBar(max_abs_yaw_deg=60.0, min_eye_distance_px=8.0),
+    "|yaw|<=60 eyes>=12": QualityBar(max_abs_yaw_deg=60.0, min_eye_distance_px=12.0),
+    "|yaw|<=60 eyes>=8 norm>=9": QualityBar(
+        max_abs_yaw_deg=60.0, min_eye_distance_px=8.0, min_embedding_norm=9.0
+    ),
 }
+#: Pointing'04's tilt and pan in a file name (``person01146+0-15.jpg``: tilt +0, pan -15).
+_P04_LABELS = re.compile(r"([+-]\d+)([+-]\d+)\.jpg$")
 
 
 @dataclass(frozen=True, slots=True)
@@ -374,35 +388,37 @@ def _objective(results: dict[str, dict[str, Outcome]], bar: str) -> tuple[float,
     )
 
 
-def choose(results: dict[str, dict[str, Outcome]], *, tolerance: float) -> tuple[str, QualityBar]:
-    """The best bar on the choosing populations: the most named right with strangers named at most
-    ``tolerance`` above no bar's. Single measures first; then the best value of every measure that
-    helped on its own, combined."""
+def ordinary_refusals(rows: Rows, bar: QualityBar) -> float:
+    """The share of ordinary studio photos ``bar`` refuses: clean Pointing'04 series-1 photos with
+    |pan| ≤ 45° and |tilt| ≤ 30°, the range the test fixtures and the evaluation protocols enrol."""
+    labels = [_P04_LABELS.search(str(k)) for k in rows.keys]
+    keep = [
+        i
+        for i, m in enumerate(labels)
+        if m is not None and rows.group[i] == "1" and abs(int(m[1])) <= 30 and abs(int(m[2])) <= 45
+    ]
+    return sum(bool(bar.shortfalls(rows.quality(i))) for i in keep) / max(1, len(keep))
+
+
+def choose(
+    results: dict[str, dict[str, Outcome]],
+    refusals: dict[str, float],
+    *,
+    tolerance: float,
+    max_refused: float,
+) -> tuple[str, str]:
+    """``(best, chosen)`` on the choosing populations: the bar with the most named right (mean over the
+    populations) whose strangers named are at most ``tolerance`` above no bar's; ``chosen`` the same
+    among the bars that also refuse at most ``max_refused`` of the ordinary studio photos."""
     base_strangers = _objective(results, "none")[1]
     ok = {
         name: _objective(results, name)[0]
-        for name in results[next(iter(results))]
+        for name in CANDIDATES
         if _objective(results, name)[1] <= base_strangers + tolerance
     }
     best = max(ok, key=lambda n: ok[n])
-    return best, CANDIDATES.get(best, QualityBar())
-
-
-def _combined(results: dict[str, dict[str, Outcome]], *, tolerance: float) -> QualityBar:
-    base_right, base_strangers = _objective(results, "none")
-    fields: dict[str, float] = {}
-    for prefix, field in (
-        ("eyes", "min_eye_distance_px"), ("sharp", "min_sharpness"), ("|yaw|", "max_abs_yaw_deg"),
-        ("|pitch|", "max_abs_pitch_deg"), ("det", "min_detector_score"), ("norm", "min_embedding_norm"),
-    ):  # fmt: skip
-        scored = [
-            (_objective(results, name)[0], name)
-            for name in CANDIDATES
-            if name.startswith(prefix) and _objective(results, name)[1] <= base_strangers + tolerance
-        ]
-        if scored and max(scored)[0] > base_right:
-            fields[field] = getattr(CANDIDATES[max(scored)[1]], field)
-    return QualityBar(**fields)
+    chosen = max((n for n in ok if refusals[n] <= max_refused), key=lambda n: ok[n])
+    return best, chosen
 
 
 def table(results: dict[str, dict[str, Outcome]], bars: Sequence[str]) -> str:
@@ -429,6 +445,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--lfw-identities", type=int, default=150, help="people per LFW identity part")
     parser.add_argument("--tolerance", type=float, default=0.002, help="strangers-named slack when choosing")
+    parser.add_argument(
+        "--max-refused", type=float, default=0.01, help="ordinary studio photos a chosen bar may refuse"
+    )
     parser.add_argument("--cache", type=Path, default=Path("out/cache/enrolment_quality"))
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--analyse-only", action="store_true")
@@ -461,20 +480,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         for (d, c), rows in data.items()
     }
     chose = evaluate(choosing, CANDIDATES, rounds=args.rounds, pipeline=pipeline, settings=settings)
-    combined = _combined(chose, tolerance=args.tolerance)
-    chose_combined = evaluate(
-        choosing, {"combined": combined}, rounds=args.rounds, pipeline=pipeline, settings=settings
-    )
-    for label in chose:
-        chose[label]["combined"] = chose_combined[label]["combined"]
-    best, _ = choose(chose, tolerance=args.tolerance)
-    chosen = combined if best == "combined" else CANDIDATES[best]
+    refusals = {name: ordinary_refusals(data[(POINTING04, "clean")], bar) for name, bar in CANDIDATES.items()}
+    best, chosen = choose(chose, refusals, tolerance=args.tolerance, max_refused=args.max_refused)
     shipped = QualityBar.from_settings(Settings())
     print("## Choosing (P04 series 1, LFW fit identities)\n")
-    print(table(chose, list(chose[next(iter(chose))])))
-    print(f"\ncombined = {combined.as_dict()}\nchosen = {best}: {chosen.as_dict()}")
+    print(table(chose, list(CANDIDATES)))
+    print("\n| bar | mean named right | mean strangers named | ordinary photos refused |\n|---|---|---|---|")
+    for name in CANDIDATES:
+        right, strangers = _objective(chose, name)
+        print(f"| {name} | {right:.4f} | {strangers:.4f} | {refusals[name]:.3f} |")
+    print(f"\nbest = {best}: {CANDIDATES[best].as_dict()}\nchosen = {chosen}: {CANDIDATES[chosen].as_dict()}")
     print(f"shipped default = {shipped.as_dict()}\n")
-    report_bars = {"none": QualityBar(), f"chosen ({best})": chosen, "shipped default": shipped}
+    report_bars = {
+        "none": QualityBar(),
+        f"best ({best})": CANDIDATES[best],
+        f"chosen ({chosen})": CANDIDATES[chosen],
+    }
+    if shipped != CANDIDATES[chosen]:
+        report_bars["shipped default"] = shipped
     reported = evaluate(reporting, report_bars, rounds=args.rounds, pipeline=pipeline, settings=settings)
     print("## Reporting (P04 series 2, LFW test identities)\n")
     print(table(reported, list(report_bars)))
@@ -483,7 +506,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.json.write_text(
             json.dumps(
                 {
-                    "chosen": {"name": best, "bar": chosen.as_dict()},
+                    "best": {"name": best, "bar": CANDIDATES[best].as_dict()},
+                    "chosen": {"name": chosen, "bar": CANDIDATES[chosen].as_dict()},
                     "shipped": shipped.as_dict(),
                     "choosing": {p: {b: o.rates() for b, o in r.items()} for p, r in chose.items()},
                     "reporting": {p: {b: o.rates() for b, o in r.items()} for p, r in reported.items()},
