@@ -27,7 +27,8 @@ identities. Among :data:`CANDIDATES`, *best* is the bar with the most named righ
 choosing populations) whose strangers named stay within ``--tolerance`` of no bar's; *chosen* is the
 same among the bars that refuse at most ``--max-refused`` of the ordinary studio photos (clean series-1
 photos within ±45° pan and ±30° tilt, the range the test fixtures and the evaluation protocols enrol):
-the service's default must not refuse those.
+and that leave at most ``--max-forced`` of any population's persons without a photo that clears them:
+the service's default must take ordinary photos, and must not send back every photo of a poor camera.
 """
 
 from __future__ import annotations
@@ -400,16 +401,24 @@ def ordinary_refusals(rows: Rows, bar: QualityBar) -> float:
     return sum(bool(bar.shortfalls(rows.quality(i))) for i in keep) / max(1, len(keep))
 
 
+def _most_forced(results: dict[str, dict[str, Outcome]], bar: str) -> float:
+    """The largest share, over the populations, of enrolled persons none of whose photos cleared ``bar``."""
+    return max(results[p][bar].forced / max(1, results[p][bar].enrolled) for p in results)
+
+
 def choose(
     results: dict[str, dict[str, Outcome]],
     refusals: dict[str, float],
     *,
     tolerance: float,
     max_refused: float,
+    max_forced: float,
 ) -> tuple[str, str]:
     """``(best, chosen)`` on the choosing populations: the bar with the most named right (mean over the
     populations) whose strangers named are at most ``tolerance`` above no bar's; ``chosen`` the same
-    among the bars that also refuse at most ``max_refused`` of the ordinary studio photos."""
+    among the bars that also refuse at most ``max_refused`` of the ordinary studio photos and leave at
+    most ``max_forced`` of the persons of any population with no photo that clears them (a bar that
+    sends back every photo of a camera only makes its operator force them all)."""
     base_strangers = _objective(results, "none")[1]
     ok = {
         name: _objective(results, name)[0]
@@ -417,8 +426,8 @@ def choose(
         if _objective(results, name)[1] <= base_strangers + tolerance
     }
     best = max(ok, key=lambda n: ok[n])
-    chosen = max((n for n in ok if refusals[n] <= max_refused), key=lambda n: ok[n])
-    return best, chosen
+    usable = [n for n in ok if refusals[n] <= max_refused and _most_forced(results, n) <= max_forced]
+    return best, max(usable, key=lambda n: ok[n])
 
 
 def table(results: dict[str, dict[str, Outcome]], bars: Sequence[str]) -> str:
@@ -446,7 +455,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--lfw-identities", type=int, default=150, help="people per LFW identity part")
     parser.add_argument("--tolerance", type=float, default=0.002, help="strangers-named slack when choosing")
     parser.add_argument(
-        "--max-refused", type=float, default=0.01, help="ordinary studio photos a chosen bar may refuse"
+        "--max-refused", type=float, default=0.05, help="ordinary studio photos a chosen bar may refuse"
+    )
+    parser.add_argument(
+        "--max-forced", type=float, default=0.05, help="persons of a population a chosen bar may leave forced"
     )
     parser.add_argument("--cache", type=Path, default=Path("out/cache/enrolment_quality"))
     parser.add_argument("--json", type=Path, default=None)
@@ -481,14 +493,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     }
     chose = evaluate(choosing, CANDIDATES, rounds=args.rounds, pipeline=pipeline, settings=settings)
     refusals = {name: ordinary_refusals(data[(POINTING04, "clean")], bar) for name, bar in CANDIDATES.items()}
-    best, chosen = choose(chose, refusals, tolerance=args.tolerance, max_refused=args.max_refused)
+    best, chosen = choose(
+        chose, refusals, tolerance=args.tolerance, max_refused=args.max_refused, max_forced=args.max_forced
+    )
     shipped = QualityBar.from_settings(Settings())
     print("## Choosing (P04 series 1, LFW fit identities)\n")
     print(table(chose, list(CANDIDATES)))
-    print("\n| bar | mean named right | mean strangers named | ordinary photos refused |\n|---|---|---|---|")
+    print(
+        "\n| bar | mean named right | mean strangers named | ordinary photos refused | most forced |"
+        "\n|---|---|---|---|---|"
+    )
     for name in CANDIDATES:
         right, strangers = _objective(chose, name)
-        print(f"| {name} | {right:.4f} | {strangers:.4f} | {refusals[name]:.3f} |")
+        forced = _most_forced(chose, name)
+        print(f"| {name} | {right:.4f} | {strangers:.4f} | {refusals[name]:.3f} | {forced:.3f} |")
     print(f"\nbest = {best}: {CANDIDATES[best].as_dict()}\nchosen = {chosen}: {CANDIDATES[chosen].as_dict()}")
     print(f"shipped default = {shipped.as_dict()}\n")
     report_bars = {

@@ -167,12 +167,15 @@ class Settings(BaseSettings):
     enrollment_view_penalty: float = Field(0.015, ge=0.0, le=1.0)
 
     # --- enrolment quality bar (issue 23) ---------------------------------------------------------------
-    # An enrolment photo whose face misses any of these is refused (422 low_quality, with the reasons)
-    # unless sent with force=true, which stores it flagged (service.quality). 0 (floors) or 90 (pose
-    # bounds) switches a measure off. PLACEHOLDER: chosen by bench/enrolment_quality.py.
+    # Enrolment refuses a face beyond |yaw| 60° (422 low_quality; force=true stores it flagged). Chosen by
+    # bench/enrolment_quality.py on Pointing'04 series 1 and LFW fit identities (docs/results/
+    # enrolment-quality.md): the most recognitions, strangers named not raised, among bars refusing
+    # <= 5 % of ordinary ±45° photos.
+    enrollment_max_abs_yaw_deg: float = Field(60.0, ge=0.0, le=90.0)
+    # Further floors, measured in every report but off by default (0; pitch 90): within the same limits
+    # none raised recognitions as much as the yaw bound, alone or added to it (same document).
     enrollment_min_eye_distance_px: float = Field(0.0, ge=0.0)
     enrollment_min_sharpness: float = Field(0.0, ge=0.0)
-    enrollment_max_abs_yaw_deg: float = Field(90.0, ge=0.0, le=90.0)
     enrollment_max_abs_pitch_deg: float = Field(90.0, ge=0.0, le=90.0)
     enrollment_min_detector_score: float = Field(0.0, ge=0.0, le=1.0)
     enrollment_min_embedding_norm: float = Field(0.0, ge=0.0)
