@@ -92,7 +92,8 @@ class FaceQuality:
     aligned grey crop over the crop's own grey-level variance (the crop has one size whatever the face's,
     and the ratio ignores contrast and exposure). ``yaw_deg``/``pitch_deg`` the estimated head pose,
     ``detector_score`` the detector's, ``embedding_norm`` the recognizer's face-quality estimate (the
-    embedding's length before normalisation). ``shortfalls`` lists the measures that missed the bar in
+    embedding's length before normalisation, by the embedder that enrolled the sample: a re-embedding
+    keeps the report as measured). ``shortfalls`` lists the measures that missed the bar in
     force when the sample was stored (it was enrolled anyway, with ``force``): empty = not flagged.
     """
 
