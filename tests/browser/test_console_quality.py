@@ -77,21 +77,22 @@ def test_weak_samples_are_refused_then_enrolled_on_request_and_marked(page: Page
     p.wait_for_selector("#message.error:has-text('Not enrolled')")
     assert "yaw" in dialogs[0] and "beyond ±10" in dialogs[0]
     assert "yaw" in p.inner_text("#message")
-    assert card.locator("figure.face").count() == 1
+    person_id = card.get_attribute("data-person-id")
+    faces_url = f"{live.url}/v1/persons/{person_id}/faces"
+    operator = {"X-API-Key": live.operator_key}
+    assert httpx.get(faces_url, headers=operator).json()["total"] == 1
 
     # Accepted, it is enrolled with force and marked weak, with what it missed.
     p.once("dialog", lambda dialog: dialog.accept())
     card.locator("input.enrol-file").set_input_files(str(fixture_image("person01145+0-15.jpg")))
     p.wait_for_selector("#message.ok:has-text('Enrolled a weak photo of Ada Lovelace')")
+    # The list is re-rendered after an enrolment and a card's samples load once it is in view: wait for both.
+    p.wait_for_function("() => document.querySelectorAll('li.person figure.face figcaption').length === 2")
     weak = card.locator("figure.face.weak")
-    weak.wait_for()
     assert weak.count() == 1 and "weak: yaw" in weak.locator("figcaption.quality").inner_text()
     assert "below the bar" in (weak.locator("img.thumb").get_attribute("title") or "")
 
-    person_id = card.get_attribute("data-person-id")
-    faces = httpx.get(
-        f"{live.url}/v1/persons/{person_id}/faces", headers={"X-API-Key": live.operator_key}
-    ).json()["items"]
+    faces = httpx.get(faces_url, headers=operator).json()["items"]
     assert sorted(f["quality"]["flagged"] for f in faces) == [False, True]
     assert weak.get_attribute("data-face-id") == next(f["id"] for f in faces if f["quality"]["flagged"])
     assert page.outside == []
