@@ -14,12 +14,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from common.errors import FaceNotFound, ServiceError
-from gallery.models import FaceSample
+from common.errors import FaceNotFound, LowQuality, ServiceError
+from gallery.models import FaceQuality, FaceSample
 from gallery.service import Gallery
 from gallery.store import open_store
 from service.config import Settings
 from service.enrollment_views import ViewAugmenter, single_face
+from service.quality import QualityBar, measure_quality
 from service.vision.image import decode_image
 from service.vision.pipeline import VisionPipeline
 from service.vision.pose import HeadPoseEstimator
@@ -28,7 +29,7 @@ from service.vision.types import Detection
 if TYPE_CHECKING:
     from service.core import Core
 
-__all__ = ["AugmentReport", "EnrolledFace", "augment_gallery", "enroll_face"]
+__all__ = ["AugmentReport", "EnrolledFace", "augment_gallery", "enroll_face", "low_quality"]
 
 logger = logging.getLogger(__name__)
 
@@ -42,8 +43,32 @@ class EnrolledFace:
     same_image_elsewhere: tuple[FaceSample, ...] = ()
 
 
-def enroll_face(core: Core, *, person_id: str, data: bytes, media_type: str | None = None) -> EnrolledFace:
-    """Decode, require exactly one face, embed it and store it under ``person_id``, then its views.
+def low_quality(report: FaceQuality, bar: QualityBar) -> LowQuality:
+    """The 422 for a face that misses ``bar``: each shortfall with its value and bar, and the report."""
+    said = "; ".join(
+        f"{s.measure} {s.value:.3g} " + (f"< {s.bar:g}" if s.rule == "min" else f"beyond ±{s.bar:g}")
+        for s in report.shortfalls
+    )
+    return LowQuality(
+        f"the face misses the enrolment quality bar ({said}); send it again with force=true to enrol it "
+        "anyway, flagged",
+        detail={
+            "reasons": [
+                {"measure": s.measure, "value": s.value, "bar": s.bar, "rule": s.rule}
+                for s in report.shortfalls
+            ],
+            "quality": report.measures(),
+            "bar": bar.as_dict(),
+        },
+    )
+
+
+def enroll_face(
+    core: Core, *, person_id: str, data: bytes, media_type: str | None = None, force: bool = False
+) -> EnrolledFace:
+    """Decode, require exactly one face, measure it, embed it and store it under ``person_id``, then its
+    views. The sample keeps its quality report; a face below the bar (``ACTIVEFACE_ENROLLMENT_*``) is
+    refused unless ``force``, which stores it with its shortfalls (flagged).
 
     Raises:
         IdentityNotFound: unknown person (checked before any model runs).
@@ -51,6 +76,7 @@ def enroll_face(core: Core, *, person_id: str, data: bytes, media_type: str | No
             also when an identical upload for this person wins a race with this one.
         InvalidImage / UnsupportedMediaType / PayloadTooLarge: unusable bytes.
         NoFace / TooManyFaces: the image does not show exactly one face (422, with the count).
+        LowQuality: the face misses the quality bar and ``force`` is false (422, with the reasons).
     """
     core.gallery.get_person(person_id=person_id)
     image = core.decode(data, media_type=media_type)
@@ -59,6 +85,10 @@ def enroll_face(core: Core, *, person_id: str, data: bytes, media_type: str | No
     # the store refuses the duplicate atomically with its insert, so concurrent uploads store it once.
     same_bytes = core.gallery.check_new_image(person_id=person_id, image_digest=image.sha256)
     face = single_face(core.pipeline, image.pixels)
+    bar = QualityBar.from_settings(core.settings)
+    report = bar.judge(measure_quality(image.pixels, face, crop_size=core.pipeline.embedder.input_size[0]))
+    if report.flagged and not force:
+        raise low_quality(report, bar)
     # Rendered before anything is stored, so a failure here leaves no half-enrolled sample.
     views = core.enrollment_views.render(core.pipeline, image.pixels, face)
     sample = core.gallery.add_face(
@@ -67,6 +97,7 @@ def enroll_face(core: Core, *, person_id: str, data: bytes, media_type: str | No
         pose=face.pose,
         image_digest=image.sha256,
         image_bytes=data if core.settings.store_face_images else None,
+        quality=report,
     )
     # A separate write: if the process dies in between, the real sample stands alone and
     # `activeface augment` renders its views later.
