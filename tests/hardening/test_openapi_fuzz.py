@@ -203,8 +203,8 @@ def test_stateful_phase_follows_the_links_to_every_operation_without_a_failure(
                         operation = operation_ids[recorder.cases[case_id].value.operation.label]
                         answered.setdefault(operation, set()).add(interaction.response.status_code)
                 failures += [
-                    f"{check.name}: {check.failure_info.failure.title if check.failure_info else ''}"
-                    for checks in recorder.checks.values()
+                    _failure_report(check, recorder.cases[case_id].value, recorder.interactions.get(case_id))
+                    for case_id, checks in recorder.checks.items()
                     for check in checks
                     if check.status is Status.FAILURE
                 ]
@@ -216,6 +216,21 @@ def test_stateful_phase_follows_the_links_to_every_operation_without_a_failure(
     unreached = {op for op in targets if not answered.get(op, set()) - {404}}
     assert not unreached, [f"{op}: {sorted(answered.get(op, ()))}" for op in sorted(unreached)]
     assert all(status < 500 for statuses in answered.values() for status in statuses), answered
+
+
+def _failure_report(check: Any, case: Any, interaction: Any) -> str:
+    """A failed check with what it was about: the request (body fields, images summarised) and the answer,
+    so a failure that a link's random draw produced once can be reproduced from the log."""
+    title = check.failure_info.failure.title if check.failure_info else ""
+    body = case.body
+    if isinstance(body, dict):
+        body = {k: v if len(repr(v)) < 120 else f"<{len(repr(v))} chars>" for k, v in body.items()}
+    response = interaction.response if interaction is not None else None
+    answer = f"{response.status_code} {response.content[:400]!r}" if response is not None else "no response"
+    return (
+        f"{check.name}: {title} | {case.operation.label} path={case.path_parameters} query={case.query} "
+        f"body={body} -> {answer}"
+    )
 
 
 def test_list_persons_offset_beyond_sqlite_integer_is_a_4xx_or_an_empty_page(api: TestClient) -> None:
