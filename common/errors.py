@@ -54,6 +54,7 @@ __all__ = [
     "InvalidImage",
     "LowQuality",
     "ModelError",
+    "NoEnrolledFace",
     "NoFace",
     "NotFound",
     "Overloaded",
@@ -165,6 +166,12 @@ class SessionSettingsConflict(Conflict):
     """A later frame of a session names a policy setting other than the one its first frame fixed."""
 
     code = "session_settings_conflict"
+
+
+class NoEnrolledFace(Conflict):
+    """The person exists but has no enrolled face to compare with (enrol one first)."""
+
+    code = "no_enrolled_face"
 
 
 class FrameOutOfOrder(Conflict):

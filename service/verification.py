@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.errors import NoFace
+from common.errors import NoEnrolledFace, NoFace
 from service.active import frc_from_distance
 from service.core import Core
 from service.recognition import face_context
@@ -68,7 +68,9 @@ def verify(
 
     Raises:
         IdentityNotFound: unknown ``person_id`` (checked before any model runs).
-        NoFace: an image without a face, or a person without enrolled samples (422).
+        NoFace: an image without a face (422).
+        NoEnrolledFace: the person has no enrolled sample to compare with (409: the state, not the
+            request, is what is missing).
         InvalidImage / UnsupportedMediaType / PayloadTooLarge: as :func:`service.vision.image.decode_image`.
     """
     if (reference is None) == (person_id is None):
@@ -86,8 +88,8 @@ def verify(
         assert person is not None
         samples = core.gallery.list_faces(person_id=person.id)
         if not samples:
-            raise NoFace(
-                f"person {person.id!r} has no enrolled face to compare with",
+            raise NoEnrolledFace(
+                f"person {person.id!r} has no enrolled face to compare with; enrol one first",
                 detail={"person_id": person.id, "faces_enrolled": 0},
             )
         distances = [float(np.linalg.norm(face.embedding - s.embedding)) for s in samples]

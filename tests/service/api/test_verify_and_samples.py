@@ -83,8 +83,11 @@ def test_verify_errors(client: TestClient) -> None:
     unknown = client.post("/v1/verify", files=image, data={"person_id": "nobody"})
     assert (unknown.status_code, unknown.json()["error"]["code"]) == (404, "identity_not_found")
     empty = client.post("/v1/persons", json={"name": "empty"}).json()["id"]
+    # The request is sound; the gallery is what lacks a face (409, as other state conflicts): the live
+    # fuzz's links create a person and verify against it at once, and called the 422 a valid request refused.
     no_samples = client.post("/v1/verify", files=image, data={"person_id": empty})
-    assert (no_samples.status_code, no_samples.json()["error"]["code"]) == (422, "no_face")
+    assert (no_samples.status_code, no_samples.json()["error"]["code"]) == (409, "no_enrolled_face")
+    assert no_samples.json()["error"]["detail"] == {"person_id": empty, "faces_enrolled": 0}
     blank = client.post("/v1/verify", files={**image, "image2": ("b.txt", b"just some text\n", "text/plain")})
     assert (blank.status_code, blank.json()["error"]["code"]) == (415, "unsupported_media_type")
 
