@@ -15,10 +15,13 @@ Anything that is not a ``ServiceError`` is a bug: it is logged with the request 
     ├── NotFound                404 not_found
     │   ├── IdentityNotFound    404 identity_not_found
     │   ├── FaceNotFound        404 face_not_found
+    │   ├── CorrectionNotFound  404 correction_not_found
     │   └── SessionNotFound     404 session_expired
     ├── Conflict                409 conflict
     │   ├── IdentityExists      409 identity_exists
     │   ├── DuplicateFace       409 duplicate_face
+    │   ├── CorrectionExists    409 correction_exists
+    │   ├── NothingNamed        409 nothing_named
     │   ├── SessionConflict     409 session_conflict
     │   ├── SessionDone         409 session_done
     │   └── FrameOutOfOrder     409 frame_out_of_order
@@ -43,6 +46,8 @@ from typing import Any, ClassVar
 __all__ = [
     "BackendUnavailable",
     "Conflict",
+    "CorrectionExists",
+    "CorrectionNotFound",
     "DuplicateFace",
     "EmbedderMismatch",
     "FaceNotFound",
@@ -54,6 +59,7 @@ __all__ = [
     "ModelError",
     "NoFace",
     "NotFound",
+    "NothingNamed",
     "Overloaded",
     "PayloadTooLarge",
     "RateLimited",
@@ -132,6 +138,10 @@ class SessionNotFound(NotFound):
     code = "session_expired"
 
 
+class CorrectionNotFound(NotFound):
+    code = "correction_not_found"
+
+
 class Conflict(ServiceError):
     status_code = 409
     code = "conflict"
@@ -145,6 +155,19 @@ class DuplicateFace(Conflict):
     """This person already has a sample of exactly these image bytes; ``detail.existing_face`` is it."""
 
     code = "duplicate_face"
+
+
+class CorrectionExists(Conflict):
+    """This answer was already corrected (the same session, or the same image bytes, for this person);
+    ``detail.existing_correction`` is the id kept."""
+
+    code = "correction_exists"
+
+
+class NothingNamed(Conflict):
+    """A correction names a session whose answer named nobody: there is no wrong name to correct."""
+
+    code = "nothing_named"
 
 
 class SessionConflict(Conflict):

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from datetime import datetime
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -18,8 +18,11 @@ import numpy.typing as npt
 from common.pose import Pose
 
 __all__ = [
+    "CORRECTION_ORIGINS",
     "NAME_MAX_LENGTH",
     "PERSON_ID_PATTERN",
+    "Correction",
+    "CorrectionOrigin",
     "FaceBatch",
     "FaceSample",
     "Match",
@@ -111,6 +114,32 @@ class FaceBatch:
     person_ids: list[str]
     vectors: npt.NDArray[np.float32] = field(repr=False)
     synthetic: list[bool] = field(default_factory=list)
+
+
+#: What a correction was made from: a session's answer (``source`` = the session id) or an image posted
+#: again with the name it was wrongly given (``source`` = the image's SHA-256 hex).
+CorrectionOrigin = Literal["session", "image"]
+CORRECTION_ORIGINS: tuple[CorrectionOrigin, ...] = ("session", "image")
+
+
+@dataclass(frozen=True, slots=True)
+class Correction:
+    """A negative link ("that's not X"): the face behind ``embeddings`` is *not* person ``person_id``.
+
+    ``embeddings`` is ``(n, dim)`` unit float32: the real frames a session's wrong answer was decided on,
+    or the one face of a posted image. ``(person_id, origin, source)`` is unique, so the same answer is
+    corrected once. ``created_by`` is the API key id that said it (``None``: an open service). The store
+    deletes it with its person, and drops every correction when the gallery is re-embedded (its vectors
+    came from the old embedder).
+    """
+
+    id: str
+    person_id: str
+    embeddings: npt.NDArray[np.float32] = field(compare=False, hash=False, repr=False)
+    origin: CorrectionOrigin
+    source: str
+    created_by: str | None
+    created_at: datetime
 
 
 @dataclass(frozen=True, slots=True)

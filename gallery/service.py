@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from common.errors import EmbedderMismatch, FaceNotFound, ServiceError
+from common.errors import BackendUnavailable, EmbedderMismatch, FaceNotFound, ServiceError
 from gallery._checks import (
     check_digest,
     check_name,
@@ -45,11 +45,18 @@ from gallery._checks import (
 )
 from gallery.index import FaceIndex, Hit, LoadProgress
 from gallery.index_config import IndexConfig
-from gallery.models import FaceSample, Match, Person, Pose, SyntheticView
+from gallery.models import Correction, CorrectionOrigin, FaceSample, Match, Person, Pose, SyntheticView
 from gallery.store._common import duplicate_face, face_not_found
 from gallery.store.base import GalleryStore
 
-__all__ = ["Gallery", "IndexDelta", "ReembedReport", "gallery_fingerprint", "reembed_store"]
+__all__ = [
+    "Gallery",
+    "IndexDelta",
+    "NegativeLinks",
+    "ReembedReport",
+    "gallery_fingerprint",
+    "reembed_store",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -114,6 +121,30 @@ class IndexDelta:
     faces: Mapping[str, FaceSample | None] = field(default_factory=dict)
     names: Mapping[str, str | None] = field(default_factory=dict)
     reload: bool = False
+    #: Every correction as stored now, when the changes may have altered them; None: unchanged.
+    corrections: Sequence[Correction] | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class NegativeLinks:
+    """The corrections as scoring reads them: row ``i`` of ``vectors`` (unit, ``(m, dim)``) is a face
+    that is *not* person ``person_ids[i]`` (one row per embedding of each correction)."""
+
+    vectors: npt.NDArray[np.float32] = field(repr=False)
+    person_ids: npt.NDArray[np.object_] = field(repr=False)
+
+    def __len__(self) -> int:
+        return len(self.person_ids)
+
+    @classmethod
+    def of(cls, corrections: Sequence[Correction], *, dim: int) -> NegativeLinks:
+        owners = [c.person_id for c in corrections for _ in range(len(c.embeddings))]
+        vectors = (
+            np.concatenate([c.embeddings for c in corrections]).astype(np.float32)
+            if corrections
+            else np.zeros((0, dim), dtype=np.float32)
+        )
+        return cls(vectors=vectors, person_ids=np.asarray(owners, dtype=object))
 
 
 def reembed_store(
@@ -242,6 +273,12 @@ class Gallery:
         # Where close() saves the index, and the index version that the saved snapshot holds.
         self._snapshot = snapshot
         self._saved_version = -1
+        # The corrections ("that's not X") every search is checked against, and the store's corrections
+        # version they were read at. Their own lock, not the write lock: a search may reload them, and
+        # must not wait behind a long write (a re-embedding).
+        self._corrections_lock = threading.Lock()
+        self._links = NegativeLinks.of((), dim=index.dim)
+        self._corrections_version: int | None = None
 
     @classmethod
     def open(
@@ -325,6 +362,7 @@ class Gallery:
         )
         gallery = cls(store=store, index=index, fingerprint=expected, names=names, snapshot=snapshot)
         gallery._saved_version = saved_version
+        gallery._load_corrections()
         return gallery
 
     @property
@@ -392,6 +430,7 @@ class Gallery:
             face_ids = self._store.delete_person(person_id=person_id)
             self._index.remove(face_ids=face_ids)
             self._names.pop(person_id, None)
+            self._load_corrections()  # the store deleted the person's corrections with it
 
     def count_persons(self) -> int:
         self._check_open()
@@ -538,6 +577,55 @@ class Gallery:
         """Which index answers searches now: ``"exact"`` or ``"hnsw"`` (see :class:`IndexConfig`)."""
         return self._index.kind
 
+    # --- corrections ("that's not X") ---------------------------------------------------------------------
+    def add_correction(
+        self,
+        *,
+        person_id: str,
+        embeddings: npt.ArrayLike,
+        origin: CorrectionOrigin,
+        source: str,
+        created_by: str | None,
+    ) -> Correction:
+        """Store that the face(s) behind ``embeddings`` (``(n, dim)``) are not ``person_id``; every
+        search that starts afterwards is checked against it (:meth:`negative_links`).
+        ``IdentityNotFound``, ``CorrectionExists`` (see :meth:`GalleryStore.add_correction`)."""
+        rows = unit_rows(embeddings, dim=self.dim, what="correction embeddings")
+        if len(rows) == 0:
+            raise ValueError("a correction needs at least one embedding")
+        with self._writing():
+            correction = self._store.add_correction(
+                person_id=person_id, embeddings=rows, origin=origin, source=source, created_by=created_by
+            )
+            self._load_corrections()
+        return correction
+
+    def list_corrections(self, *, person_id: str | None = None) -> list[Correction]:
+        """Every stored correction (or one person's), oldest first, read from the store."""
+        self._check_open()
+        return self._store.list_corrections(person_id=person_id)
+
+    def delete_correction(self, *, correction_id: str) -> Correction:
+        """Delete one correction (``CorrectionNotFound``); searches that start afterwards ignore it."""
+        with self._writing():
+            gone = self._store.delete_correction(correction_id=correction_id)
+            self._load_corrections()
+        return gone
+
+    def negative_links(self) -> NegativeLinks:
+        """The corrections every search is checked against. A store that replicas follow through a change
+        feed (PostgreSQL) keeps them current through :meth:`apply_changes`; otherwise (SQLite, memory)
+        the store's corrections version is read first, so a correction another process made on the same
+        file applies here at once. If that read fails, the ones already known still apply."""
+        self._check_open()
+        if not self._store.followed:
+            try:
+                if self._store.corrections_version() != self._corrections_version:
+                    self._load_corrections()
+            except BackendUnavailable as exc:
+                logger.warning("corrections could not be re-read (%s); the known ones apply", exc)
+        return self._links
+
     # --- search -------------------------------------------------------------------------------------------
     def search(self, *, embeddings: npt.ArrayLike, k: int = 1) -> list[list[Match]]:
         """For each row of ``embeddings`` (``(n, dim)``), the ``k`` nearest faces, nearest first.
@@ -582,6 +670,9 @@ class Gallery:
             if delta.reload:
                 self._reload()
                 return delta
+            if delta.corrections is not None:
+                with self._corrections_lock:
+                    self._links = NegativeLinks.of(delta.corrections, dim=self.dim)
             # Faces out, names, faces in: searches run without the lock, and a face whose person has no
             # name yet is filtered from results, so this order never shows a half-applied person.
             self._index.remove(face_ids=[face_id for face_id, face in delta.faces.items() if face is None])
@@ -647,6 +738,15 @@ class Gallery:
         """Replace index and names with the store's content. Write lock held."""
         self._index.rebuild_batches(batches=self._store.iter_face_batches(), total=self._store.count_faces())
         self._names = self._store.person_names()
+        self._load_corrections()
+
+    def _load_corrections(self) -> None:
+        """Read the corrections and their version from the store, under their lock (so two reloads
+        cannot swap in an older read last)."""
+        with self._corrections_lock:
+            version = self._store.corrections_version()
+            self._links = NegativeLinks.of(self._store.list_corrections(), dim=self.dim)
+            self._corrections_version = version
 
     @contextmanager
     def _writing(self) -> Iterator[None]:

@@ -387,7 +387,7 @@ class GallerySync:
             # before this replica read them are gone.
             return IndexDelta()
         reload = any(c.kind in _RELOAD_KINDS for c in batch.changes)
-        return IndexDelta(faces=batch.faces, names=batch.names, reload=reload)
+        return IndexDelta(faces=batch.faces, names=batch.names, reload=reload, corrections=batch.corrections)
 
     def _reload(self, feed: ChangeFeed) -> None:
         heads: list[int] = []

@@ -9,8 +9,15 @@ from typing import Any
 
 import numpy as np
 
-from common.errors import DuplicateFace, FaceNotFound, IdentityExists, IdentityNotFound
-from gallery.models import FaceBatch, FaceSample
+from common.errors import (
+    CorrectionExists,
+    CorrectionNotFound,
+    DuplicateFace,
+    FaceNotFound,
+    IdentityExists,
+    IdentityNotFound,
+)
+from gallery.models import Correction, FaceBatch, FaceSample
 
 
 def new_id() -> str:
@@ -37,6 +44,21 @@ def face_not_found(face_id: str, *, person_id: str | None = None) -> FaceNotFoun
     return FaceNotFound(
         f"person {person_id!r} has no face with id {face_id!r}",
         detail={"face_id": face_id, "person_id": person_id},
+    )
+
+
+def correction_not_found(correction_id: str) -> CorrectionNotFound:
+    return CorrectionNotFound(
+        f"no correction with id {correction_id!r}", detail={"correction_id": correction_id}
+    )
+
+
+def correction_exists(existing: Correction) -> CorrectionExists:
+    """The 409 for correcting the same answer twice, naming the correction kept."""
+    return CorrectionExists(
+        f"this {existing.origin} was already corrected for person {existing.person_id!r} "
+        f"(correction {existing.id!r})",
+        detail={"existing_correction": existing.id, "person_id": existing.person_id},
     )
 
 

@@ -28,12 +28,14 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 import numpy.typing as npt
 
-from common.errors import BackendUnavailable, DuplicateFace, ServiceError
+from common.errors import BackendUnavailable, CorrectionExists, DuplicateFace, ServiceError
 from gallery._checks import check_text, frozen_vector
-from gallery.models import FaceBatch, FaceSample, Person, Pose, SyntheticView
+from gallery.models import Correction, FaceBatch, FaceSample, Person, Pose, SyntheticView
 from gallery.store._common import (
     batch_of,
     check_real_source,
+    correction_exists,
+    correction_not_found,
     duplicate_face,
     face_not_found,
     new_id,
@@ -49,9 +51,9 @@ from gallery.store._sql import (
     like_pattern,
     placeholders,
 )
-from gallery.store.base import GalleryStore, NewFace, Vectors, Views
+from gallery.store.base import GalleryStore, NewCorrection, NewFace, Vectors, Views
 
-__all__ = ["FACE_COLUMNS", "ChangeKind", "RelationalStore", "face_of"]
+__all__ = ["CORRECTION_COLUMNS", "FACE_COLUMNS", "ChangeKind", "RelationalStore", "correction_of", "face_of"]
 
 logger = logging.getLogger(__name__)
 
@@ -59,9 +61,14 @@ logger = logging.getLogger(__name__)
 ChangeKind = Literal[
     "create_person", "update_person", "delete_person", "add_face", "delete_face",
     "set_fingerprint", "replace_embeddings", "add_synthetic_faces", "delete_synthetic_faces",
+    "add_correction", "delete_correction",
 ]  # fmt: skip
 
 _FINGERPRINT_KEY = "embedder_fingerprint"
+_CORRECTIONS_VERSION_KEY = "corrections_version"
+CORRECTION_COLUMNS = (
+    "c.id, c.person_id, c.embeddings, c.vector_count, c.origin, c.source, c.created_by, c.created_at"
+)
 # Rows per query of the iter_* methods: big enough to amortise the round trip, small enough that no
 # transaction stays open while the caller works on a batch.
 _BATCH = 1000
@@ -201,7 +208,10 @@ class RelationalStore(GalleryStore):
             if not tx.exists("SELECT 1 FROM persons WHERE id = ?{for_update}", (person_id,)):
                 raise person_not_found(person_id)
             face_ids = tx.column("SELECT id FROM faces WHERE person_id = ? ORDER BY {pos}", (person_id,))
-            # Faces and their images go by ON DELETE CASCADE, in this same transaction.
+            if tx.exists("SELECT 1 FROM corrections WHERE person_id = ?", (person_id,)):
+                _bump_corrections(tx)
+            # Faces, their images and the person's corrections go by ON DELETE CASCADE, in this same
+            # transaction.
             tx.run("DELETE FROM persons WHERE id = ?", (person_id,))
             self._record(tx, "delete_person", person_id=person_id, face_ids=face_ids)
             return face_ids
@@ -376,8 +386,76 @@ class RelationalStore(GalleryStore):
                 if row is not None:
                     _insert_views(tx, face_of(row, self._dialect), views[source_id])
             _set_fingerprint(tx, fingerprint)
+            if tx.run("DELETE FROM corrections"):
+                _bump_corrections(tx)
             self._record(tx, "replace_embeddings", face_ids=dropped)
             return dropped
+
+    # --- corrections --------------------------------------------------------------------------------------
+    def _add_correction(self, correction: NewCorrection) -> Correction:
+        self._check_lookup(correction.person_id, person_not_found)
+        for text in (correction.source, correction.created_by or ""):
+            if not self._storable(text):
+                raise ValueError("correction text cannot hold NUL in this store")
+        with self._writing() as tx:
+            try:
+                # The unique index is the duplicate check, the foreign key the person's: both atomic.
+                inserted = tx.row(
+                    "INSERT INTO corrections (id, person_id, embeddings, vector_count, origin, source, "
+                    "created_by, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, {now}) "
+                    "ON CONFLICT (person_id, origin, source) DO NOTHING RETURNING id",
+                    (correction.id, correction.person_id, _blob(correction.embeddings),
+                     len(correction.embeddings), correction.origin, correction.source,
+                     correction.created_by),
+                )  # fmt: skip
+            except self._dialect.foreign_key_violation as exc:
+                raise person_not_found(correction.person_id) from exc
+            if inserted is None:
+                kept = tx.row(
+                    f"SELECT {CORRECTION_COLUMNS} FROM corrections c "
+                    "WHERE c.person_id = ? AND c.origin = ? AND c.source = ?",
+                    (correction.person_id, correction.origin, correction.source),
+                )
+                if kept is None:  # the winner was deleted in between: this one simply lost the race
+                    raise CorrectionExists(f"this {correction.origin} was corrected meanwhile")
+                raise correction_exists(correction_of(kept, self._dialect))
+            _bump_corrections(tx)
+            self._record(tx, "add_correction", person_id=correction.person_id)
+            row = tx.row(f"SELECT {CORRECTION_COLUMNS} FROM corrections c WHERE c.id = ?", (correction.id,))
+            assert row is not None  # inserted in this transaction
+            return correction_of(row, self._dialect)
+
+    def list_corrections(self, *, person_id: str | None = None) -> list[Correction]:
+        query = f"SELECT {CORRECTION_COLUMNS} FROM corrections c"
+        params: tuple[str, ...] = ()
+        if person_id is not None:
+            if not self._storable(person_id):
+                return []
+            query += " WHERE c.person_id = ?"
+            params = (person_id,)
+        with self._reading() as tx:
+            rows = tx.rows(f"{query} ORDER BY c.created_at, c.id", params)
+        return [correction_of(row, self._dialect) for row in rows]
+
+    def delete_correction(self, *, correction_id: str) -> Correction:
+        self._check_lookup(correction_id, correction_not_found)
+        with self._writing() as tx:
+            row = tx.row(
+                f"SELECT {CORRECTION_COLUMNS} FROM corrections c WHERE c.id = ?{{for_update}}",
+                (correction_id,),
+            )
+            if row is None:
+                raise correction_not_found(correction_id)
+            tx.run("DELETE FROM corrections WHERE id = ?", (correction_id,))
+            _bump_corrections(tx)
+            gone = correction_of(row, self._dialect)
+            self._record(tx, "delete_correction", person_id=gone.person_id)
+            return gone
+
+    def corrections_version(self) -> int:
+        with self._reading() as tx:
+            row = tx.row("SELECT value FROM meta WHERE key = ?", (_CORRECTIONS_VERSION_KEY,))
+        return 0 if row is None else int(row[0])
 
     # --- health -------------------------------------------------------------------------------------------
     def check_writable(self) -> None:
@@ -467,6 +545,29 @@ def face_of(row: Sequence[Any], dialect: Dialect) -> FaceSample:
         has_image=bool(has_image),
         source_face_id=source,
         view_delta=None if source is None else (float(dyaw), float(dpitch)),
+    )
+
+
+def correction_of(row: Sequence[Any], dialect: Dialect) -> Correction:
+    """The correction in a row of :data:`CORRECTION_COLUMNS`."""
+    correction_id, person_id, blob, rows, origin, source, created_by, created_at = row
+    embeddings = np.frombuffer(bytes(blob), dtype="<f4").astype(np.float32).reshape(int(rows), -1)
+    embeddings.setflags(write=False)
+    return Correction(
+        id=correction_id,
+        person_id=person_id,
+        embeddings=embeddings,
+        origin=origin,
+        source=source,
+        created_by=created_by,
+        created_at=dialect.timestamp(created_at),
+    )
+
+
+def _bump_corrections(tx: Tx) -> None:
+    tx.run(
+        "UPDATE meta SET value = CAST(CAST(value AS integer) + 1 AS text) WHERE key = ?",
+        (_CORRECTIONS_VERSION_KEY,),
     )
 
 

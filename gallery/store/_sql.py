@@ -38,7 +38,7 @@ __all__ = [
 
 #: The schema this code writes. ``MIGRATIONS[v]`` takes a database from version ``v`` to ``v + 1``;
 #: add a tuple to migrate, never change what a released one renders to.
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 MIGRATIONS: tuple[tuple[str, ...], ...] = (
     (
@@ -98,6 +98,24 @@ MIGRATIONS: tuple[tuple[str, ...], ...] = (
         )""",
         "CREATE UNIQUE INDEX faces_real_digest ON faces (image_digest, person_id, digest_rank) "
         "WHERE source_face_id IS NULL",
+    ),
+    # 3 -> 4: corrections ("that's not X", issue 22): negative links between face embeddings and a
+    # person, deleted with the person by the cascade. One per (person, origin, source), enforced here so
+    # two replicas correcting the same answer at once store it once. The version row in meta changes
+    # with every change to the set, for processes that follow no change feed (SQLite).
+    (
+        """CREATE TABLE corrections (
+            id text PRIMARY KEY,
+            person_id text NOT NULL REFERENCES persons (id) ON DELETE CASCADE,
+            embeddings {blob} NOT NULL,
+            vector_count integer NOT NULL,
+            origin text NOT NULL,
+            source text NOT NULL,
+            created_by text,
+            created_at {timestamp} NOT NULL
+        )""",
+        "CREATE UNIQUE INDEX corrections_by_source ON corrections (person_id, origin, source)",
+        "INSERT INTO meta (key, value) VALUES ('corrections_version', '0')",
     ),
 )
 

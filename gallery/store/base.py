@@ -23,16 +23,25 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Self, TypeAlias
+from typing import Any, ClassVar, Self, TypeAlias
 
 import numpy as np
 import numpy.typing as npt
 
 from gallery._checks import check_text, copy_metadata, frozen_vector
-from gallery.models import FaceBatch, FaceSample, Person, Pose, SyntheticView
+from gallery.models import (
+    CORRECTION_ORIGINS,
+    Correction,
+    CorrectionOrigin,
+    FaceBatch,
+    FaceSample,
+    Person,
+    Pose,
+    SyntheticView,
+)
 from gallery.store._common import check_batch_size, new_id
 
-__all__ = ["GalleryStore", "NewFace", "Vectors", "Views"]
+__all__ = ["GalleryStore", "NewCorrection", "NewFace", "Vectors", "Views"]
 
 #: Face id -> its new vector, as :meth:`GalleryStore.replace_embeddings` passes on: the caller's arrays, which
 #: a backend converts (copies or serialises) before it changes anything, so a bad vector changes nothing.
@@ -54,6 +63,19 @@ class NewFace:
     pose: Pose
     image_digest: str
     image_bytes: bytes | None = field(default=None, repr=False)
+
+
+@dataclass(frozen=True, slots=True)
+class NewCorrection:
+    """A correction about to be stored (:meth:`GalleryStore.add_correction`): ``embeddings`` already a
+    private read-only ``(n, dim)`` copy; the backend stamps ``created_at``."""
+
+    id: str
+    person_id: str
+    embeddings: npt.NDArray[np.float32] = field(compare=False, repr=False)
+    origin: CorrectionOrigin
+    source: str
+    created_by: str | None
 
 
 class GalleryStore(ABC):
@@ -223,7 +245,8 @@ class GalleryStore(ABC):
         synthetic: Mapping[str, Sequence[SyntheticView]] | None = None,
     ) -> list[str]:
         """Atomically: set each listed face's vector, delete every face *not* listed, add the synthetic
-        views ``synthetic[source_id]`` of each listed real face, record ``fingerprint``.
+        views ``synthetic[source_id]`` of each listed real face, record ``fingerprint``, delete every
+        correction (a negative link holds vectors of the old embedder, comparable with nothing now).
 
         Deleting the unlisted faces is what keeps the gallery comparable: a vector from the old embedder
         left next to new ones would match nothing or, worse, the wrong person. Listed ids that no longer
@@ -231,6 +254,58 @@ class GalleryStore(ABC):
         """
         views = {face_id: list(rendered) for face_id, rendered in (synthetic or {}).items()}
         return self._replace_embeddings(dict(embeddings), views, fingerprint)
+
+    # --- corrections ("that's not X") ---------------------------------------------------------------------
+    #: Whether replicas learn of this store's writes from a change feed (PostgreSQL, :mod:`gallery.sync`);
+    #: otherwise a gallery asks :meth:`corrections_version` before it uses its cached corrections, so a
+    #: second process on the same SQLite file sees a correction made by the first at once.
+    followed: ClassVar[bool] = False
+
+    def add_correction(
+        self,
+        *,
+        person_id: str,
+        embeddings: npt.NDArray[np.float32],
+        origin: CorrectionOrigin,
+        source: str,
+        created_by: str | None,
+    ) -> Correction:
+        """Store a negative link of ``embeddings`` (``(n, dim)``, unit rows) and the person.
+
+        ``IdentityNotFound`` if no such person; ``CorrectionExists`` if this person already has a
+        correction of this ``(origin, source)`` (checked atomically with the insert).
+        """
+        if origin not in CORRECTION_ORIGINS:
+            raise ValueError(f"origin must be one of {CORRECTION_ORIGINS}, got {origin!r}")
+        check_text(source, "correction source")
+        if created_by is not None:
+            check_text(created_by, "correction author")
+        rows = np.array(embeddings, dtype=np.float32, copy=True)
+        if rows.ndim != 2 or len(rows) == 0 or not np.all(np.isfinite(rows)):
+            raise ValueError("a correction needs a non-empty (n, dim) array of finite embeddings")
+        rows.setflags(write=False)
+        new = NewCorrection(
+            id=new_id(),
+            person_id=person_id,
+            embeddings=rows,
+            origin=origin,
+            source=source,
+            created_by=created_by,
+        )
+        return self._add_correction(new)
+
+    @abstractmethod
+    def list_corrections(self, *, person_id: str | None = None) -> list[Correction]:
+        """Every correction (or one person's), oldest first (``created_at``, then ``id``)."""
+
+    @abstractmethod
+    def delete_correction(self, *, correction_id: str) -> Correction:
+        """Delete one correction and return it; ``CorrectionNotFound`` if absent."""
+
+    @abstractmethod
+    def corrections_version(self) -> int:
+        """A number that changes (in this and every other process) whenever the set of corrections does:
+        an added or deleted correction, a deleted person that had some, a re-embedding."""
 
     # --- health -------------------------------------------------------------------------------------------
     @abstractmethod
@@ -263,4 +338,9 @@ class GalleryStore(ABC):
 
     @abstractmethod
     def _replace_embeddings(self, vectors: Vectors, views: Views, fingerprint: str) -> list[str]:
-        """:meth:`replace_embeddings` on new dicts of its inputs (see :data:`Vectors`)."""
+        """:meth:`replace_embeddings` on new dicts of its inputs (see :data:`Vectors`); also deletes
+        every correction (their vectors came from the old embedder)."""
+
+    @abstractmethod
+    def _add_correction(self, correction: NewCorrection) -> Correction:
+        """Insert a checked correction; ``IdentityNotFound``, ``CorrectionExists``."""

@@ -12,9 +12,11 @@ import numpy as np
 
 from common.errors import ServiceError
 from gallery._checks import copy_metadata, frozen_vector
-from gallery.models import FaceBatch, FaceSample, Person, Pose, SyntheticView
+from gallery.models import Correction, FaceBatch, FaceSample, Person, Pose, SyntheticView
 from gallery.store._common import (
     check_real_source,
+    correction_exists,
+    correction_not_found,
     duplicate_face,
     face_not_found,
     new_id,
@@ -22,7 +24,7 @@ from gallery.store._common import (
     person_not_found,
     utcnow,
 )
-from gallery.store.base import GalleryStore, NewFace, Vectors, Views
+from gallery.store.base import GalleryStore, NewCorrection, NewFace, Vectors, Views
 
 __all__ = ["MemoryStore"]
 
@@ -57,6 +59,8 @@ class MemoryStore(GalleryStore):
         self._faces: dict[str, FaceSample] = {}
         self._images: dict[str, bytes] = {}
         self._fingerprint: str | None = None
+        self._corrections: dict[str, Correction] = {}
+        self._corrections_version = 0
         self._closed = False
 
     def __repr__(self) -> str:
@@ -113,6 +117,11 @@ class MemoryStore(GalleryStore):
                 del self._faces[face_id]
                 self._images.pop(face_id, None)
             del self._persons[person_id]
+            gone = [c.id for c in self._corrections.values() if c.person_id == person_id]
+            for correction_id in gone:
+                del self._corrections[correction_id]
+            if gone:
+                self._corrections_version += 1
             return face_ids
 
     def count_persons(self) -> int:
@@ -257,7 +266,52 @@ class MemoryStore(GalleryStore):
                 if source is not None and source_id in vectors and not source.synthetic:
                     self._faces.update((f.id, f) for f in (_synthetic(source, v) for v in rendered))
             self._fingerprint = fingerprint
+            if self._corrections:
+                self._corrections.clear()
+                self._corrections_version += 1
             return dropped
+
+    # --- corrections --------------------------------------------------------------------------------------
+    def _add_correction(self, correction: NewCorrection) -> Correction:
+        with self._lock:
+            self._row(correction.person_id)
+            for existing in self._corrections.values():
+                if (existing.person_id, existing.origin, existing.source) == (
+                    correction.person_id,
+                    correction.origin,
+                    correction.source,
+                ):
+                    raise correction_exists(existing)
+            stored = Correction(
+                id=correction.id,
+                person_id=correction.person_id,
+                embeddings=correction.embeddings,
+                origin=correction.origin,
+                source=correction.source,
+                created_by=correction.created_by,
+                created_at=utcnow(),
+            )
+            self._corrections[stored.id] = stored
+            self._corrections_version += 1
+            return stored
+
+    def list_corrections(self, *, person_id: str | None = None) -> list[Correction]:
+        with self._lock:
+            self._check_open()
+            found = [c for c in self._corrections.values() if person_id in (None, c.person_id)]
+            return sorted(found, key=lambda c: (c.created_at, c.id))
+
+    def delete_correction(self, *, correction_id: str) -> Correction:
+        with self._lock:
+            gone = self._get(self._corrections, correction_id, correction_not_found)
+            del self._corrections[correction_id]
+            self._corrections_version += 1
+            return gone
+
+    def corrections_version(self) -> int:
+        with self._lock:
+            self._check_open()
+            return self._corrections_version
 
     # --- lifecycle ----------------------------------------------------------------------------------------
     def close(self) -> None:

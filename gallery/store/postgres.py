@@ -80,8 +80,16 @@ from psycopg.rows import TupleRow
 from psycopg_pool import ConnectionPool, PoolClosed, PoolTimeout
 
 from common.errors import BackendUnavailable
-from gallery.models import FaceSample
-from gallery.store._relational import FACE_COLUMNS, ChangeKind, RelationalStore, face_of, fingerprint_of
+from gallery.models import Correction, FaceSample
+from gallery.store._relational import (
+    CORRECTION_COLUMNS,
+    FACE_COLUMNS,
+    ChangeKind,
+    RelationalStore,
+    correction_of,
+    face_of,
+    fingerprint_of,
+)
 from gallery.store._sql import SCHEMA_VERSION, Dialect, Tx
 
 __all__ = [
@@ -144,6 +152,8 @@ _CHANGES_MIGRATIONS: tuple[tuple[str, ...], ...] = (
     ),
 )
 _HEAD = "SELECT COALESCE(max(seq), 0) FROM changes"
+# Changes after which a follower reads the corrections again (a deleted person takes its own along).
+_CORRECTION_KINDS = frozenset({"add_correction", "delete_correction", "delete_person"})
 # Where the highest pruned seq is recorded (meta table): a follower behind it must reload.
 _PRUNED_KEY = "changes_pruned_through"
 
@@ -217,6 +227,9 @@ class ChangeBatch:
     head: int
     fingerprint: str | None
     pruned_through: int = 0
+    #: Every correction as stored now, read when a change may have altered the set (a correction added
+    #: or deleted, a person deleted); None when none did. Corrections are few, so the whole set is read.
+    corrections: tuple[Correction, ...] | None = None
 
     @property
     def last_seq(self) -> int | None:
@@ -257,6 +270,8 @@ class PostgresStore(RelationalStore):
     """
 
     _dialect = POSTGRES
+    # Replicas learn of corrections from the change feed (ChangeBatch.corrections), not per search.
+    followed = True
 
     def __init__(
         self,
@@ -685,7 +700,14 @@ def _read_changes(tx: Tx, after: int, limit: int) -> ChangeBatch:
             face = face_of(row, POSTGRES)
             faces[face.id] = face
     pruned = tx.row("SELECT value FROM meta WHERE key = ?", (_PRUNED_KEY,))
+    corrections = None
+    if any(c.kind in _CORRECTION_KINDS for c in changes):
+        corrections = tuple(
+            correction_of(row, POSTGRES)
+            for row in tx.rows(f"SELECT {CORRECTION_COLUMNS} FROM corrections c ORDER BY c.created_at, c.id")
+        )
     return ChangeBatch(
+        corrections=corrections,
         changes=changes,
         faces=faces,
         names=names,
