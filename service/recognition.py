@@ -13,6 +13,13 @@ nearest distinct persons; each gets
 A face is **named** only when its nearest person's confidence reaches the operating point derived from
 the target false-accept rate (``ACTIVEFACE_TARGET_FAR``) and its distance is within the threshold;
 otherwise its identity is None while its candidates are still listed.
+
+**Corrections** ("that's not X", :meth:`gallery.service.Gallery.negative_links`): a person with a
+corrected face within ``correction_radius`` (cosine similarity, ``ACTIVEFACE_CORRECTION_RADIUS``) of the
+query is not a candidate for it: the operator said this face is not that person, so its likelihood
+ratio is 0 and the posterior renormalises over the other listed persons and "nobody". The radius is
+chosen (``bench/feedback.py``) so that the stranger's other photos stay within it while the corrected
+person's own photos rarely do.
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ import numpy as np
 
 from common.pose import Pose
 from gallery.models import Match
+from gallery.service import NegativeLinks
 from service.active import Identity, ViewScore
 from service.calibration import ConfidenceModel, FaceContext, load_model
 from service.config import Settings
@@ -60,6 +68,8 @@ DEFAULT_CANDIDATES = 3
 
 class Searchable(Protocol):
     def search_persons(self, *, embeddings: np.ndarray, k: int = 1) -> list[list[Match]]: ...
+
+    def negative_links(self) -> NegativeLinks: ...
 
     def faces_per_person(self) -> Mapping[str, int]: ...
 
@@ -156,9 +166,13 @@ class Recognizer:
         model: ConfidenceModel,
         target_far: float,
         synthetic_penalty: float = 0.0,
+        correction_radius: float = 1.0,
     ) -> None:
         if threshold <= 0:
             raise ValueError("threshold must be positive")
+        if not -1.0 <= correction_radius <= 1.0:
+            raise ValueError("correction_radius is a cosine similarity, in [-1, 1]")
+        self.correction_radius = correction_radius
         if synthetic_penalty < 0:
             raise ValueError("synthetic_penalty must be >= 0")
         self.synthetic_penalty = synthetic_penalty
@@ -180,7 +194,8 @@ class Recognizer:
         threshold: float | None = None,
     ) -> Recognizer:
         """The recognizer as the service configures it (confidence model, target FAR, synthetic-match
-        penalty); the evaluation builds its own through here too. ``threshold`` overrides the setting."""
+        penalty, correction radius); the evaluation builds its own through here too. ``threshold``
+        overrides the setting."""
         return cls(
             pipeline=pipeline,
             gallery=gallery,
@@ -188,6 +203,7 @@ class Recognizer:
             model=load_model(settings.confidence_model_path),
             target_far=settings.target_far,
             synthetic_penalty=settings.enrollment_view_penalty,
+            correction_radius=settings.correction_radius,
         )
 
     def score(
@@ -207,6 +223,7 @@ class Recognizer:
         cohort_vectors, cohort_persons = self.gallery.cohort_sample(COHORT_FACES)
         cohort_sims = np.asarray(embeddings, dtype=np.float64) @ cohort_vectors.T.astype(np.float64)
         owners = np.asarray(cohort_persons, dtype=object)
+        refused = self._corrected(embeddings)
         out = []
         for row, (matches, ctx) in enumerate(zip(rows, contexts, strict=True)):
             # A match on a synthetic sample (a rendered view, pose-augmented enrollment) is weaker
@@ -217,6 +234,7 @@ class Recognizer:
                 (
                     (m.person_id, m.name, m.distance + (self.synthetic_penalty if m.synthetic else 0.0))
                     for m in matches
+                    if m.person_id not in refused[row]
                 ),
                 key=lambda row: row[2],
             )
@@ -237,6 +255,14 @@ class Recognizer:
             )
             out.append(ViewScore.from_distances(scored, threshold=self.threshold, confidences=confidences))
         return out
+
+    def _corrected(self, embeddings: np.ndarray) -> list[frozenset[str]]:
+        """Per query row, the persons a correction within :attr:`correction_radius` says it is not."""
+        links = self.gallery.negative_links()
+        if len(links) == 0:
+            return [frozenset()] * len(embeddings)
+        sims = np.asarray(embeddings, dtype=np.float32) @ links.vectors.T
+        return [frozenset(links.person_ids[near].tolist()) for near in sims >= self.correction_radius]
 
     def person_prior(self) -> float:
         """The prior of one enrolled person against "nobody" in the gallery as it is now (what a
