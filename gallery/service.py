@@ -600,6 +600,10 @@ class Gallery:
             self._load_corrections()
         return correction
 
+    def name_of(self, person_id: str) -> str | None:
+        """The person's name as searches report it now (None: unknown or deleted); reads no backend."""
+        return self._names.get(person_id)
+
     def list_corrections(self, *, person_id: str | None = None) -> list[Correction]:
         """Every stored correction (or one person's), oldest first, read from the store."""
         self._check_open()

@@ -16,6 +16,7 @@ from service.api.middleware import BodyLimits, RequestGuard, RouteRule
 from service.api.openapi import build_openapi
 from service.api.readiness import Readiness
 from service.api.routes import (
+    corrections,
     health,
     metrics,
     next_move,
@@ -42,8 +43,9 @@ A robot POSTs the frame its camera sees; the service detects and recognizes the 
 gallery and answers **stay / left / right** (`/v1/next-move`) so its next real photo is more recognizable.
 
 * **Keys**: send `Authorization: Bearer <key>` or `X-API-Key: <key>` (the *Authorize* button). Roles:
-  `robot` (recognize, verify, synthesize, next-move, sessions) < `operator` (+ the gallery) < `admin`
-  (+ `/metrics`). With no keys configured on a loopback bind every route is open.
+  `robot` (recognize, verify, synthesize, next-move, sessions, correcting its own sessions) < `operator`
+  (+ the gallery, every correction) < `admin` (+ `/metrics`). With no keys configured on a loopback bind
+  every route is open.
 * **Images**: multipart field `image`, or JSON `{"image_base64": …}` with the other fields beside it.
 * **Errors**: one shape, `{"error": {"code", "message", "detail"}, "request_id"}`; each operation lists the
   codes it can answer.
@@ -55,6 +57,10 @@ _TAGS = [
     {"name": "active", "description": "Robot sessions: one frame in, where to move next out."},
     {"name": "synthesis", "description": "The face as the robot would see it after moving around the head."},
     {"name": "gallery", "description": "Enrolled persons and their face samples (operator role)."},
+    {
+        "name": "corrections",
+        "description": "That's not X: mark an answer as wrong, list and undo corrections.",
+    },
     {"name": "health", "description": "Liveness and readiness probes (no key)."},
     {"name": "observability", "description": "Prometheus metrics (admin role)."},
     {"name": "meta", "description": "Links to the console and these docs."},
@@ -197,7 +203,10 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
         json_bytes=settings.max_json_body_bytes,
         frame_bytes=settings.max_upload_bytes * 4 // 3 + 64 * 1024,
     )
-    keyed = [m.router for m in (persons, recognize, verify, synthesize, next_move, session_list, metrics)]
+    keyed = [
+        m.router
+        for m in (persons, recognize, verify, synthesize, next_move, session_list, corrections, metrics)
+    ]
     rules = [*RouteRule.of(health.router), *(rule for r in keyed for rule in RouteRule.of(r, keyed=True))]
     app.add_middleware(
         RequestGuard, rules=rules, security=app.state.security, metrics=app.state.metrics, limits=limits

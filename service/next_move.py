@@ -341,6 +341,10 @@ class NextMoveService:
             target_box=list(face.detection.box)
             if face is not None
             else (record.target_box if record else None),
+            frame_embeddings=[
+                *(record.frame_embeddings if record else []),
+                *([face.embedding.astype(float).tolist()] if face is not None else []),
+            ],
             last_decision=public_decision(decision.to_dict()),
             owner=record.owner if record else request.owner,
             seq=seq,

@@ -22,6 +22,8 @@ from fastapi.openapi.utils import get_openapi
 from common.errors import (
     BackendUnavailable,
     Conflict,
+    CorrectionExists,
+    CorrectionNotFound,
     DuplicateFace,
     EmbedderMismatch,
     FaceNotFound,
@@ -33,6 +35,7 @@ from common.errors import (
     ModelError,
     NoFace,
     NotFound,
+    NothingNamed,
     Overloaded,
     PayloadTooLarge,
     RateLimited,
@@ -111,6 +114,26 @@ ROUTE_ERRORS: Mapping[str, Errors] = {
     "active-list_sessions": (*_OPERATOR, RequestInvalid, *_STARTING, *_STORE),
     "active-get_session": (*_ROBOT, SessionNotFound, *_STARTING, *_STORE),
     "active-delete_session": (*_ROBOT, SessionNotFound, *_STARTING, *_STORE),
+    "corrections-correct_session_answer": (
+        *_ROBOT,
+        SessionNotFound,
+        NothingNamed,
+        IdentityNotFound,
+        CorrectionExists,
+        *_STARTING,
+        *_STORE,
+    ),
+    "corrections-correct_image_answer": (
+        *_OPERATOR,
+        *_FRAME,
+        IdentityNotFound,
+        NoFace,
+        CorrectionExists,
+        *_STARTING,
+        *_STORE,
+    ),
+    "corrections-list_corrections": (*_OPERATOR, RequestInvalid, *_STARTING, *_STORE),
+    "corrections-delete_correction": (*_OPERATOR, CorrectionNotFound, *_STARTING, *_STORE),
     "observability-metrics": _ADMIN,
 }
 
@@ -151,6 +174,12 @@ def _session_links(pointer: str) -> dict[str, Any]:
     }
 
 
+def _correction_links(pointer: str) -> dict[str, Any]:
+    return {
+        "DeleteCorrection": _link("corrections-delete_correction", "Undo it.", correction_id=pointer),
+    }
+
+
 #: operationId → (status, links): where the ids of an answer lead (OpenAPI links), so a client and the
 #: stateful fuzzer (tests/hardening/test_openapi_fuzz.py, .ci/run) follow create → read → delete.
 ROUTE_LINKS: Mapping[str, tuple[str, dict[str, Any]]] = {
@@ -170,6 +199,9 @@ ROUTE_LINKS: Mapping[str, tuple[str, dict[str, Any]]] = {
     "gallery-list_faces": ("200", _face_links("items/0/")),
     "active-next_move": ("200", _session_links("session_id")),
     "active-list_sessions": ("200", _session_links("items/0/session_id")),
+    "corrections-correct_session_answer": ("201", _correction_links("id")),
+    "corrections-correct_image_answer": ("201", _correction_links("id")),
+    "corrections-list_corrections": ("200", _correction_links("items/0/id")),
 }
 
 #: Errors no route answers: abstract parents, and start-up refusals (the process exits instead).

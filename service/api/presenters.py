@@ -15,10 +15,11 @@ from collections.abc import Mapping, Sequence
 import cv2
 
 from common.pose import Pose
-from gallery.models import FaceSample, Person
+from gallery.models import Correction, FaceSample, Person
 from service.active import Candidate, Identity, ViewScore
 from service.api.schemas import (
     CandidatePublic,
+    CorrectionPublic,
     FacePublic,
     FaceRefPublic,
     FacesPublic,
@@ -291,3 +292,16 @@ def faces_public(faces: Sequence[FaceSample]) -> FacesPublic:
 def persons_public(persons: Sequence[Person], *, total: int, offset: int, limit: int) -> PersonsPublic:
     """One page of persons: ``total`` counts them all."""
     return PersonsPublic(items=[person_public(p) for p in persons], total=total, offset=offset, limit=limit)
+
+
+def correction_public(correction: Correction, *, person_name: str | None) -> CorrectionPublic:
+    return CorrectionPublic(
+        id=correction.id,
+        person_id=correction.person_id,
+        person_name=person_name,
+        origin=correction.origin,
+        source=correction.source,
+        faces=len(correction.embeddings),
+        created_by=correction.created_by,
+        created_at=correction.created_at,
+    )

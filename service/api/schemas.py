@@ -74,6 +74,13 @@ class RecognizeFields(FrameFields):
     k: Candidates = DEFAULT_CANDIDATES
 
 
+class CorrectionFields(FrameFields):
+    """``POST /v1/corrections``: the image a wrong name was given to, and that name's person."""
+
+    person_id: Text = Field(min_length=1, description="The person the face was wrongly named as.")
+    face_index: Integer = Field(0, ge=0, description="Which face (largest first, as /v1/recognize lists).")
+
+
 class VerifyFields(FrameFields):
     person_id: Text | None = Field(
         None, min_length=1, description="Compare with this enrolled person's samples instead."
@@ -484,3 +491,23 @@ class VerifyResponse(BaseModel):
 class SessionsPublic(BaseModel):
     items: list[SessionPublic]
     total: int = Field(description="Live sessions in all (items holds at most `limit`).")
+
+
+class CorrectionPublic(BaseModel):
+    """A correction ("that's not X"): the face(s) it holds are never named as ``person_id`` again."""
+
+    id: str
+    person_id: str = Field(description="The person the face was wrongly named as.")
+    person_name: str | None = Field(description="That person's name now (null: being deleted).")
+    origin: Literal["session", "image"] = Field(
+        description="What was corrected: a session's answer, or an image posted again."
+    )
+    source: str = Field(description="The session id, or the image's SHA-256 (hex).")
+    faces: int = Field(description="Face embeddings linked: the session's real frames, or 1 for an image.")
+    created_by: str | None = Field(description="The API key id that made it (null: an open service).")
+    created_at: datetime
+
+
+class CorrectionsPublic(BaseModel):
+    items: list[CorrectionPublic]
+    total: int

@@ -29,6 +29,9 @@ class SessionRecord:
     # The target face of the previous frame, so the next frame can find the same person among several.
     target_embedding: list[float] | None = None
     target_box: list[float] | None = None
+    # The target face's embedding of every real frame so far: what a correction of the session's answer
+    # ("that's not X", service.corrections) links to the person (a record from before: none).
+    frame_embeddings: list[list[float]] = field(default_factory=list)
     last_decision: dict[str, Any] | None = None
     # The key id that started the session: only it may read, drive or delete it (None: a record
     # written before sessions had owners, or by an open service where every caller is the same).
