@@ -20,7 +20,7 @@ import gallery.store._relational as relational_module
 from common.errors import DuplicateFace
 from gallery.models import Pose, SyntheticView
 from gallery.store import GalleryStore, SqliteStore
-from gallery.store._sql import MIGRATIONS
+from gallery.store._sql import MIGRATIONS, SCHEMA_VERSION
 from gallery.store.sqlite import SQLITE
 from tests.factories import face_kwargs, image_bytes, unit_embedding
 from tests.gallery.conftest import Backend
@@ -126,7 +126,7 @@ def test_a_version_2_sqlite_gallery_with_duplicates_migrates(
     conn.close()
 
     with SqliteStore(path) as store:
-        assert store.pragmas()["schema_version"] == 3
+        assert store.pragmas()["schema_version"] == SCHEMA_VERSION
         _check_migrated(store, rng)
 
 
@@ -156,5 +156,5 @@ def test_a_version_2_postgres_gallery_with_duplicates_migrates(
         _insert_v2_rows(conn.execute, rng, "%s")
 
     with PostgresStore(url, schema=schema) as store:
-        assert store.server_settings()["schema_version"] == 3
+        assert store.server_settings()["schema_version"] == SCHEMA_VERSION
         _check_migrated(store, rng)

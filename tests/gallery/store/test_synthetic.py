@@ -148,7 +148,7 @@ def test_a_version_1_sqlite_gallery_migrates(tmp_path: Path, rng: np.random.Gene
     conn.close()
 
     with SqliteStore(path) as store:
-        assert store.pragmas()["schema_version"] == sqlite_module.SCHEMA_VERSION == 3
+        assert store.pragmas()["schema_version"] == sqlite_module.SCHEMA_VERSION == 4
         [old] = store.list_faces(person_id="p1")
         assert (old.synthetic, old.view_delta) == (False, None)
         store.add_synthetic_faces(source_face_id="f1", views=views(rng))

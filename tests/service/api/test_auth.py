@@ -34,6 +34,11 @@ ENDPOINTS: list[tuple[str, str, dict[str, object], str | None]] = [
     ("GET", "/v1/sessions", {}, "operator"),
     ("GET", "/v1/sessions/none", {}, "robot"),
     ("DELETE", "/v1/sessions/none", {}, "robot"),
+    # A robot corrects its own sessions' answers; images, the list and undoing are the operator's.
+    ("POST", "/v1/sessions/none/correction", {}, "robot"),
+    ("POST", "/v1/corrections", {"files": IMAGE, "data": {"person_id": "none"}}, "operator"),
+    ("GET", "/v1/corrections", {}, "operator"),
+    ("DELETE", "/v1/corrections/none", {}, "operator"),
     ("GET", "/v1/persons", {}, "operator"),
     ("POST", "/v1/persons", {"json": {"name": "x"}}, "operator"),
     ("GET", "/v1/persons/none", {}, "operator"),

@@ -141,6 +141,19 @@ def _record(client: TestClient) -> dict[str, dict[str, Any]]:
     )
     first = keep("active-next_move", client.post("/v1/next-move", files=_upload("person01143+0-45.jpg")), 200)
     keep("active-get_session", client.get(f"/v1/sessions/{first['session_id']}"), 200)
+    # Corrections last: they change what the gallery names.
+    named = client.post("/v1/next-move", files=_upload("person01146+0+0.jpg")).json()
+    keep(
+        "corrections-correct_session_answer",
+        client.post(f"/v1/sessions/{named['session_id']}/correction"),
+        201,
+    )
+    keep(
+        "corrections-correct_image_answer",
+        client.post("/v1/corrections", files=_upload("person01244+0-30.jpg"), data={"person_id": pid}),
+        201,
+    )
+    keep("corrections-list_corrections", client.get("/v1/corrections"), 200)
     return answers
 
 
