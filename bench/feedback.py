@@ -1,6 +1,7 @@
 """Corrections ("that's not X", issue 22): does a corrected wrong name come back for the same stranger?
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/feedback.py [--identities 1000] [--rounds 4]
+    OMP_NUM_THREADS=1 .venv/bin/python bench/feedback.py [--identities 1680] [--rounds 10] \
+        [--target-far 0.01,0.1,0.3]
 
 LFW people with two or more photos (a seeded sample of ``--identities``, at most 4 photos each, the
 subject being the face nearest the image centre, as LFW labels it) are split into two identity-disjoint
@@ -13,13 +14,18 @@ own :class:`service.recognition.Recognizer` (the open-set posterior at the defau
   the first such photo is corrected ("not X", one correction from one photo, stored through
   :meth:`Gallery.add_correction` as the API does).
 * Then, at each radius: the stranger's **other** photos are queried again: how many are named X again
-  (**came back**; the bar is 0 on the test half), how many get another wrong name instead; and X's own
-  photos that were named X before the correction and no longer are (**genuine refused**), over X's
-  photos that were named X. Before-correction rates are printed as the baseline.
+  (**came back**; the bar is 0 on the test half), how many get another wrong name instead, and how
+  many lie within the radius of the corrected photo (those can never be named X, at any operating
+  point); and X's own photos that were named X before the correction and no longer are (**genuine
+  refused**), over X's photos that were named X. Before-correction rates are printed as the baseline.
+* ``--target-far``: the operating points measured. At the default (0.01) the posterior names so few
+  strangers that look-alikes are rare; a looser one (0.1, 0.3) makes many more, whose corrections test
+  the same radius.
 
-Prints a markdown table per half and the radius chosen on "fit": the largest radius (the least
-collateral) at which no corrected name came back there. Face rows are cached in
-``out/cache/feedback-*.npz`` (about 3 minutes on one core for 1000 identities).
+Prints a markdown table per operating point and half, and the radius chosen on "fit": the largest
+radius (the least collateral) at which no corrected name came back there at any operating point. Face
+rows are cached in ``out/cache/feedback-*.npz`` (about 5 minutes on one core for 1680 identities, the
+scoring about a minute per operating point).
 """
 
 from __future__ import annotations
@@ -119,6 +125,7 @@ class Tally:
     """Counts at one radius, summed over rounds."""
 
     other_photos: int = 0
+    covered: int = 0
     came_back: int = 0
     other_wrong: int = 0
     genuine_named: int = 0
@@ -230,9 +237,10 @@ def run_round(
         margins.append((float(own.max()), float(x_sims.max())))
     for radius, tally in tallies.items():
         recognizer.correction_radius = radius
-        for s, (_, wrong) in corrections.items():
+        for s, (row, wrong) in corrections.items():
             after = named(recognizer, faces, others[s], person_of)
             tally.other_photos += len(after)
+            tally.covered += int((faces.embeddings[others[s]] @ faces.embeddings[row] >= radius).sum())
             tally.came_back += sum(a == wrong for a in after)
             tally.other_wrong += sum(a not in (None, wrong) for a in after)
         after_g = named(recognizer, faces, genuine_x, person_of)
@@ -250,56 +258,83 @@ def pct(part: int, whole: int) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--identities", type=int, default=1000)
-    parser.add_argument("--rounds", type=int, default=4)
+    parser.add_argument("--identities", type=int, default=1680)
+    parser.add_argument("--rounds", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--target-far",
+        default="0.01,0.1,0.3",
+        help="operating points (ACTIVEFACE_TARGET_FAR) to measure at; the default's look-alikes are few",
+    )
     parser.add_argument("--cache", type=Path, default=ROOT / "out" / "cache")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
-    settings = Settings(data_dir=ROOT / ".activeface", threads=1)
-    pipeline = build_pipeline(settings)
+    base_settings = Settings(data_dir=ROOT / ".activeface", threads=1)
+    pipeline = build_pipeline(base_settings)
     root = dataset_root() / "lfw_deepfunneled"
     faces = analyse(pipeline, root, sample(root, args.identities, args.seed), args.cache)
     print(f"{len(faces.identities)} photos of {len(set(faces.identities.tolist()))} LFW people found\n")
-    chosen: float | None = None
-    for part in ("fit", "test"):
-        people = np.array(sorted({p for p in faces.identities.tolist() if identity_part(p) == part}))
-        tallies = {r: Tally() for r in RADII}
-        base = Baseline()
-        rng = np.random.default_rng(args.seed)
-        margins: list[tuple[float, float]] = []
-        for _ in range(args.rounds):
-            margins += run_round(faces, people, settings, pipeline, rng, tallies, base)
-        print(f"### {part} half: {len(people)} people, {args.rounds} rounds of {len(people) // 2} enrolled\n")
+    clean_on_fit = set(RADII)
+    for far in (float(v) for v in args.target_far.split(",")):
+        settings = base_settings.model_copy(update={"target_far": far})
+        for part in ("fit", "test"):
+            people = np.array(sorted({p for p in faces.identities.tolist() if identity_part(p) == part}))
+            tallies = {r: Tally() for r in RADII}
+            base = Baseline()
+            rng = np.random.default_rng(args.seed)
+            margins: list[tuple[float, float]] = []
+            for _ in range(args.rounds):
+                margins += run_round(faces, people, settings, pipeline, rng, tallies, base)
+            report(part, far, len(people), args.rounds, base, tallies, margins)
+            if part == "fit":
+                clean_on_fit &= {r for r, t in tallies.items() if t.came_back == 0}
+    chosen = max(clean_on_fit) if clean_on_fit else None
+    print(
+        f"Chosen on fit: radius {chosen} (the largest at which no corrected name came back, at every "
+        f"operating point measured); ACTIVEFACE_CORRECTION_RADIUS default: {base_settings.correction_radius}"
+    )
+
+
+def report(
+    part: str,
+    far: float,
+    people: int,
+    rounds: int,
+    base: Baseline,
+    tallies: dict[float, Tally],
+    margins: list[tuple[float, float]],
+) -> None:
+    print(
+        f"### {part} half, target FAR {far:g}: {people} people, {rounds} rounds of {people // 2} enrolled\n"
+    )
+    print(
+        f"{base.stranger_photos} stranger photos of {base.strangers} strangers; look-alikes (a stranger "
+        f"named as an enrolled person, corrected once): {base.lookalikes}, with {base.other_photos} "
+        f"other photos. Before the correction those were named X {base.named_x_before} times "
+        f"({pct(base.named_x_before, base.other_photos)}), another wrong name "
+        f"{base.other_wrong_before} times.\n"
+    )
+    print(
+        "| radius | other photos within it | came back (same wrong name) | another wrong name "
+        "| genuine X refused |"
+    )
+    print("|---:|---:|---:|---:|---:|")
+    for radius, t in tallies.items():
         print(
-            f"{base.stranger_photos} stranger photos of {base.strangers} strangers; look-alikes (a stranger "
-            f"named as an enrolled person, corrected once): {base.lookalikes}, with {base.other_photos} "
-            f"other photos. Before the correction those were named X {base.named_x_before} times "
-            f"({pct(base.named_x_before, base.other_photos)}), another wrong name "
-            f"{base.other_wrong_before} times.\n"
+            f"| {radius:.2f} | {pct(t.covered, t.other_photos)} "
+            f"| {t.came_back} / {t.other_photos} ({pct(t.came_back, t.other_photos)}) "
+            f"| {t.other_wrong} ({pct(t.other_wrong, t.other_photos)}) "
+            f"| {t.genuine_refused} / {t.genuine_named} ({pct(t.genuine_refused, t.genuine_named)}) |"
         )
-        print("| radius | came back (same wrong name) | another wrong name | genuine X refused |")
-        print("|---:|---:|---:|---:|")
-        for radius, t in tallies.items():
-            print(
-                f"| {radius:.2f} | {t.came_back} / {t.other_photos} ({pct(t.came_back, t.other_photos)}) | "
-                f"{t.other_wrong} ({pct(t.other_wrong, t.other_photos)}) | "
-                f"{t.genuine_refused} / {t.genuine_named} ({pct(t.genuine_refused, t.genuine_named)}) |"
-            )
+    if margins:
         own = np.array([m[0] for m in margins])
         xs = np.array([m[1] for m in margins])
-        if len(margins):
-            print(
-                f"\nPer correction, cosine similarity to the corrected photo: the stranger's most similar "
-                f"other photo median {np.median(own):.3f} (5th percentile {np.percentile(own, 5):.3f}); X's "
-                f"most similar own photo median {np.median(xs):.3f} (95th percentile "
-                f"{np.percentile(xs, 95):.3f}).\n"
-            )
-        if part == "fit":
-            clean = [r for r, t in tallies.items() if t.came_back == 0]
-            chosen = max(clean) if clean else None
-            print(f"Chosen on fit: radius {chosen} (the largest with nothing coming back).\n")
-    print(f"ACTIVEFACE_CORRECTION_RADIUS default: {settings.correction_radius}; chosen here: {chosen}")
+        print(
+            f"\nPer correction, cosine similarity to the corrected photo: the stranger's most similar "
+            f"other photo median {np.median(own):.3f} (5th percentile {np.percentile(own, 5):.3f}); X's "
+            f"most similar own photo median {np.median(xs):.3f} (95th percentile "
+            f"{np.percentile(xs, 95):.3f}).\n"
+        )
 
 
 if __name__ == "__main__":
