@@ -94,7 +94,9 @@ $("#key-form").addEventListener("submit", (event) => {
 });
 
 // ---- pages ----------------------------------------------------------------------------------------------
-const pages = { persons: loadPersons, recognize: () => {}, sessions: startLive, evaluation: loadPlots };
+const pages = {
+  persons: loadPersons, recognize: () => {}, sessions: startLive, corrections: loadCorrections, evaluation: loadPlots,
+};
 
 function route() {
   const name = (window.location.hash || "#persons").slice(1);
@@ -363,8 +365,22 @@ $("#recognize-file").addEventListener("change", (event) => guarded(async () => {
     el("td", {}, pct(face.frc)),
     el("td", {}, pct(face.confidence)),
     el("td", {}, candidatesText(face)),
-    el("td", {}, `${face.pose.yaw.toFixed(0)}°`))));
+    el("td", {}, `${face.pose.yaw.toFixed(0)}°`),
+    el("td", {}, face.identity
+      ? el("button", { type: "button", class: "danger not-this", onclick: () => correctFace(file, i, face.identity) },
+        `Not ${face.identity.name}`)
+      : ""))));
 }));
+
+// "That's not X" on a recognize answer: the same image goes back with the person it was named as.
+function correctFace(file, index, identity) {
+  return guarded(async () => {
+    await api("POST", "v1/corrections", {
+      form: imageForm(file, file.name, { person_id: identity.person_id, face_index: index }),
+    });
+    say(`Corrected: face ${index + 1} is not ${identity.name}; it will not be named so again.`, "ok");
+  });
+}
 
 // ---- sessions -------------------------------------------------------------------------------------------
 let sessionId = null;
@@ -465,11 +481,23 @@ async function refreshLive() {
       el("td", {}, decisionCell(s.last_decision, "frc")),
       el("td", {}, s.done ? "yes" : "no"),
       el("td", {}, `${s.expires_in_s.toFixed(0)} s`),
-      el("td", {}, el("button", { type: "button", class: "secondary", onclick: () => watch(s.session_id) }, "Watch")))));
+      el("td", {}, el("button", { type: "button", class: "secondary", onclick: () => watch(s.session_id) }, "Watch")),
+      el("td", {}, s.last_decision && s.last_decision.identity
+        ? el("button", { type: "button", class: "danger not-this", onclick: () => correctSession(s) },
+          `Not ${s.last_decision.identity.name}`)
+        : ""))));
   } catch (error) {
     $("#live-count").textContent = error.message;
   }
 }
+// "That's not X" on a session's answer: its real frames are linked to the person it named.
+function correctSession(s) {
+  return guarded(async () => {
+    await api("POST", `v1/sessions/${encodeURIComponent(s.session_id)}/correction`);
+    say(`Corrected: session ${s.session_id.slice(0, 8)}… did not see ${s.last_decision.identity.name}.`, "ok");
+  });
+}
+
 function startLive() {
   stopLive();
   refreshLive();
@@ -478,6 +506,29 @@ function startLive() {
 function stopLive() {
   if (liveTimer) clearInterval(liveTimer);
   liveTimer = null;
+}
+
+// ---- corrections ----------------------------------------------------------------------------------------
+async function loadCorrections() {
+  await guarded(async () => {
+    const page = await api("GET", "v1/corrections?limit=500");
+    $("#correction-count").textContent = `${page.items.length} shown of ${page.total}`;
+    $("#corrections-table tbody").replaceChildren(...page.items.map((c) => el("tr", {},
+      el("td", { class: "identity" }, c.person_name || c.person_id),
+      el("td", {}, c.origin === "session" ? `session ${c.source.slice(0, 8)}…` : `image ${c.source.slice(0, 8)}…`),
+      el("td", {}, c.faces),
+      el("td", {}, c.created_by || "–"),
+      el("td", {}, new Date(c.created_at).toLocaleString()),
+      el("td", {}, el("button", { type: "button", class: "secondary undo", onclick: () => undoCorrection(c) }, "Undo")))));
+  }, false);
+}
+
+function undoCorrection(c) {
+  return guarded(async () => {
+    await api("DELETE", `v1/corrections/${encodeURIComponent(c.id)}`);
+    say(`Undone: ${c.person_name || c.person_id} may be named for that face again.`, "ok");
+    await loadCorrections();
+  });
 }
 
 // ---- evaluation -----------------------------------------------------------------------------------------
