@@ -22,8 +22,9 @@ own :class:`service.recognition.Recognizer` (the open-set posterior at the defau
   strangers that look-alikes are rare; a looser one (0.1, 0.3) makes many more, whose corrections test
   the same radius.
 
-Prints a markdown table per operating point and half, and the radius chosen on "fit": the largest
-radius (the least collateral) at which no corrected name came back there at any operating point. Face
+Prints a markdown table per operating point and half, and the radius chosen on "fit": the smallest
+radius (the most of the stranger's photos covered) whose genuine refusals there, pooled over the
+operating points, stay within :data:`GENUINE_BUDGET` (a correction must not cost X his own name). Face
 rows are cached in ``out/cache/feedback-*.npz`` (about 5 minutes on one core for 1680 identities, the
 scoring about a minute per operating point).
 """
@@ -56,6 +57,8 @@ from service.vision.pipeline import VisionPipeline
 ROOT = Path(__file__).resolve().parents[1]
 RADII = (0.30, 0.35, 0.40, 0.45, 0.50, 0.55, 0.60, 0.65, 0.70)
 _PHOTOS_PER_PERSON = 4
+#: The share of the corrected person's own photos (named X before) that a correction may refuse.
+GENUINE_BUDGET = 0.01
 
 
 @dataclass(frozen=True, slots=True)
@@ -274,7 +277,7 @@ def main() -> None:
     root = dataset_root() / "lfw_deepfunneled"
     faces = analyse(pipeline, root, sample(root, args.identities, args.seed), args.cache)
     print(f"{len(faces.identities)} photos of {len(set(faces.identities.tolist()))} LFW people found\n")
-    clean_on_fit = set(RADII)
+    refused_on_fit = {r: [0, 0] for r in RADII}  # radius -> [refused, named] over operating points
     for far in (float(v) for v in args.target_far.split(",")):
         settings = base_settings.model_copy(update={"target_far": far})
         for part in ("fit", "test"):
@@ -287,11 +290,16 @@ def main() -> None:
                 margins += run_round(faces, people, settings, pipeline, rng, tallies, base)
             report(part, far, len(people), args.rounds, base, tallies, margins)
             if part == "fit":
-                clean_on_fit &= {r for r, t in tallies.items() if t.came_back == 0}
-    chosen = max(clean_on_fit) if clean_on_fit else None
+                for r, t in tallies.items():
+                    refused_on_fit[r][0] += t.genuine_refused
+                    refused_on_fit[r][1] += t.genuine_named
+    within = [r for r, (refused, of) in refused_on_fit.items() if refused <= GENUINE_BUDGET * max(of, 1)]
+    chosen = min(within) if within else None
+    pooled = ", ".join(f"{r:.2f}: {pct(a, b)}" for r, (a, b) in refused_on_fit.items())
+    print(f"Genuine X refused on fit, pooled over the operating points: {pooled}.\n")
     print(
-        f"Chosen on fit: radius {chosen} (the largest at which no corrected name came back, at every "
-        f"operating point measured); ACTIVEFACE_CORRECTION_RADIUS default: {base_settings.correction_radius}"
+        f"Chosen on fit: radius {chosen} (the smallest whose genuine refusals are within "
+        f"{GENUINE_BUDGET:.0%}); ACTIVEFACE_CORRECTION_RADIUS default: {base_settings.correction_radius}"
     )
 
 
