@@ -102,9 +102,11 @@ class Settings(BaseSettings):
     # stop="settled": give up as "unknown" once the best person's likelihood ratio against "someone else" is
     # below this (0.02: 50 to 1 against; the move-cost knob). A ratio, not a posterior: see PolicyConfig.
     unknown_below: float = Field(0.02, ge=0.0, le=1.0)
-    # Corrections (issue 22, "that's not X"): a face whose cosine similarity to a corrected face of X is
-    # at least this is never named X (X leaves its candidates; the posterior renormalises over the others
-    # and nobody). RADIUS_PLACEHOLDER
+    # Corrections (issue 22, "that's not X"): a face whose cosine similarity to a corrected face of X is at
+    # least this is never named X (X leaves its candidates; the posterior renormalises over the others and
+    # nobody). 0.5, chosen by bench/feedback.py on LFW's "fit" half: the smallest radius whose refusals of
+    # X's own photos stay within 1 %; on the other half no corrected name came back at the default FAR
+    # (docs/results/feedback.md). Lower covers more of the stranger's photos and refuses more of X's.
     correction_radius: float = Field(0.5, ge=-1.0, le=1.0)
 
     # Active policy defaults (overridable per session).

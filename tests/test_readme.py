@@ -80,6 +80,7 @@ TRIGGERS: dict[str, Callable[[TestClient], httpx.Response]] = {
     "identity_not_found": lambda c: c.get("/v1/persons/nobody"),
     "face_not_found": lambda c: c.delete(f"/v1/persons/{_person(c)}/faces/none"),
     "session_expired": lambda c: c.get("/v1/sessions/none"),
+    "correction_not_found": lambda c: c.delete("/v1/corrections/none"),
     "method_not_allowed": lambda c: c.put("/v1/recognize"),
     "duplicate_face": lambda c: (
         lambda pid: (
