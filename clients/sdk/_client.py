@@ -30,6 +30,7 @@ from clients.sdk._config import DEFAULT_TIMEOUT, RetryPolicy
 from clients.sdk._exceptions import APIError, TransportError, error_class_for_status
 from clients.sdk._models import ImageInput, image_upload
 from clients.sdk._schemas import (
+    CorrectionPublic,
     ErrorResponse,
     FacePublic,
     FacesPublic,
@@ -326,6 +327,12 @@ class _Endpoints:
     def delete_session(session_id: str) -> _Call[None]:
         path = f"/v1/sessions/{_segment(session_id, 'session_id')}"
         return _Call("DELETE", path, _no_content, retry=True, ok=frozenset({204}))
+
+    @staticmethod
+    def correct_session(session_id: str) -> _Call[CorrectionPublic]:
+        # Not replayed: a replay after a lost answer would only be told the correction exists (409).
+        path = f"/v1/sessions/{_segment(session_id, 'session_id')}/correction"
+        return _Call("POST", path, _model(CorrectionPublic), retry=False, ok=frozenset({201}))
 
 
 def _checked_url(base_url: str) -> str:
@@ -763,6 +770,11 @@ class ActiveFaceClient(_BaseClient):
         """``DELETE /v1/sessions/{id}``."""
         self._send(_Endpoints.delete_session(session_id))
 
+    def correct_session(self, session_id: str) -> CorrectionPublic:
+        """``POST /v1/sessions/{id}/correction``: "that's not X", the person this session's answer named
+        is wrong; raises :class:`Conflict` (``nothing_named``, ``correction_exists``), :class:`NotFound`."""
+        return self._send(_Endpoints.correct_session(session_id))
+
 
 class AsyncActiveFaceClient(_BaseClient):
     """Asynchronous twin of :class:`ActiveFaceClient` (same methods, awaited).
@@ -946,3 +958,6 @@ class AsyncActiveFaceClient(_BaseClient):
 
     async def delete_session(self, session_id: str) -> None:
         await self._send(_Endpoints.delete_session(session_id))
+
+    async def correct_session(self, session_id: str) -> CorrectionPublic:
+        return await self._send(_Endpoints.correct_session(session_id))

@@ -14,6 +14,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 __all__ = [
     "CandidatePublic",
+    "CorrectionPublic",
+    "CorrectionsPublic",
     "ErrorBody",
     "ErrorResponse",
     "FacePublic",
@@ -79,6 +81,26 @@ class CandidatePublic(_Model):
     distance: float = Field(description="L2 distance to this person's nearest enrolled sample.")
     frc: float = Field(description="The paper's 1 - distance / threshold, clamped to [0, 1].")
     confidence: float = Field(description="Calibrated probability that this person is the face's identity.")
+
+
+class CorrectionPublic(_Model):
+    """A correction ("that's not X"): the face(s) it holds are never named as ``person_id`` again."""
+
+    id: str
+    person_id: str = Field(description="The person the face was wrongly named as.")
+    person_name: str | None = Field(description="That person's name now (null: being deleted).")
+    origin: Literal["session", "image"] = Field(
+        description="What was corrected: a session's answer, or an image posted again."
+    )
+    source: str = Field(description="The session id, or the image's SHA-256 (hex).")
+    faces: int = Field(description="Face embeddings linked: the session's real frames, or 1 for an image.")
+    created_by: str | None = Field(description="The API key id that made it (null: an open service).")
+    created_at: datetime
+
+
+class CorrectionsPublic(_Model):
+    items: list[CorrectionPublic]
+    total: int
 
 
 class ErrorBody(_Model):
@@ -340,6 +362,8 @@ class ViewFRCPublic(_Model):
 
 
 CandidatePublic.model_rebuild()
+CorrectionPublic.model_rebuild()
+CorrectionsPublic.model_rebuild()
 ErrorBody.model_rebuild()
 ErrorResponse.model_rebuild()
 FacePublic.model_rebuild()

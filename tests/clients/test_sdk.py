@@ -171,6 +171,21 @@ def test_synthesize_next_move_and_sessions(sdk: ActiveFaceClient) -> None:
         sdk.next_move(FRONT, policy="no-such-policy")
 
 
+def test_correct_a_session(sdk: ActiveFaceClient) -> None:
+    person = sdk.create_person("person01")
+    sdk.add_face(person.id, FRONT)
+    answer = sdk.next_move(FRONT_2)
+    assert answer.identity is not None and answer.identity.person_id == person.id
+    made = sdk.correct_session(answer.session_id)
+    assert (made.person_id, made.person_name, made.origin, made.source) == (
+        person.id, "person01", "session", answer.session_id,
+    )  # fmt: skip
+    with pytest.raises(Conflict) as caught:
+        sdk.correct_session(answer.session_id)
+    assert caught.value.code == "correction_exists"
+    assert sdk.next_move(FRONT_2).identity is None
+
+
 def test_verify_against_an_image_or_a_person(sdk: ActiveFaceClient) -> None:
     same = sdk.verify(FRONT, image2=FRONT_2)
     assert same.same_person and same.reference.kind == "image" and 0 < same.frc <= 1

@@ -77,6 +77,10 @@ async def test_synthesize_next_move_sessions(sdk: AsyncActiveFaceClient) -> None
     await sdk.delete_session(answer.session_id)
     with pytest.raises(NotFound):
         await sdk.delete_session(answer.session_id)
+    named = await sdk.next_move(FRONT)
+    assert named.identity is not None
+    made = await sdk.correct_session(named.session_id)
+    assert (made.person_id, made.origin) == (person.id, "session")
 
 
 async def test_closed_client_refuses() -> None:
