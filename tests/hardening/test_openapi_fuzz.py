@@ -67,6 +67,8 @@ def _operations() -> list[tuple[str, str]]:
 OPERATIONS = _operations()
 #: Operations without parameters or body: hypothesis can only generate one distinct request.
 NO_INPUT = {("GET", "/"), ("GET", "/healthz"), ("GET", "/readyz"), ("GET", "/metrics")}
+#: POSTs whose only input is their path (no body, no query): no hostile body value can be generated.
+NO_BODY = {("POST", "/v1/sessions/{session_id}/correction")}
 
 
 @pytest.fixture
@@ -132,7 +134,9 @@ def test_operation_conforms_to_its_schema(
     hostile: list[int] = []
     check()
     assert len(statuses) >= (1 if (method, path) in NO_INPUT else MIN_CASES)
-    if method in ("POST", "PATCH") or (path == "/v1/persons" and method == "GET"):
+    if (method in ("POST", "PATCH") and (method, path) not in NO_BODY) or (
+        path == "/v1/persons" and method == "GET"
+    ):
         assert hostile, "no hostile value was generated for an operation with a body or query"
 
 
