@@ -25,8 +25,8 @@ own :class:`service.recognition.Recognizer` (the open-set posterior at the defau
 Prints a markdown table per operating point and half, and the radius chosen on "fit": the smallest
 radius (the most of the stranger's photos covered) whose genuine refusals there, pooled over the
 operating points, stay within :data:`GENUINE_BUDGET` (a correction must not cost X his own name). Face
-rows are cached in ``out/cache/feedback-*.npz`` (about 5 minutes on one core for 1680 identities, the
-scoring about a minute per operating point).
+rows are cached in ``out/cache/feedback-*.npz`` (about 5 minutes on one core for 1680 identities; the
+scoring takes under 2 minutes per operating point).
 """
 
 from __future__ import annotations

@@ -198,7 +198,18 @@ ROUTE_LINKS: Mapping[str, tuple[str, dict[str, Any]]] = {
     ),
     "gallery-list_faces": ("200", _face_links("items/0/")),
     "active-next_move": ("200", _session_links("session_id")),
-    "active-list_sessions": ("200", _session_links("items/0/session_id")),
+    # From the list, where the console corrects a live session (a robot has the id of its own answer).
+    "active-list_sessions": (
+        "200",
+        {
+            **_session_links("items/0/session_id"),
+            "CorrectSession": _link(
+                "corrections-correct_session_answer",
+                "That's not X: the person its answer named is wrong.",
+                session_id="items/0/session_id",
+            ),
+        },
+    ),
     "corrections-correct_session_answer": ("201", _correction_links("id")),
     "corrections-correct_image_answer": ("201", _correction_links("id")),
     "corrections-list_corrections": ("200", _correction_links("items/0/id")),

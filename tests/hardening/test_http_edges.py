@@ -242,7 +242,7 @@ def test_a_repeated_field_is_422_on_every_frame_route(app: FastAPI, api: TestCli
         for path, item in document["paths"].items()
         if "multipart/form-data" in item.get("post", {}).get("requestBody", {}).get("content", {})
     }
-    assert len(forms) == 5
+    assert len(forms) == 6
     image = ("f.jpg", FACE, "image/jpeg")
     for path, form in forms.items():
         scalars = [

@@ -162,7 +162,7 @@ def test_every_operation_with_an_id_is_the_target_of_a_link(app: FastAPI) -> Non
         if "{" in path
         for operation in item.values()
     }
-    assert len(with_ids) == 9
+    assert len(with_ids) == 11
     assert with_ids <= _link_targets(document)
 
 
