@@ -100,7 +100,7 @@ def test_a_version_3_sqlite_gallery_migrates(tmp_path: Path, rng: np.random.Gene
     conn.close()
 
     with SqliteStore(path) as store:
-        assert store.pragmas()["schema_version"] == SCHEMA_VERSION == 4
+        assert store.pragmas()["schema_version"] == SCHEMA_VERSION == 5
         _check_migrated(store, rng)
 
 
