@@ -6,7 +6,8 @@
     activeface reembed
     activeface augment [--progress-every 50]                           offline: add synthetic samples
     activeface eval [--dataset pointing04] [--protocol a] [--out out/eval]
-    activeface enroll DIR [--new] [--progress-every 10] [--json]         DIR/<person>/<images>
+    activeface import DIR [--new] [--concurrency N] [--report FILE] [--json]   DIR/<person>/<photos>
+                                                        (``enroll`` is the same command's older name)
     activeface recognize IMAGE [--json]
     activeface persons [--json]
     activeface loadtest [--robots 2] (--duration S | --requests M) [--images DIR|GLOB]
@@ -24,7 +25,6 @@ import logging
 import os
 import sys
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -33,7 +33,7 @@ from service.config import get_settings
 if TYPE_CHECKING:
     import httpx
 
-    from clients.sdk import ActiveFaceClient, PersonPublic
+    from clients.sdk import ActiveFaceClient
 
 __all__ = ["main"]
 
@@ -187,119 +187,57 @@ def _table(rows: Sequence[Sequence[object]], header: Sequence[str]) -> str:
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in cells)
 
 
-@dataclass(slots=True)
-class _PersonResult:
-    name: str
-    person_id: str
-    reused: bool
-    enrolled: int = 0
-    duplicates: int = 0  # images this person already had (409 duplicate_face): nothing to do
-    rejected: list[tuple[str, str, str]] = field(default_factory=list)  # image, code, message
+def _cmd_import(args: argparse.Namespace) -> int:
+    source = Path(args.source)
+    if source.is_dir():
+        return _import_folder(args, source)
+    prog = f"activeface {args.command}"
+    if source.is_file():
+        print(f"{prog}: {source} is a file; a gallery archive import is not available yet", file=sys.stderr)
+    else:
+        print(f"{prog}: {source} is neither a folder nor a file", file=sys.stderr)
+    return 2
 
 
-def _person_folders(root: Path) -> list[tuple[str, list[Path]]]:
-    from clients.loadtest import IMAGE_SUFFIXES
+def _import_folder(args: argparse.Namespace, root: Path) -> int:
+    from clients.folder_import import import_folder, person_folders
+    from clients.progress import ProgressBar
 
-    folders = []
-    for folder in sorted(p for p in root.iterdir() if p.is_dir()):
-        images = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
-        if images:
-            folders.append((folder.name, images))
-        else:
-            logging.getLogger(__name__).warning("skipping %s: no images", folder)
-    return folders
-
-
-def _cmd_enroll(args: argparse.Namespace) -> int:
-    from clients.sdk import APIError, Conflict, InvalidInput, ServerError, TransportError
-
-    root = Path(args.folder)
-    if not root.is_dir():
-        print(f"activeface enroll: {root} is not a directory", file=sys.stderr)
-        return 2
-    folders = _person_folders(root)
+    prog = f"activeface {args.command}"
+    folders = person_folders(root)
     if not folders:
-        print(f"activeface enroll: no <person>/<images> folders under {root}", file=sys.stderr)
+        print(f"{prog}: no <person>/<photos> folders under {root}", file=sys.stderr)
         return 2
-    total = sum(len(images) for _, images in folders)
-    results: list[_PersonResult] = []
-    done = 0
-    aborted: str | None = None
+    bar = ProgressBar(
+        total=sum(len(photos) for _, photos in folders), unit="photos", every=args.progress_every
+    )
     with _client(args) as client:
-        try:
-            existing: dict[str, PersonPublic] = {}
-            if not args.new:
-                # Oldest first, so with duplicate names the first-enrolled person is the one reused.
-                for person in client.iter_persons():
-                    existing.setdefault(person.name, person)
-            for name, images in folders:
-                found = existing.get(name)
-                if found is not None:
-                    print(
-                        f"{name}: adding to the existing person {found.id} ({found.face_count} faces); "
-                        "--new creates another person of the same name",
-                        file=sys.stderr,
-                    )
-                person = found or client.create_person(name)
-                result = _PersonResult(name=name, person_id=person.id, reused=found is not None)
-                results.append(result)
-                for image in images:
-                    try:
-                        client.add_face(result.person_id, image)
-                        result.enrolled += 1
-                    except Conflict as exc:
-                        if exc.code != "duplicate_face":
-                            raise
-                        result.duplicates += 1  # already enrolled (a re-run): not an error
-                    except (InvalidInput, ServerError) as exc:
-                        # Refusals of this image (no_face, too_many_faces, invalid_image, ...) and a crash on
-                        # it (500) are the report, not a reason to stop. A 503, a 401/403 or losing the
-                        # service would hit every image alike: those abort the run below.
-                        if exc.status == 503:
-                            raise
-                        result.rejected.append((str(image.relative_to(root)), exc.code, exc.message))
-                    done += 1
-                    if done % args.progress_every == 0 or done == total:
-                        rejected = sum(len(r.rejected) for r in results)
-                        print(
-                            f"[{done}/{total}] enrolled {done - rejected}, rejected {rejected}",
-                            file=sys.stderr,
-                        )
-        except (TransportError, APIError) as exc:
-            aborted = str(exc)
-    rejected_rows = [(img, code, msg) for r in results for img, code, msg in r.rejected]
+        report = import_folder(
+            client, root, new=args.new, concurrency=args.concurrency, progress=bar, folders=folders
+        )
+    bar.close()
+    summary = report.as_dict()
+    if args.report:
+        Path(args.report).write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     if args.json:
-        summary = {
-            "images": total,
-            "processed": done,
-            "enrolled": sum(r.enrolled for r in results),
-            "persons": [
-                {
-                    "name": r.name,
-                    "id": r.person_id,
-                    "reused": r.reused,
-                    "enrolled": r.enrolled,
-                    "already_enrolled": r.duplicates,
-                    "rejected": len(r.rejected),
-                }
-                for r in results
-            ],
-            "rejected": [{"image": img, "code": code, "message": msg} for img, code, msg in rejected_rows],
-            "aborted": aborted,
-        }
         print(json.dumps(summary, indent=2))
     else:
-        person_rows = [
-            (r.name, r.person_id, "reused" if r.reused else "new", r.enrolled, r.duplicates, len(r.rejected))
-            for r in results
-        ]
-        print(_table(person_rows, ("person", "id", "status", "enrolled", "already enrolled", "rejected")))
-        if rejected_rows:
-            print(f"\nrejected {len(rejected_rows)} of {done} images:")
-            print(_table(rejected_rows, ("image", "code", "message")))
-    if aborted:
-        print(f"activeface enroll: aborted after {done}/{total} images: {aborted}", file=sys.stderr)
-    return 1 if aborted or rejected_rows else 0
+        rows = [(p.name, p.person_id, p.status, p.imported, p.skipped, p.refused) for p in report.persons]
+        print(_table(rows, ("person", "id", "status", "imported", "skipped", "refused")))
+        print(
+            f"\n{report.photos} photos: imported {report.imported}, "
+            f"skipped {report.skipped} (already there), refused {len(report.refused)}; "
+            f"{summary['persons_created']} persons created, "
+            f"{summary['persons_found']} found; {report.seconds:.1f} s"
+        )
+        if report.refused:
+            reasons = ", ".join(f"{code} {n}" for code, n in report.refused_by_reason().items())
+            print(f"refused by reason: {reasons}")
+            refused = [(r.photo, r.code, r.message) for r in report.refused]
+            print(_table(refused, ("photo", "code", "message")))
+    if report.aborted:
+        print(f"{prog}: stopped after {bar.done}/{report.photos} photos: {report.aborted}", file=sys.stderr)
+    return 1 if report.aborted or report.refused else 0
 
 
 def _cmd_recognize(args: argparse.Namespace) -> int:
@@ -398,18 +336,32 @@ def _positive_float(text: str) -> float:
 def _add_sdk_commands(sub: Any) -> None:
     from clients.loadtest import DEFAULT_IMAGES, MAX_ROBOTS, SCENARIOS
 
-    enroll = sub.add_parser("enroll", help="enroll a folder of DIR/<person>/<images> through the API")
-    enroll.add_argument("folder", help="DIR/<person>/<images>; one person per folder, named after it")
-    enroll.add_argument(
+    importer = sub.add_parser(
+        "import",
+        aliases=["enroll"],
+        help="enrol a folder DIR/<person>/<photos> through the API (resumable)",
+        description="DIR: one sub-folder per person (named after it), each photo enrolled as a sample. "
+        "A re-run skips the persons and photos already there; refused photos are listed with the reason.",
+    )
+    importer.add_argument("source", metavar="DIR", help="DIR/<person>/<photos>")
+    importer.add_argument(
         "--new",
         action="store_true",
         help="always create a new person (default: add to the oldest existing person of the folder's name)",
     )
-    enroll.add_argument(
-        "--progress-every", type=_positive_int, default=10, metavar="N", help="progress line every N"
+    importer.add_argument(
+        "--concurrency", type=_positive_int, default=1, metavar="N", help="persons imported at once"
     )
-    _sdk_arguments(enroll)
-    enroll.set_defaults(func=_cmd_enroll)
+    importer.add_argument("--report", metavar="FILE", help="also write the summary as JSON to FILE")
+    importer.add_argument(
+        "--progress-every",
+        type=_positive_int,
+        default=50,
+        metavar="N",
+        help="when stderr is not a terminal: a progress line every N photos",
+    )
+    _sdk_arguments(importer)
+    importer.set_defaults(func=_cmd_import)
 
     recognize = sub.add_parser("recognize", help="recognize the faces in one image")
     recognize.add_argument("image")

@@ -84,7 +84,7 @@ class _Call(Generic[T]):
     decode: Callable[[httpx.Response], T]
     retry: bool  # may be replayed (on 429/503/connection failures)
     ok: frozenset[int] = frozenset({200})
-    params: Mapping[str, int] | None = None
+    params: Mapping[str, int | str] | None = None
     json: dict[str, Any] | None = None
     files: _Files | None = None
     data: dict[str, str] | None = None
@@ -153,10 +153,11 @@ class _Endpoints:
         )
 
     @staticmethod
-    def list_persons(offset: int, limit: int) -> _Call[PersonsPublic]:
-        return _Call(
-            "GET", "/v1/persons", _model(PersonsPublic), retry=True, params={"offset": offset, "limit": limit}
-        )
+    def list_persons(offset: int, limit: int, name: str | None) -> _Call[PersonsPublic]:
+        params: dict[str, int | str] = {"offset": offset, "limit": limit}
+        if name is not None:
+            params["name"] = name
+        return _Call("GET", "/v1/persons", _model(PersonsPublic), retry=True, params=params)
 
     @staticmethod
     def get_person(person_id: str) -> _Call[PersonPublic]:
@@ -630,9 +631,9 @@ class ActiveFaceClient(_BaseClient):
         """``POST /v1/persons`` (never retried: a replay would create a second person)."""
         return self._send(_Endpoints.create_person(name, metadata))
 
-    def list_persons(self, *, offset: int = 0, limit: int = 50) -> PersonsPublic:
-        """``GET /v1/persons``: one page, oldest first."""
-        return self._send(_Endpoints.list_persons(offset, limit))
+    def list_persons(self, *, offset: int = 0, limit: int = 50, name: str | None = None) -> PersonsPublic:
+        """``GET /v1/persons``: one page, oldest first; ``name`` keeps the names containing it (any case)."""
+        return self._send(_Endpoints.list_persons(offset, limit, name))
 
     def iter_persons(self, *, page_size: int = 100) -> Iterator[PersonPublic]:
         """Every person, fetching pages of ``page_size`` as needed."""
@@ -848,8 +849,10 @@ class AsyncActiveFaceClient(_BaseClient):
     async def create_person(self, name: str, *, metadata: Mapping[str, Any] | None = None) -> PersonPublic:
         return await self._send(_Endpoints.create_person(name, metadata))
 
-    async def list_persons(self, *, offset: int = 0, limit: int = 50) -> PersonsPublic:
-        return await self._send(_Endpoints.list_persons(offset, limit))
+    async def list_persons(
+        self, *, offset: int = 0, limit: int = 50, name: str | None = None
+    ) -> PersonsPublic:
+        return await self._send(_Endpoints.list_persons(offset, limit, name))
 
     async def iter_persons(self, *, page_size: int = 100) -> AsyncIterator[PersonPublic]:
         offset: int | None = 0

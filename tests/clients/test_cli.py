@@ -1,4 +1,4 @@
-"""``activeface`` SDK commands (enroll, recognize, persons, loadtest guard) against the app in-process."""
+"""``activeface`` SDK commands (import DIR, recognize, persons, loadtest guard) against the app in-process."""
 
 from __future__ import annotations
 
@@ -32,31 +32,47 @@ def enroll_dir(tmp_path: Path) -> Path:
     return root
 
 
-def test_enroll_reports_rejections_then_reuses(
-    client: TestClient, enroll_dir: Path, capsys: pytest.CaptureFixture[str]
+def test_import_folder_reports_refusals_then_skips_what_is_there(
+    client: TestClient, enroll_dir: Path, capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:
-    code = main(["enroll", str(enroll_dir), "--progress-every", "2"], http_client=client)
+    report_file = tmp_path / "report.json"
+    code = main(
+        ["import", str(enroll_dir), "--progress-every", "2", "--report", str(report_file)], http_client=client
+    )
     out, err = capsys.readouterr()
-    assert code == 1, "a rejected image makes the exit status 1"
-    assert "[2/5] enrolled 2, rejected 0" in err and "[5/5] enrolled 4, rejected 1" in err
-    assert "rejected 1 of 5 images" in out
-    rejected_line = next(line for line in out.splitlines() if "blank.png" in line)
-    assert "no_face" in rejected_line
+    assert code == 1, "a refused photo makes the exit status 1"
+    # stderr is not a terminal here: the bar is printed as a line every 2 photos, and once at the end.
+    assert "[#########---------------] 2/5 photos  imported 2" in err
+    assert "[########################] 5/5 photos  imported 4  refused 1" in err
+    assert "5 photos: imported 4, skipped 0 (already there), refused 1; 2 persons created, 0 found" in out
+    assert "refused by reason: no_face 1" in out
+    refused_line = next(line for line in out.splitlines() if "blank.png" in line)
+    assert "no_face" in refused_line
     assert "notes.txt" not in out and "Empty" not in out
+    written = json.loads(report_file.read_text())
+    assert (written["imported"], written["skipped"], written["refused"]) == (4, 0, 1)
+    assert written["refused_photos"][0]["photo"] == "Person02/blank.png"
 
-    # A second run reuses the persons by name (and says so) and skips the images they already have.
+    # A second run (the older name of the command) finds the persons by name and skips the photos they
+    # already have without uploading them; the refused photo is tried again and refused again.
     code = main(["enroll", str(enroll_dir), "--json"], http_client=client)
-    out, err = capsys.readouterr()
-    summary = json.loads(out)
+    summary = json.loads(capsys.readouterr().out)
     assert code == 1
-    assert "Person01: adding to the existing person" in err
     assert [
-        (p["name"], p["reused"], p["enrolled"], p["already_enrolled"], p["rejected"])
-        for p in summary["persons"]
-    ] == [("Person01", True, 0, 2, 0), ("Person02", True, 0, 2, 1)]
-    assert summary["rejected"] == [
-        {"image": "Person02/blank.png", "code": "no_face", "message": summary["rejected"][0]["message"]}
+        (p["name"], p["status"], p["imported"], p["skipped"], p["refused"]) for p in summary["persons"]
+    ] == [
+        ("Person01", "found", 0, 2, 0),
+        ("Person02", "found", 0, 2, 1),
     ]
+    assert summary["refused_photos"] == [
+        {
+            "photo": "Person02/blank.png",
+            "person": "Person02",
+            "code": "no_face",
+            "message": summary["refused_photos"][0]["message"],
+        }
+    ]
+    assert summary["refused_by_reason"] == {"no_face": 1}
     assert summary["aborted"] is None
 
     assert main(["persons", "--json"], http_client=client) == 0
@@ -72,13 +88,13 @@ def test_enroll_reports_rejections_then_reuses(
     assert json.loads(capsys.readouterr().out)["faces"][0]["identity"]["name"] == "Person02"
 
 
-def test_enroll_clean_folder_exits_zero(client: TestClient, tmp_path: Path) -> None:
+def test_import_clean_folder_exits_zero(client: TestClient, tmp_path: Path) -> None:
     (tmp_path / "solo").mkdir()
     shutil.copy(fixture_image("person03146+0+0.jpg"), tmp_path / "solo" / "a.jpg")
     assert main(["enroll", str(tmp_path)], http_client=client) == 0
 
 
-def test_enroll_new_creates_a_second_person_of_the_same_name(client: TestClient, tmp_path: Path) -> None:
+def test_import_new_creates_a_second_person_of_the_same_name(client: TestClient, tmp_path: Path) -> None:
     (tmp_path / "solo").mkdir()
     shutil.copy(fixture_image("person03146+0+0.jpg"), tmp_path / "solo" / "a.jpg")
     assert main(["enroll", str(tmp_path)], http_client=client) == 0
@@ -92,8 +108,8 @@ def test_enroll_new_creates_a_second_person_of_the_same_name(client: TestClient,
 def test_usage_and_service_errors(
     client: TestClient, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    assert main(["enroll", str(tmp_path / "missing")], http_client=client) == 2
-    assert "not a directory" in capsys.readouterr().err
+    assert main(["import", str(tmp_path / "missing")], http_client=client) == 2
+    assert "neither a folder nor a file" in capsys.readouterr().err
     assert main(["recognize", str(tmp_path / "missing.jpg")], http_client=client) == 2
     assert "not a file" in capsys.readouterr().err
     pdf = tmp_path / "doc.pdf"
@@ -127,8 +143,8 @@ def test_existing_commands_still_parse(monkeypatch: pytest.MonkeyPatch) -> None:
     assert calibrate.folder == "dir" and calibrate.target_far == 0.01
     assert parser.parse_args(["eval"]).command == "eval"
     enroll = parser.parse_args(["enroll", "d"])
-    assert enroll.url == "http://127.0.0.1:8080" and enroll.progress_every == 10 and not enroll.new
-    assert enroll.api_key == "from-env"
+    assert enroll.url == "http://127.0.0.1:8080" and enroll.progress_every == 50 and not enroll.new
+    assert enroll.api_key == "from-env" and enroll.concurrency == 1 and enroll.source == "d"
 
 
 def test_robot_example_drives_a_session_to_done(
