@@ -10,6 +10,7 @@ Anything that is not a ``ServiceError`` is a bug: it is logged with the request 
 
     ServiceError
     ├── InvalidImage            400 invalid_image
+    ├── InvalidArchive          400 invalid_archive
     ├── Unauthorized            401 unauthorized
     ├── Forbidden               403 forbidden
     ├── NotFound                404 not_found
@@ -21,7 +22,8 @@ Anything that is not a ``ServiceError`` is a bug: it is logged with the request 
     │   ├── DuplicateFace       409 duplicate_face
     │   ├── SessionConflict     409 session_conflict
     │   ├── SessionDone         409 session_done
-    │   └── FrameOutOfOrder     409 frame_out_of_order
+    │   ├── FrameOutOfOrder     409 frame_out_of_order
+    │   └── ArchiveNotReembeddable 409 archive_not_reembeddable
     ├── PayloadTooLarge         413 payload_too_large
     ├── UnsupportedMediaType    415 unsupported_media_type
     ├── Unprocessable           422 unprocessable
@@ -41,6 +43,7 @@ import re
 from typing import Any, ClassVar
 
 __all__ = [
+    "ArchiveNotReembeddable",
     "BackendUnavailable",
     "Conflict",
     "DuplicateFace",
@@ -50,6 +53,7 @@ __all__ = [
     "FrameOutOfOrder",
     "IdentityExists",
     "IdentityNotFound",
+    "InvalidArchive",
     "InvalidImage",
     "ModelError",
     "NoFace",
@@ -103,6 +107,13 @@ class ServiceError(Exception):
 class InvalidImage(ServiceError):
     status_code = 400
     code = "invalid_image"
+
+
+class InvalidArchive(ServiceError):
+    """A gallery archive that cannot be imported as it is (``detail.member`` names the faulty member)."""
+
+    status_code = 400
+    code = "invalid_archive"
 
 
 class Unauthorized(ServiceError):
@@ -169,6 +180,12 @@ class FrameOutOfOrder(Conflict):
     """A frame's ``seq`` skips frames the session never applied, or names one too old to replay."""
 
     code = "frame_out_of_order"
+
+
+class ArchiveNotReembeddable(Conflict):
+    """A gallery archive from another embedder holds samples without a photo to re-embed them from."""
+
+    code = "archive_not_reembeddable"
 
 
 class EmbedderMismatch(ServiceError):

@@ -397,6 +397,11 @@ class Gallery:
         self._check_open()
         return self._store.count_persons()
 
+    def iter_all_persons(self) -> Iterator[Person]:
+        """Every person, oldest first (see :meth:`GalleryStore.iter_all_persons`)."""
+        self._check_open()
+        return self._store.iter_all_persons()
+
     def check_writable(self) -> None:
         """``BackendUnavailable`` unless the store could commit a write now (for readiness)."""
         self._check_open()

@@ -16,6 +16,7 @@ from service.api.middleware import BodyLimits, RequestGuard, RouteRule
 from service.api.openapi import build_openapi
 from service.api.readiness import Readiness
 from service.api.routes import (
+    gallery_transfer,
     health,
     metrics,
     next_move,
@@ -55,6 +56,7 @@ _TAGS = [
     {"name": "active", "description": "Robot sessions: one frame in, where to move next out."},
     {"name": "synthesis", "description": "The face as the robot would see it after moving around the head."},
     {"name": "gallery", "description": "Enrolled persons and their face samples (operator role)."},
+    {"name": "transfer", "description": "The whole gallery as an archive, out and in (admin role)."},
     {"name": "health", "description": "Liveness and readiness probes (no key)."},
     {"name": "observability", "description": "Prometheus metrics (admin role)."},
     {"name": "meta", "description": "Links to the console and these docs."},
@@ -196,8 +198,10 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
     limits = BodyLimits(
         json_bytes=settings.max_json_body_bytes,
         frame_bytes=settings.max_upload_bytes * 4 // 3 + 64 * 1024,
+        archive_bytes=settings.max_import_bytes,
     )
-    keyed = [m.router for m in (persons, recognize, verify, synthesize, next_move, session_list, metrics)]
+    modules = (persons, gallery_transfer, recognize, verify, synthesize, next_move, session_list, metrics)
+    keyed = [m.router for m in modules]
     rules = [*RouteRule.of(health.router), *(rule for r in keyed for rule in RouteRule.of(r, keyed=True))]
     app.add_middleware(
         RequestGuard, rules=rules, security=app.state.security, metrics=app.state.metrics, limits=limits

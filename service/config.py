@@ -187,6 +187,10 @@ class Settings(BaseSettings):
     readiness_budget_s: float = Field(0.5, gt=0.0, le=10.0)
     # Bodies of JSON routes (persons); frame routes are bounded by max_upload_bytes (+ base64/multipart).
     max_json_body_bytes: int = Field(256 * 1024, ge=1024)
+    # A gallery archive uploaded to POST /v1/gallery/import (issue 23) is spooled to a temporary file in
+    # data_dir (never held in memory: the container's root filesystem is read-only, /data is not) and
+    # checked whole before anything is stored; larger bodies are refused with 413.
+    max_import_bytes: int = Field(8 * 1024 * 1024 * 1024, ge=1024 * 1024)
     # Decoded pixels held at once by all requests of this replica (≈ 3 bytes/pixel); a decode that
     # would exceed it waits up to decode_wait_s, then answers 503 overloaded.
     decode_memory_budget_mb: int = Field(512, ge=16)

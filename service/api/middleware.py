@@ -12,7 +12,8 @@ In order, before the route runs (and so before anyone reads the body):
    reading a byte of the body); the route's own dependency then checks the role and the rate limit.
 4. **A bounded body.** ``Content-Length`` over the route's limit is refused at once (413); a chunked
    body is counted as it is read and refused the moment it passes the limit. Routes whose body
-   FastAPI parses as a model get ``max_json_body_bytes``; frame routes get the upload limit.
+   FastAPI parses as a model get ``max_json_body_bytes``; frame routes get the upload limit; the
+   gallery archive import (its document says the body is a tar) gets ``max_import_bytes``.
 
 Around the route: one JSON log line and the request metrics per request, ``X-Request-ID`` on every
 answer, a client that disconnects before its body is complete counted as :data:`CLIENT_CLOSED_REQUEST`
@@ -56,6 +57,8 @@ _REQUEST_ID_RE = re.compile(REQUEST_ID_PATTERN)
 #: Status recorded (metrics, log) for a request whose client left before sending its whole body (nginx's
 #: convention): any robot key could otherwise inflate the 5xx count by hanging up mid-upload.
 CLIENT_CLOSED_REQUEST = 499
+# The media type that marks a route's body as a gallery archive (service.api.routes.gallery_transfer).
+_ARCHIVE = "application/x-tar"
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,6 +68,7 @@ class RouteRule:
     route: APIRoute
     protected: bool  # needs an API key (its router or route requires a role)
     frame: bool  # takes an uploaded frame (bounded by the upload limit, not the JSON limit)
+    archive: bool = False  # takes a gallery archive (bounded by the import limit)
 
     @classmethod
     def of(cls, router: APIRouter, *, keyed: bool = False) -> list[RouteRule]:
@@ -76,6 +80,7 @@ class RouteRule:
                 protected=keyed or requires_role(router.dependencies) or requires_role(route.dependencies),
                 # Frame routes read the body through a FrameBody (no body model), declared in openapi_extra.
                 frame=route.body_field is None and bool(route.openapi_extra),
+                archive=_ARCHIVE in (route.openapi_extra or {}).get("requestBody", {}).get("content", {}),
             )
             for route in router.routes
             if isinstance(route, APIRoute)
@@ -84,10 +89,11 @@ class RouteRule:
 
 @dataclass(frozen=True, slots=True)
 class BodyLimits:
-    """Most bytes a request body may have: JSON-model routes, and routes that take a frame."""
+    """Most bytes a request body may have: JSON-model routes, routes that take a frame, the archive import."""
 
     json_bytes: int
     frame_bytes: int
+    archive_bytes: int = 0
 
 
 class _BodyTooLarge(Exception):
@@ -211,6 +217,8 @@ class RequestGuard:
         return None
 
     def _limit(self, route: RouteRule | None) -> int:
+        if route is not None and route.archive:
+            return self._limits.archive_bytes
         return self._limits.frame_bytes if route is not None and route.frame else self._limits.json_bytes
 
 

@@ -20,6 +20,7 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
 from common.errors import (
+    ArchiveNotReembeddable,
     BackendUnavailable,
     Conflict,
     DuplicateFace,
@@ -29,6 +30,7 @@ from common.errors import (
     FrameOutOfOrder,
     IdentityExists,
     IdentityNotFound,
+    InvalidArchive,
     InvalidImage,
     ModelError,
     NoFace,
@@ -94,6 +96,17 @@ ROUTE_ERRORS: Mapping[str, Errors] = {
     "gallery-list_faces": (*_OPERATOR, RequestInvalid, IdentityNotFound, *_STARTING, *_STORE),
     "gallery-get_face_image": (*_OPERATOR, IdentityNotFound, FaceNotFound, *_STARTING, *_STORE),
     "gallery-delete_face": (*_OPERATOR, IdentityNotFound, FaceNotFound, *_STARTING, *_STORE),
+    "transfer-export_gallery": (*_ADMIN, *_STARTING, *_STORE),
+    # Overloaded: re-embedding a photo (another embedder's archive) decodes it under the decode budget.
+    "transfer-import_gallery": (
+        *_ADMIN,
+        InvalidArchive,
+        PayloadTooLarge,
+        ArchiveNotReembeddable,
+        Overloaded,
+        *_STARTING,
+        *_STORE,
+    ),
     "recognition-recognize": (*_ROBOT, *_FRAME, *_STARTING),
     "recognition-verify_faces": (*_ROBOT, *_FRAME, NoFace, IdentityNotFound, *_STARTING, *_STORE),
     "synthesis-synthesize": (*_ROBOT, *_FRAME, NoFace, *_STARTING),

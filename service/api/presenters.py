@@ -22,6 +22,7 @@ from service.api.schemas import (
     FacePublic,
     FaceRefPublic,
     FacesPublic,
+    GalleryImportReport,
     IdentityPublic,
     NextMoveResponse,
     OperatingPointPublic,
@@ -30,6 +31,7 @@ from service.api.schemas import (
     PosePublic,
     RecognizedFacePublic,
     RecognizeResponse,
+    RefusedFacePublic,
     SessionPublic,
     SynthesizedViewPublic,
     SynthesizeResponse,
@@ -37,6 +39,7 @@ from service.api.schemas import (
     VerifyResponse,
     ViewFRCPublic,
 )
+from service.gallery_transfer import ImportReport
 from service.next_move import NextMoveResult, public_decision
 from service.recognition import OperatingPoint, RecognitionResult, Recognizer
 from service.sessions import SessionRecord
@@ -49,6 +52,7 @@ __all__ = [
     "face_public",
     "faces_public",
     "identity_public",
+    "import_report_public",
     "next_move_public",
     "operating_point_public",
     "person_public",
@@ -291,3 +295,26 @@ def faces_public(faces: Sequence[FaceSample]) -> FacesPublic:
 def persons_public(persons: Sequence[Person], *, total: int, offset: int, limit: int) -> PersonsPublic:
     """One page of persons: ``total`` counts them all."""
     return PersonsPublic(items=[person_public(p) for p in persons], total=total, offset=offset, limit=limit)
+
+
+def import_report_public(report: ImportReport) -> GalleryImportReport:
+    """What a gallery archive import added, skipped and refused."""
+    return GalleryImportReport(
+        archive_version=report.archive_version,
+        archive_embedder=report.archive_embedder,
+        reembedded=report.reembedded,
+        persons=report.persons,
+        persons_created=report.persons_created,
+        persons_existing=report.persons_existing,
+        faces=report.faces,
+        faces_imported=report.faces_imported,
+        faces_skipped=report.faces_skipped,
+        faces_refused=report.faces_refused,
+        refused=[
+            RefusedFacePublic(
+                person_id=r.person_id, image_digest=r.image_digest, code=r.code, message=r.message
+            )
+            for r in report.refused
+        ],
+        seconds=round(report.seconds, 3),
+    )

@@ -276,6 +276,34 @@ class PersonsPublic(BaseModel):
     limit: int
 
 
+class RefusedFacePublic(BaseModel):
+    person_id: str
+    image_digest: str = Field(description="SHA-256 (hex) of the refused photo.")
+    code: str = Field(description="Why: the error code an enrolment of this photo answers (e.g. `no_face`).")
+    message: str
+
+
+class GalleryImportReport(BaseModel):
+    """What `POST /v1/gallery/import` added. Counts are of real samples (the archive holds no others)."""
+
+    archive_version: int
+    archive_embedder: str = Field(description="The embedder fingerprint the archive's embeddings came from.")
+    reembedded: bool = Field(
+        description="The archive came from another embedder: every photo was enrolled with this service's."
+    )
+    persons: int = Field(description="Persons in the archive.")
+    persons_created: int
+    persons_existing: int = Field(
+        description="Already here under the same id: only their missing samples added."
+    )
+    faces: int = Field(description="Samples in the archive.")
+    faces_imported: int
+    faces_skipped: int = Field(description="Already a sample of that person (same image digest).")
+    faces_refused: int = Field(description="Photos this service's models refused on re-embedding.")
+    refused: list[RefusedFacePublic] = Field(description="The refused photos (the first 1,000).")
+    seconds: float
+
+
 class FaceRefPublic(BaseModel):
     person_id: str
     face_id: str

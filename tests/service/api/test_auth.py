@@ -45,6 +45,9 @@ ENDPOINTS: list[tuple[str, str, dict[str, object], str | None]] = [
     ("GET", "/v1/persons/none/faces/none/image", {}, "operator"),
     ("DELETE", "/v1/persons/none/faces/none", {}, "operator"),
     ("GET", "/metrics", {}, "admin"),
+    # The whole gallery, embeddings and photos included, moves only with an admin key.
+    ("GET", "/v1/gallery/export", {}, "admin"),
+    ("POST", "/v1/gallery/import", {"content": b"not an archive"}, "admin"),
 ]
 
 
