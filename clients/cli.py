@@ -8,6 +8,8 @@
     activeface eval [--dataset pointing04] [--protocol a] [--out out/eval]
     activeface import DIR [--new] [--concurrency N] [--report FILE] [--json]   DIR/<person>/<photos>
                                                         (``enroll`` is the same command's older name)
+    activeface import FILE [--report FILE] [--json]      a gallery archive (admin key)
+    activeface export FILE [--json]                      the whole gallery as an archive (admin key)
     activeface recognize IMAGE [--json]
     activeface persons [--json]
     activeface loadtest [--robots 2] (--duration S | --requests M) [--images DIR|GLOB]
@@ -191,12 +193,61 @@ def _cmd_import(args: argparse.Namespace) -> int:
     source = Path(args.source)
     if source.is_dir():
         return _import_folder(args, source)
-    prog = f"activeface {args.command}"
     if source.is_file():
-        print(f"{prog}: {source} is a file; a gallery archive import is not available yet", file=sys.stderr)
-    else:
-        print(f"{prog}: {source} is neither a folder nor a file", file=sys.stderr)
+        return _import_archive(args, source)
+    print(f"activeface {args.command}: {source} is neither a folder nor a file", file=sys.stderr)
     return 2
+
+
+_MIB = 1024 * 1024
+
+
+def _import_archive(args: argparse.Namespace, path: Path) -> int:
+    from clients.gallery_archive import import_from_file
+    from clients.progress import ProgressBar
+
+    if args.new or args.concurrency != 1:
+        print(
+            f"activeface {args.command}: --new and --concurrency apply to a folder, not an archive",
+            file=sys.stderr,
+        )
+        return 2
+    bar = ProgressBar(total=path.stat().st_size, unit="MiB sent", scale=_MIB, every=64 * _MIB)
+    with _client(args) as client:
+        report = import_from_file(client, path, progress=lambda n: bar.advance("sent", n))
+    bar.close()
+    summary = report.model_dump(mode="json")
+    if args.report:
+        Path(args.report).write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(
+            f"{path}: {report.persons} persons ({report.persons_created} new, {report.persons_existing} "
+            f"already here), {report.faces} samples: imported {report.faces_imported}, skipped "
+            f"{report.faces_skipped} (already there), refused {report.faces_refused}"
+            + ("; re-embedded with this service's model" if report.reembedded else "")
+        )
+        if report.refused:
+            rows = [(r.person_id, r.image_digest[:12], r.code, r.message) for r in report.refused]
+            print(_table(rows, ("person", "photo sha256", "code", "message")))
+    return 1 if report.faces_refused else 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from clients.gallery_archive import export_to_file
+    from clients.progress import ProgressBar
+
+    path = Path(args.file)
+    if path.is_dir():
+        print(f"activeface export: {path} is a folder; name the archive file to write", file=sys.stderr)
+        return 2
+    bar = ProgressBar(total=None, unit="MiB", scale=_MIB, every=64 * _MIB)
+    with _client(args) as client:
+        size = export_to_file(client, path, progress=lambda n: bar.advance("received", n))
+    bar.close()
+    print(json.dumps({"archive": str(path), "bytes": size}) if args.json else f"{path}: {size} bytes")
+    return 0
 
 
 def _import_folder(args: argparse.Namespace, root: Path) -> int:
@@ -339,11 +390,13 @@ def _add_sdk_commands(sub: Any) -> None:
     importer = sub.add_parser(
         "import",
         aliases=["enroll"],
-        help="enrol a folder DIR/<person>/<photos> through the API (resumable)",
+        help="enrol a folder DIR/<person>/<photos>, or import a gallery archive FILE (resumable)",
         description="DIR: one sub-folder per person (named after it), each photo enrolled as a sample. "
-        "A re-run skips the persons and photos already there; refused photos are listed with the reason.",
+        "A re-run skips the persons and photos already there; refused photos are listed with the reason. "
+        "FILE: an archive written by `activeface export` (admin key); importing it again skips what is there "
+        "already.",
     )
-    importer.add_argument("source", metavar="DIR", help="DIR/<person>/<photos>")
+    importer.add_argument("source", metavar="DIR|FILE", help="DIR/<person>/<photos>, or an archive file")
     importer.add_argument(
         "--new",
         action="store_true",
@@ -362,6 +415,13 @@ def _add_sdk_commands(sub: Any) -> None:
     )
     _sdk_arguments(importer)
     importer.set_defaults(func=_cmd_import)
+
+    exporter = sub.add_parser(
+        "export", help="write the whole gallery (persons, samples, embeddings, photos) to an archive FILE"
+    )
+    exporter.add_argument("file", metavar="FILE", help="the archive to write (a tar; admin key)")
+    _sdk_arguments(exporter)
+    exporter.set_defaults(func=_cmd_export)
 
     recognize = sub.add_parser("recognize", help="recognize the faces in one image")
     recognize.add_argument("image")

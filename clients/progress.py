@@ -42,6 +42,7 @@ class ProgressBar:
         stream: TextIO | None = None,
         every: int = 50,
         label: str = "",
+        scale: int = 1,
     ) -> None:
         self._total = total
         self._unit = unit
@@ -49,6 +50,8 @@ class ProgressBar:
         self._tty = self._stream.isatty()
         self._every = max(1, every)
         self._label = label
+        # Items per shown unit (e.g. 2**20 to count bytes and show MiB).
+        self._scale = scale
         self._counts: dict[str, int] = {}
         self._done = 0
         self._started = time.monotonic()
@@ -85,18 +88,24 @@ class ProgressBar:
         elapsed = max((now if now is not None else time.monotonic()) - self._started, 1e-9)
         rate = self._done / elapsed
         parts = [self._label] if self._label else []
+        done = self._shown(self._done)
         if self._total:
             filled = min(_WIDTH, _WIDTH * self._done // self._total)
-            parts.append(f"[{'#' * filled}{'-' * (_WIDTH - filled)}] {self._done}/{self._total} {self._unit}")
+            total = self._shown(self._total)
+            parts.append(f"[{'#' * filled}{'-' * (_WIDTH - filled)}] {done}/{total} {self._unit}")
         else:
-            parts.append(f"{self._done} {self._unit}")
-        parts.extend(f"{name} {count}" for name, count in self._counts.items())
-        parts.append(f"{rate:.1f}/s")
+            parts.append(f"{done} {self._unit}")
+        if len(self._counts) > 1 or self._scale == 1:
+            parts.extend(f"{name} {self._shown(count)}" for name, count in self._counts.items())
+        parts.append(f"{self._shown(rate)}/s" if self._scale != 1 else f"{rate:.1f}/s")
         if self._total and self._done and self._done < self._total:
             parts.append(f"ETA {_duration((self._total - self._done) / rate)}")
         else:
             parts.append(f"in {_duration(elapsed)}")
         return "  ".join(parts)
+
+    def _shown(self, value: float) -> str:
+        return str(value) if self._scale == 1 else f"{value / self._scale:.1f}"
 
     def _draw(self, now: float, *, end: str) -> None:
         self._drawn = now

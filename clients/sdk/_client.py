@@ -16,10 +16,10 @@ import logging
 import random
 import time
 import uuid
-from collections.abc import AsyncIterator, Callable, Iterator, Mapping, Sequence
+from collections.abc import AsyncIterator, Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import TracebackType
-from typing import Any, Generic, Literal, Self, TypeAlias, TypeVar
+from typing import IO, Any, Generic, Literal, Self, TypeAlias, TypeVar
 from urllib.parse import quote
 
 import anyio
@@ -33,6 +33,7 @@ from clients.sdk._schemas import (
     ErrorResponse,
     FacePublic,
     FacesPublic,
+    GalleryImportReport,
     HealthPublic,
     NextMoveResponse,
     PersonCreate,
@@ -70,6 +71,9 @@ _RETRY_ERRORS: tuple[type[httpx.TransportError], ...] = (
 _NEVER_SENT: tuple[type[httpx.TransportError], ...] = (httpx.ConnectError, httpx.ConnectTimeout)
 
 AuthScheme: TypeAlias = Literal["api-key", "bearer"]
+_ARCHIVE = "application/x-tar"
+# A gallery archive is read and written in pieces of this size.
+_ARCHIVE_CHUNK = 256 * 1024
 T = TypeVar("T")
 M = TypeVar("M", bound=pydantic.BaseModel)
 _Files: TypeAlias = dict[str, tuple[str, bytes, str]]
@@ -88,6 +92,7 @@ class _Call(Generic[T]):
     json: dict[str, Any] | None = None
     files: _Files | None = None
     data: dict[str, str] | None = None
+    content: Iterable[bytes] | None = None  # a raw body streamed as it is read (never replayed)
     headers: Mapping[str, str] = field(default_factory=dict)
 
 
@@ -203,6 +208,23 @@ class _Endpoints:
     def delete_face(person_id: str, face_id: str) -> _Call[None]:
         path = f"/v1/persons/{_segment(person_id, 'person_id')}/faces/{_segment(face_id, 'face_id')}"
         return _Call("DELETE", path, _no_content, retry=True, ok=frozenset({204}))
+
+    @staticmethod
+    def export_gallery() -> _Call[None]:
+        # Streamed by the client itself (ActiveFaceClient.export_gallery): decode is never called.
+        return _Call("GET", "/v1/gallery/export", _no_content, retry=False, headers={"Accept": _ARCHIVE})
+
+    @staticmethod
+    def import_gallery(archive: Iterable[bytes]) -> _Call[GalleryImportReport]:
+        # Never replayed: the body is a stream, read once.
+        return _Call(
+            "POST",
+            "/v1/gallery/import",
+            _model(GalleryImportReport),
+            retry=False,
+            content=archive,
+            headers={"Content-Type": _ARCHIVE},
+        )
 
     @staticmethod
     def recognize(image: ImageInput, k: int | None = None) -> _Call[RecognizeResponse]:
@@ -434,6 +456,7 @@ class _BaseClient:
             json=call.json,
             files=call.files,
             data=call.data,
+            content=call.content,
             headers={**self._headers, **call.headers, "X-Request-ID": request_id},
             timeout=self._timeout,
         )
@@ -673,6 +696,54 @@ class ActiveFaceClient(_BaseClient):
     def delete_face(self, person_id: str, face_id: str) -> None:
         """``DELETE /v1/persons/{id}/faces/{face_id}``."""
         self._send(_Endpoints.delete_face(person_id, face_id))
+
+    # -- whole-gallery archives (admin) -------------------------------------------------------------
+
+    def export_gallery(self, out: IO[bytes], *, progress: Callable[[int], None] | None = None) -> int:
+        """``GET /v1/gallery/export``: stream the archive into ``out``; returns the bytes written.
+
+        Never retried: an archive cut short lacks its ``end.json`` (an import refuses it), so call again.
+        ``progress(n)`` is called with the byte count of each piece written.
+        """
+        self._check_open()
+        call = _Endpoints.export_gallery()
+        replica = self._current
+        request = self._build(self._http, call, self._new_request_id(), replica)
+        written = 0
+        try:
+            response = self._http.send(request, stream=True)
+            try:
+                if response.status_code != 200:
+                    response.read()
+                    raise _api_error(response)
+                for chunk in response.iter_bytes(_ARCHIVE_CHUNK):
+                    out.write(chunk)
+                    written += len(chunk)
+                    if progress is not None:
+                        progress(len(chunk))
+            finally:
+                response.close()
+        except httpx.HTTPError as exc:
+            url = self._urls[replica]
+            raise TransportError(f"{call.method} {url}{call.path} failed: {exc!r}") from exc
+        return written
+
+    def import_gallery(
+        self, archive: IO[bytes], *, progress: Callable[[int], None] | None = None
+    ) -> GalleryImportReport:
+        """``POST /v1/gallery/import``: upload an archive (streamed from ``archive``), get the report.
+
+        Never retried; importing the same archive again is safe (what is there is skipped). Raises
+        :class:`InvalidInput` (``invalid_archive``) or :class:`Conflict` (``archive_not_reembeddable``).
+        """
+
+        def pieces() -> Iterator[bytes]:
+            while chunk := archive.read(_ARCHIVE_CHUNK):
+                if progress is not None:
+                    progress(len(chunk))
+                yield chunk
+
+        return self._send(_Endpoints.import_gallery(pieces()))
 
     # -- recognition, synthesis, active sessions ---------------------------------------------------
 

@@ -19,6 +19,7 @@ __all__ = [
     "FacePublic",
     "FaceRefPublic",
     "FacesPublic",
+    "GalleryImportReport",
     "HealthPublic",
     "IdentityPublic",
     "NextMoveResponse",
@@ -31,6 +32,7 @@ __all__ = [
     "Reason",
     "RecognizeResponse",
     "RecognizedFacePublic",
+    "RefusedFacePublic",
     "RootPublic",
     "SessionPublic",
     "SessionsPublic",
@@ -124,6 +126,27 @@ class FaceRefPublic(_Model):
 class FacesPublic(_Model):
     items: list[FacePublic]
     total: int
+
+
+class GalleryImportReport(_Model):
+    """What `POST /v1/gallery/import` added. Counts are of real samples (the archive holds no others)."""
+
+    archive_version: int
+    archive_embedder: str = Field(description="The embedder fingerprint the archive's embeddings came from.")
+    reembedded: bool = Field(
+        description="The archive came from another embedder: every photo was enrolled with this service's."
+    )
+    persons: int = Field(description="Persons in the archive.")
+    persons_created: int
+    persons_existing: int = Field(
+        description="Already here under the same id: only their missing samples added."
+    )
+    faces: int = Field(description="Samples in the archive.")
+    faces_imported: int
+    faces_skipped: int = Field(description="Already a sample of that person (same image digest).")
+    faces_refused: int = Field(description="Photos this service's models refused on re-embedding.")
+    refused: list[RefusedFacePublic] = Field(description="The refused photos (the first 1,000).")
+    seconds: float
 
 
 class HealthPublic(_Model):
@@ -259,6 +282,13 @@ class RecognizedFacePublic(_Model):
     )
 
 
+class RefusedFacePublic(_Model):
+    person_id: str
+    image_digest: str = Field(description="SHA-256 (hex) of the refused photo.")
+    code: str = Field(description="Why: the error code an enrolment of this photo answers (e.g. `no_face`).")
+    message: str
+
+
 class RootPublic(_Model):
     service: str
     version: str
@@ -345,6 +375,7 @@ ErrorResponse.model_rebuild()
 FacePublic.model_rebuild()
 FaceRefPublic.model_rebuild()
 FacesPublic.model_rebuild()
+GalleryImportReport.model_rebuild()
 HealthPublic.model_rebuild()
 IdentityPublic.model_rebuild()
 NextMoveResponse.model_rebuild()
@@ -356,6 +387,7 @@ PersonsPublic.model_rebuild()
 PosePublic.model_rebuild()
 RecognizeResponse.model_rebuild()
 RecognizedFacePublic.model_rebuild()
+RefusedFacePublic.model_rebuild()
 RootPublic.model_rebuild()
 SessionPublic.model_rebuild()
 SessionsPublic.model_rebuild()

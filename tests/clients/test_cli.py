@@ -13,7 +13,9 @@ import pytest
 from fastapi.testclient import TestClient
 
 from clients.cli import build_parser, main
-from tests.conftest import P04_FIXTURE, fixture_image
+from service.config import Settings
+from service.vision.pipeline import VisionPipeline
+from tests.conftest import P04_FIXTURE, app_client, fixture_image
 
 
 @pytest.fixture
@@ -175,3 +177,42 @@ def test_new_key_prints_a_key_and_the_line_that_accepts_it(capsys: pytest.Captur
     key, line = capsys.readouterr().out.split()
     principal = KeyRing.from_lines([line]).authenticate(key)
     assert (principal.key_id, principal.role) == ("robot-7", Role.robot)
+
+
+def test_export_then_import_an_archive_into_another_installation(
+    client: TestClient,
+    enroll_dir: Path,
+    tmp_path: Path,
+    model_cache: Path,
+    pipeline: VisionPipeline,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    main(["import", str(enroll_dir)], http_client=client)
+    archive = tmp_path / "gallery.tar"
+    assert main(["export", str(archive)], http_client=client) == 0
+    out, err = capsys.readouterr()
+    assert archive.is_file() and f"{archive}: {archive.stat().st_size} bytes" in out
+    assert not archive.with_name("gallery.tar.part").exists()
+    assert "MiB" in err, "a progress line on stderr"
+    assert main(["export", str(tmp_path)], http_client=client) == 2, "a folder is not an archive file"
+
+    settings = Settings(data_dir=tmp_path / "other", model_cache_dir=model_cache, threads=1)
+    with app_client(settings, pipeline) as (other, _):
+        report_file = tmp_path / "import.json"
+        assert main(["import", str(archive), "--report", str(report_file)], http_client=other) == 0
+        out = capsys.readouterr().out
+        assert (
+            "2 persons (2 new, 0 already here), 4 samples: imported 4, skipped 0 (already there), refused 0"
+            in out
+        )
+        assert json.loads(report_file.read_text())["faces_imported"] == 4
+        assert main(["import", str(archive), "--json"], http_client=other) == 0
+        again = json.loads(capsys.readouterr().out)
+        assert (again["persons_existing"], again["faces_skipped"]) == (2, 4)
+        names = sorted(p["name"] for p in other.get("/v1/persons").json()["items"])
+        assert names == ["Person01", "Person02"]
+
+        broken = tmp_path / "broken.tar"
+        broken.write_bytes(archive.read_bytes()[:2000])
+        assert main(["import", str(broken)], http_client=other) == 1
+        assert "400 invalid_archive" in capsys.readouterr().err
