@@ -36,6 +36,7 @@ from schemathesis.specs.openapi.checks import (
     response_schema_conformance,
     status_code_conformance,
 )
+from schemathesis.transport.serialization import Binary
 
 from service.app import create_app
 from service.auth import generate_key, hash_key_line
@@ -66,7 +67,13 @@ def _operations() -> list[tuple[str, str]]:
 
 OPERATIONS = _operations()
 #: Operations without parameters or body: hypothesis can only generate one distinct request.
-NO_INPUT = {("GET", "/"), ("GET", "/healthz"), ("GET", "/readyz"), ("GET", "/metrics")}
+NO_INPUT = {
+    ("GET", "/"),
+    ("GET", "/healthz"),
+    ("GET", "/readyz"),
+    ("GET", "/metrics"),
+    ("GET", "/v1/gallery/export"),
+}
 
 
 @pytest.fixture
@@ -268,7 +275,8 @@ _PLACEHOLDER = "__hostile__"
 def _is_hostile(case: schemathesis.Case[Any]) -> bool:
     texts = {v.decode("utf-8", "replace") for v in HOSTILE_TEXT.values()}
     body = case.body
-    if isinstance(body, bytes):
+    # Raw JSON bytes (a hostile variant), or a generated binary body (the gallery archive): arbitrary bytes.
+    if isinstance(body, bytes | Binary):
         return True
     if isinstance(body, dict) and any(
         v in HOSTILE_TEXT.values() for v in body.values() if isinstance(v, bytes)
@@ -342,7 +350,10 @@ def _baseline(path: str, fields: dict[str, list[str]]) -> dict[str, Any] | None:
     return None
 
 
-INPUT_OPERATIONS = [op for op in OPERATIONS if op not in NO_INPUT]
+#: One opaque binary body and no field to replace: its hostile archives (traversal, links, pax headers,
+#: huge members, bad JSON, versions, truncation) are tests/service/api/test_gallery_transfer.py's.
+FIELDLESS = {("POST", "/v1/gallery/import")}
+INPUT_OPERATIONS = [op for op in OPERATIONS if op not in NO_INPUT and op not in FIELDLESS]
 
 
 @pytest.mark.parametrize(("method", "path"), INPUT_OPERATIONS, ids=[f"{m} {p}" for m, p in INPUT_OPERATIONS])

@@ -46,8 +46,12 @@ def list_persons(
     # Bounded so a storage backend never sees an integer it cannot represent (SQLite: 64-bit).
     offset: int = Query(0, ge=0, le=1_000_000_000),
     limit: int = Query(50, ge=1, le=500),
+    # No NUL (the store's text rule): said in the document, so a schema-valid search is never refused.
     name: str | None = Query(
-        None, max_length=200, description="Only persons whose name contains this, ignoring case."
+        None,
+        max_length=200,
+        pattern="^[^\x00]*$",
+        description="Only persons whose name contains this, ignoring case.",
     ),
 ) -> PersonsPublic:
     """`items` of one page and the `total`; page with `offset` and `limit` (≤ 500). With `name`, only

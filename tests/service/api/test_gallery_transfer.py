@@ -1,4 +1,4 @@
-"""Whole-gallery export / import through the HTTP API: round trip, resumption, another model, hostile input."""
+"""Whole-gallery export / import through the HTTP API: round trip, resumption, other model, hostile input."""
 
 from __future__ import annotations
 
