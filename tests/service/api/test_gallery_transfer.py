@@ -378,3 +378,46 @@ def test_an_archive_over_the_import_limit_is_413(
 
         answer = client.post("/v1/gallery/import", content=chunks(), headers=TAR)
         assert answer.status_code == 413
+
+
+@pytest.fixture
+def postgres_target(
+    needs_postgres: str, tmp_path: Path, model_cache: Path, pipeline: VisionPipeline
+) -> Iterator[TestClient]:
+    """A fresh installation whose gallery is a PostgreSQL schema of its own (dropped afterwards)."""
+    import uuid
+
+    import psycopg
+    from psycopg import sql
+
+    schema = f"activeface_test_transfer_{uuid.uuid4().hex[:12]}"
+    settings = Settings(
+        data_dir=tmp_path / "pg-target",
+        model_cache_dir=model_cache,
+        threads=1,
+        gallery_url=f"{needs_postgres}?schema={schema}",
+    )
+    try:
+        with app_client(settings, pipeline) as (client, _):
+            yield client
+    finally:
+        with psycopg.connect(needs_postgres, autocommit=True) as conn:
+            conn.execute(sql.SQL("DROP SCHEMA IF EXISTS {} CASCADE").format(sql.Identifier(schema)))
+
+
+def test_round_trip_through_a_postgresql_gallery(
+    client: TestClient, postgres_target: TestClient, target: TestClient
+) -> None:
+    _enrol(client)
+    archive = _export(client)
+    report = postgres_target.post("/v1/gallery/import", content=archive, headers=TAR).json()
+    assert (report["persons_created"], report["faces_imported"]) == (4, 4)
+    assert _state(postgres_target) == _state(client)
+    # ... and out of PostgreSQL into a SQLite installation: the same persons, samples and embeddings.
+    from_postgres = _export(postgres_target)
+    assert target.post("/v1/gallery/import", content=from_postgres, headers=TAR).status_code == 200
+    assert _state(target) == _state(client)
+    source_vectors, final_vectors = _embeddings(archive), _embeddings(_export(target))
+    assert source_vectors.keys() == final_vectors.keys()
+    for key, vector in source_vectors.items():
+        np.testing.assert_array_equal(final_vectors[key], vector)
