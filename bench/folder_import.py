@@ -8,6 +8,11 @@ service`` (SQLite gallery in a temporary directory, one onnxruntime thread, loop
 real CLI twice: the import (its progress bar goes to this script's stderr) and the same command again,
 which must skip every photo already stored. Prints one markdown table row per run and the refusals by
 reason; ``--reports DIR`` keeps each run's ``--report`` JSON there.
+
+``--archive`` then moves that gallery to another installation: ``activeface export FILE`` from the last
+server, ``activeface import FILE`` into a fresh one, and the same import again (everything skipped),
+with the archive's size and each server's peak resident memory (``VmHWM``), which must stay far below
+the archive's size (both sides stream).
 """
 
 from __future__ import annotations
@@ -68,6 +73,56 @@ def _run_import(url: str, folder: Path, *, concurrency: int, report: Path) -> tu
     return wall, summary
 
 
+def _peak_rss_mb(pid: int | None) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError(f"no VmHWM for process {pid}")
+
+
+def _cli(*args: str) -> tuple[float, str]:
+    started = time.perf_counter()
+    done = subprocess.run([str(ACTIVEFACE), *args], stdout=subprocess.PIPE, text=True, check=False)
+    if done.returncode != 0:
+        raise SystemExit(f"activeface {args[0]} exited {done.returncode}: {done.stdout[-500:]}")
+    return time.perf_counter() - started, done.stdout
+
+
+def _archive_round_trip(source: Replica, run_dir: Path, models: Path) -> list[tuple[str, float, str]]:
+    archive = run_dir / "gallery.tar"
+    rows = []
+    wall, _ = _cli("export", str(archive), "--url", source.url)
+    size_mb = archive.stat().st_size / 2**20
+    rows.append(
+        (
+            "export",
+            wall,
+            f"{size_mb:.1f} MiB archive; source server peak RSS {_peak_rss_mb(source.pid):.0f} MB",
+        )
+    )
+    target = Replica("target", run_dir=run_dir, models_dir=models, env={"OMP_NUM_THREADS": "1"})
+    target.start()
+    try:
+        target.wait_ready()
+        before = _peak_rss_mb(target.pid)
+        for run in ("import", "import again"):
+            wall, out = _cli("import", str(archive), "--url", target.url, "--json")
+            report = json.loads(out)
+            rows.append(
+                (
+                    run,
+                    wall,
+                    f"{report['persons_created']} persons created, {report['persons_existing']} found; "
+                    f"samples imported {report['faces_imported']}, skipped {report['faces_skipped']}, "
+                    f"refused {report['faces_refused']}; target peak RSS {_peak_rss_mb(target.pid):.0f} MB "
+                    f"({before:.0f} MB before)",
+                )
+            )
+    finally:
+        target.stop()
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -78,10 +133,14 @@ def main() -> None:
         "--dataset", type=Path, default=None, help="default $ACTIVEFACE_DATASETS/lfw_deepfunneled"
     )
     parser.add_argument("--reports", type=Path, default=None, help="keep each run's --report JSON here")
+    parser.add_argument(
+        "--archive", action="store_true", help="then export the gallery and import it elsewhere"
+    )
     args = parser.parse_args()
     source = args.dataset or _datasets() / "lfw_deepfunneled"
     levels = [int(v) for v in args.concurrency.split(",")]
     rows = []
+    archive_rows: list[tuple[str, float, str]] = []
     with tempfile.TemporaryDirectory(prefix="bench-import-") as tmp:
         run_dir = Path(tmp)
         people, photos = _link_people(source, args.people, run_dir / "people")
@@ -102,6 +161,8 @@ def main() -> None:
                         replica.url, run_dir / "people", concurrency=level, report=report
                     )
                     rows.append((level, run, wall, summary))
+                if args.archive and level == levels[-1]:
+                    archive_rows = _archive_round_trip(replica, run_dir, models)
             finally:
                 replica.stop()
     header = (
@@ -128,6 +189,13 @@ def main() -> None:
     for level, run, _, s in rows:
         reasons = ", ".join(f"`{code}` {n}" for code, n in s["refused_by_reason"].items()) or "-"
         print(f"| {level} | {run} | {reasons} |")
+
+    if archive_rows:
+        print()
+        print("| archive step | wall s | what |")
+        print("|---|---:|---|")
+        for step, wall, what in archive_rows:
+            print(f"| {step} | {wall:.1f} | {what} |")
 
 
 if __name__ == "__main__":
