@@ -127,3 +127,25 @@ def test_a_refusal_that_hits_every_photo_stops_the_run(client: TestClient, peopl
         report = import_folder(sdk, people)
     assert report.aborted is not None and "503" in report.aborted
     assert report.imported == 0 and not report.refused
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_the_bar_redraws_in_place_on_a_terminal_and_shows_bytes_as_mib() -> None:
+    screen = _Terminal()
+    bar = ProgressBar(total=4 * 2**20, unit="MiB sent", stream=screen, scale=2**20)
+    bar.advance("sent", 2**20)
+    bar.close()
+    text = screen.getvalue()
+    assert text.startswith("\r\x1b[2K[######------------------] 1.0/4.0 MiB sent") and text.endswith("\n")
+    assert "ETA" in text and "sent 1.0" not in text, "one outcome in bytes: the bar says it all"
+    lines = io.StringIO()
+    unknown = ProgressBar(total=None, unit="photos", stream=lines, every=2)
+    for outcome in ("imported", "refused", "imported"):
+        unknown.advance(outcome)
+    unknown.close()
+    assert lines.getvalue().splitlines()[0].startswith("2 photos  imported 1  refused 1  ")
+    assert lines.getvalue().count("\n") == 2 and "\r" not in lines.getvalue()
