@@ -123,48 +123,7 @@ def _archive_round_trip(source: Replica, run_dir: Path, models: Path) -> list[tu
     return rows
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--people", type=int, default=1000)
-    parser.add_argument("--concurrency", default="1", help="comma-separated values, a fresh server each")
-    parser.add_argument(
-        "--dataset", type=Path, default=None, help="default $ACTIVEFACE_DATASETS/lfw_deepfunneled"
-    )
-    parser.add_argument("--reports", type=Path, default=None, help="keep each run's --report JSON here")
-    parser.add_argument(
-        "--archive", action="store_true", help="then export the gallery and import it elsewhere"
-    )
-    args = parser.parse_args()
-    source = args.dataset or _datasets() / "lfw_deepfunneled"
-    levels = [int(v) for v in args.concurrency.split(",")]
-    rows = []
-    archive_rows: list[tuple[str, float, str]] = []
-    with tempfile.TemporaryDirectory(prefix="bench-import-") as tmp:
-        run_dir = Path(tmp)
-        people, photos = _link_people(source, args.people, run_dir / "people")
-        print(f"{people} persons, {photos} photos from {source}", file=sys.stderr)
-        models = prepare_models(run_dir / "models")
-        reports = args.reports or run_dir / "reports"
-        reports.mkdir(parents=True, exist_ok=True)
-        for level in levels:
-            replica = Replica(
-                f"server-c{level}", run_dir=run_dir, models_dir=models, env={"OMP_NUM_THREADS": "1"}
-            )
-            replica.start()
-            try:
-                replica.wait_ready()
-                for run in ("first", "re-run"):
-                    report = reports / f"import-c{level}-{run}.json"
-                    wall, summary = _run_import(
-                        replica.url, run_dir / "people", concurrency=level, report=report
-                    )
-                    rows.append((level, run, wall, summary))
-                if args.archive and level == levels[-1]:
-                    archive_rows = _archive_round_trip(replica, run_dir, models)
-            finally:
-                replica.stop()
+def _print_folder_rows(rows: list[tuple[int, str, float, dict[str, Any]]]) -> None:
     header = (
         "concurrency",
         "run",
@@ -190,6 +149,54 @@ def main() -> None:
         reasons = ", ".join(f"`{code}` {n}" for code, n in s["refused_by_reason"].items()) or "-"
         print(f"| {level} | {run} | {reasons} |")
 
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--people", type=int, default=1000)
+    parser.add_argument("--concurrency", default="1", help="comma-separated values, a fresh server each")
+    parser.add_argument(
+        "--dataset", type=Path, default=None, help="default $ACTIVEFACE_DATASETS/lfw_deepfunneled"
+    )
+    parser.add_argument("--reports", type=Path, default=None, help="keep each run's --report JSON here")
+    parser.add_argument(
+        "--archive", action="store_true", help="then export the gallery and import it elsewhere"
+    )
+    args = parser.parse_args()
+    source = args.dataset or _datasets() / "lfw_deepfunneled"
+    levels = [int(v) for v in args.concurrency.split(",")]
+    rows = []
+    archive_rows: list[tuple[str, float, str]] = []
+    printed = False
+    with tempfile.TemporaryDirectory(prefix="bench-import-") as tmp:
+        run_dir = Path(tmp)
+        people, photos = _link_people(source, args.people, run_dir / "people")
+        print(f"{people} persons, {photos} photos from {source}", file=sys.stderr)
+        models = prepare_models(run_dir / "models")
+        reports = args.reports or run_dir / "reports"
+        reports.mkdir(parents=True, exist_ok=True)
+        for level in levels:
+            replica = Replica(
+                f"server-c{level}", run_dir=run_dir, models_dir=models, env={"OMP_NUM_THREADS": "1"}
+            )
+            replica.start()
+            try:
+                replica.wait_ready()
+                for run in ("first", "re-run"):
+                    report = reports / f"import-c{level}-{run}.json"
+                    wall, summary = _run_import(
+                        replica.url, run_dir / "people", concurrency=level, report=report
+                    )
+                    rows.append((level, run, wall, summary))
+                if args.archive and level == levels[-1]:
+                    _print_folder_rows(rows)  # printed first: the archive step may still fail
+                    printed = True
+                    archive_rows = _archive_round_trip(replica, run_dir, models)
+            finally:
+                replica.stop()
+    if not printed:
+        _print_folder_rows(rows)
     if archive_rows:
         print()
         print("| archive step | wall s | what |")

@@ -93,6 +93,8 @@ class _Call(Generic[T]):
     files: _Files | None = None
     data: dict[str, str] | None = None
     content: Iterable[bytes] | None = None  # a raw body streamed as it is read (never replayed)
+    # The answer may take as long as the work it reports (a whole-gallery import): no read/write bound.
+    unbounded: bool = False
     headers: Mapping[str, str] = field(default_factory=dict)
 
 
@@ -212,7 +214,14 @@ class _Endpoints:
     @staticmethod
     def export_gallery() -> _Call[None]:
         # Streamed by the client itself (ActiveFaceClient.export_gallery): decode is never called.
-        return _Call("GET", "/v1/gallery/export", _no_content, retry=False, headers={"Accept": _ARCHIVE})
+        return _Call(
+            "GET",
+            "/v1/gallery/export",
+            _no_content,
+            retry=False,
+            headers={"Accept": _ARCHIVE},
+            unbounded=True,
+        )
 
     @staticmethod
     def import_gallery(archive: Iterable[bytes]) -> _Call[GalleryImportReport]:
@@ -224,6 +233,7 @@ class _Endpoints:
             retry=False,
             content=archive,
             headers={"Content-Type": _ARCHIVE},
+            unbounded=True,
         )
 
     @staticmethod
@@ -458,7 +468,7 @@ class _BaseClient:
             data=call.data,
             content=call.content,
             headers={**self._headers, **call.headers, "X-Request-ID": request_id},
-            timeout=self._timeout,
+            timeout=httpx.Timeout(None, connect=self._timeout.connect) if call.unbounded else self._timeout,
         )
 
     @staticmethod
@@ -733,6 +743,8 @@ class ActiveFaceClient(_BaseClient):
     ) -> GalleryImportReport:
         """``POST /v1/gallery/import``: upload an archive (streamed from ``archive``), get the report.
 
+        Waits as long as the service works (it checks the whole archive, then stores it: about a minute
+        for 1,500 samples on a loaded 2-core machine), with no read timeout; the connect timeout holds.
         Never retried; importing the same archive again is safe (what is there is skipped). Raises
         :class:`InvalidInput` (``invalid_archive``) or :class:`Conflict` (``archive_not_reembeddable``).
         """
