@@ -44,7 +44,8 @@ gallery and answers **stay / left / right** (`/v1/next-move`) so its next real p
 
 * **Keys**: send `Authorization: Bearer <key>` or `X-API-Key: <key>` (the *Authorize* button). Roles:
   `robot` (recognize, verify, synthesize, next-move, sessions) < `operator` (+ the gallery) < `admin`
-  (+ `/metrics`, whole-gallery export and import). With no keys configured on a loopback bind every route is open.
+  (+ `/metrics`, whole-gallery export and import). With no keys configured on a loopback bind every
+  route is open.
 * **Images**: multipart field `image`, or JSON `{"image_base64": …}` with the other fields beside it.
 * **Errors**: one shape, `{"error": {"code", "message", "detail"}, "request_id"}`; each operation lists the
   codes it can answer.
