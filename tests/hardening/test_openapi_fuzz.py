@@ -194,7 +194,9 @@ def test_stateful_phase_follows_the_links_to_every_operation_without_a_failure(
     for seed in STATEFUL_SEEDS:
         loaded = schemathesis.openapi.from_asgi(
             "/openapi.json", app, config=SchemathesisConfig.from_path(LIVE_CONFIG)
-        )
+        ).exclude(path_regex="^/v1/gallery/")
+        # The archive routes are in no link chain (no id in, none out): left out, so the steps of a run
+        # go to the chains (they are fuzzed by test_operation_conforms_to_its_schema and the live run).
         loaded.hook("map_case")(with_real_faces)
         loaded.config.phases.update(phases=["stateful"])
         loaded.config.seed = seed
