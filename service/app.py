@@ -17,6 +17,7 @@ from service.api.openapi import build_openapi
 from service.api.readiness import Readiness
 from service.api.routes import (
     corrections,
+    gallery_transfer,
     health,
     metrics,
     next_move,
@@ -44,8 +45,8 @@ gallery and answers **stay / left / right** (`/v1/next-move`) so its next real p
 
 * **Keys**: send `Authorization: Bearer <key>` or `X-API-Key: <key>` (the *Authorize* button). Roles:
   `robot` (recognize, verify, synthesize, next-move, sessions, correcting its own sessions) < `operator`
-  (+ the gallery, every correction) < `admin` (+ `/metrics`). With no keys configured on a loopback bind
-  every route is open.
+  (+ the gallery, every correction) < `admin` (+ `/metrics`, whole-gallery export and import). With no
+  keys configured on a loopback bind every route is open.
 * **Images**: multipart field `image`, or JSON `{"image_base64": …}` with the other fields beside it.
 * **Errors**: one shape, `{"error": {"code", "message", "detail"}, "request_id"}`; each operation lists the
   codes it can answer.
@@ -61,6 +62,7 @@ _TAGS = [
         "name": "corrections",
         "description": "That's not X: mark an answer as wrong, list and undo corrections.",
     },
+    {"name": "transfer", "description": "The whole gallery as an archive, out and in (admin role)."},
     {"name": "health", "description": "Liveness and readiness probes (no key)."},
     {"name": "observability", "description": "Prometheus metrics (admin role)."},
     {"name": "meta", "description": "Links to the console and these docs."},
@@ -202,11 +204,20 @@ def create_app(settings: Settings | None = None, *, core: Core | None = None) ->
     limits = BodyLimits(
         json_bytes=settings.max_json_body_bytes,
         frame_bytes=settings.max_upload_bytes * 4 // 3 + 64 * 1024,
+        archive_bytes=settings.max_import_bytes,
     )
-    keyed = [
-        m.router
-        for m in (persons, recognize, verify, synthesize, next_move, session_list, corrections, metrics)
-    ]
+    modules = (
+        persons,
+        gallery_transfer,
+        recognize,
+        verify,
+        synthesize,
+        next_move,
+        session_list,
+        corrections,
+        metrics,
+    )
+    keyed = [m.router for m in modules]
     rules = [*RouteRule.of(health.router), *(rule for r in keyed for rule in RouteRule.of(r, keyed=True))]
     app.add_middleware(
         RequestGuard, rules=rules, security=app.state.security, metrics=app.state.metrics, limits=limits

@@ -16,10 +16,10 @@ import logging
 import random
 import time
 import uuid
-from collections.abc import AsyncIterator, Callable, Iterator, Mapping, Sequence
+from collections.abc import AsyncIterator, Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import TracebackType
-from typing import Any, Generic, Literal, Self, TypeAlias, TypeVar
+from typing import IO, Any, Generic, Literal, Self, TypeAlias, TypeVar
 from urllib.parse import quote
 
 import anyio
@@ -34,6 +34,7 @@ from clients.sdk._schemas import (
     ErrorResponse,
     FacePublic,
     FacesPublic,
+    GalleryImportReport,
     HealthPublic,
     NextMoveResponse,
     PersonCreate,
@@ -71,6 +72,9 @@ _RETRY_ERRORS: tuple[type[httpx.TransportError], ...] = (
 _NEVER_SENT: tuple[type[httpx.TransportError], ...] = (httpx.ConnectError, httpx.ConnectTimeout)
 
 AuthScheme: TypeAlias = Literal["api-key", "bearer"]
+_ARCHIVE = "application/x-tar"
+# A gallery archive is read and written in pieces of this size.
+_ARCHIVE_CHUNK = 256 * 1024
 T = TypeVar("T")
 M = TypeVar("M", bound=pydantic.BaseModel)
 _Files: TypeAlias = dict[str, tuple[str, bytes, str]]
@@ -85,10 +89,13 @@ class _Call(Generic[T]):
     decode: Callable[[httpx.Response], T]
     retry: bool  # may be replayed (on 429/503/connection failures)
     ok: frozenset[int] = frozenset({200})
-    params: Mapping[str, int] | None = None
+    params: Mapping[str, int | str] | None = None
     json: dict[str, Any] | None = None
     files: _Files | None = None
     data: dict[str, str] | None = None
+    content: Iterable[bytes] | None = None  # a raw body streamed as it is read (never replayed)
+    # The answer may take as long as the work it reports (a whole-gallery import): no read/write bound.
+    unbounded: bool = False
     headers: Mapping[str, str] = field(default_factory=dict)
 
 
@@ -154,10 +161,11 @@ class _Endpoints:
         )
 
     @staticmethod
-    def list_persons(offset: int, limit: int) -> _Call[PersonsPublic]:
-        return _Call(
-            "GET", "/v1/persons", _model(PersonsPublic), retry=True, params={"offset": offset, "limit": limit}
-        )
+    def list_persons(offset: int, limit: int, name: str | None) -> _Call[PersonsPublic]:
+        params: dict[str, int | str] = {"offset": offset, "limit": limit}
+        if name is not None:
+            params["name"] = name
+        return _Call("GET", "/v1/persons", _model(PersonsPublic), retry=True, params=params)
 
     @staticmethod
     def get_person(person_id: str) -> _Call[PersonPublic]:
@@ -209,6 +217,31 @@ class _Endpoints:
     def delete_face(person_id: str, face_id: str) -> _Call[None]:
         path = f"/v1/persons/{_segment(person_id, 'person_id')}/faces/{_segment(face_id, 'face_id')}"
         return _Call("DELETE", path, _no_content, retry=True, ok=frozenset({204}))
+
+    @staticmethod
+    def export_gallery() -> _Call[None]:
+        # Streamed by the client itself (ActiveFaceClient.export_gallery): decode is never called.
+        return _Call(
+            "GET",
+            "/v1/gallery/export",
+            _no_content,
+            retry=False,
+            headers={"Accept": _ARCHIVE},
+            unbounded=True,
+        )
+
+    @staticmethod
+    def import_gallery(archive: Iterable[bytes]) -> _Call[GalleryImportReport]:
+        # Never replayed: the body is a stream, read once.
+        return _Call(
+            "POST",
+            "/v1/gallery/import",
+            _model(GalleryImportReport),
+            retry=False,
+            content=archive,
+            headers={"Content-Type": _ARCHIVE},
+            unbounded=True,
+        )
 
     @staticmethod
     def recognize(image: ImageInput, k: int | None = None) -> _Call[RecognizeResponse]:
@@ -446,8 +479,9 @@ class _BaseClient:
             json=call.json,
             files=call.files,
             data=call.data,
+            content=call.content,
             headers={**self._headers, **call.headers, "X-Request-ID": request_id},
-            timeout=self._timeout,
+            timeout=httpx.Timeout(None, connect=self._timeout.connect) if call.unbounded else self._timeout,
         )
 
     @staticmethod
@@ -643,9 +677,9 @@ class ActiveFaceClient(_BaseClient):
         """``POST /v1/persons`` (never retried: a replay would create a second person)."""
         return self._send(_Endpoints.create_person(name, metadata))
 
-    def list_persons(self, *, offset: int = 0, limit: int = 50) -> PersonsPublic:
-        """``GET /v1/persons``: one page, oldest first."""
-        return self._send(_Endpoints.list_persons(offset, limit))
+    def list_persons(self, *, offset: int = 0, limit: int = 50, name: str | None = None) -> PersonsPublic:
+        """``GET /v1/persons``: one page, oldest first; ``name`` keeps the names containing it (any case)."""
+        return self._send(_Endpoints.list_persons(offset, limit, name))
 
     def iter_persons(self, *, page_size: int = 100) -> Iterator[PersonPublic]:
         """Every person, fetching pages of ``page_size`` as needed."""
@@ -688,6 +722,56 @@ class ActiveFaceClient(_BaseClient):
     def delete_face(self, person_id: str, face_id: str) -> None:
         """``DELETE /v1/persons/{id}/faces/{face_id}``."""
         self._send(_Endpoints.delete_face(person_id, face_id))
+
+    # -- whole-gallery archives (admin) -------------------------------------------------------------
+
+    def export_gallery(self, out: IO[bytes], *, progress: Callable[[int], None] | None = None) -> int:
+        """``GET /v1/gallery/export``: stream the archive into ``out``; returns the bytes written.
+
+        Never retried: an archive cut short lacks its ``end.json`` (an import refuses it), so call again.
+        ``progress(n)`` is called with the byte count of each piece written.
+        """
+        self._check_open()
+        call = _Endpoints.export_gallery()
+        replica = self._current
+        request = self._build(self._http, call, self._new_request_id(), replica)
+        written = 0
+        try:
+            response = self._http.send(request, stream=True)
+            try:
+                if response.status_code != 200:
+                    response.read()
+                    raise _api_error(response)
+                for chunk in response.iter_bytes(_ARCHIVE_CHUNK):
+                    out.write(chunk)
+                    written += len(chunk)
+                    if progress is not None:
+                        progress(len(chunk))
+            finally:
+                response.close()
+        except httpx.HTTPError as exc:
+            url = self._urls[replica]
+            raise TransportError(f"{call.method} {url}{call.path} failed: {exc!r}") from exc
+        return written
+
+    def import_gallery(
+        self, archive: IO[bytes], *, progress: Callable[[int], None] | None = None
+    ) -> GalleryImportReport:
+        """``POST /v1/gallery/import``: upload an archive (streamed from ``archive``), get the report.
+
+        Waits as long as the service works (it checks the whole archive, then stores it: about a minute
+        for 1,500 samples on a loaded 2-core machine), with no read timeout; the connect timeout holds.
+        Never retried; importing the same archive again is safe (what is there is skipped). Raises
+        :class:`InvalidInput` (``invalid_archive``) or :class:`Conflict` (``archive_not_reembeddable``).
+        """
+
+        def pieces() -> Iterator[bytes]:
+            while chunk := archive.read(_ARCHIVE_CHUNK):
+                if progress is not None:
+                    progress(len(chunk))
+                yield chunk
+
+        return self._send(_Endpoints.import_gallery(pieces()))
 
     # -- recognition, synthesis, active sessions ---------------------------------------------------
 
@@ -869,8 +953,10 @@ class AsyncActiveFaceClient(_BaseClient):
     async def create_person(self, name: str, *, metadata: Mapping[str, Any] | None = None) -> PersonPublic:
         return await self._send(_Endpoints.create_person(name, metadata))
 
-    async def list_persons(self, *, offset: int = 0, limit: int = 50) -> PersonsPublic:
-        return await self._send(_Endpoints.list_persons(offset, limit))
+    async def list_persons(
+        self, *, offset: int = 0, limit: int = 50, name: str | None = None
+    ) -> PersonsPublic:
+        return await self._send(_Endpoints.list_persons(offset, limit, name))
 
     async def iter_persons(self, *, page_size: int = 100) -> AsyncIterator[PersonPublic]:
         offset: int | None = 0

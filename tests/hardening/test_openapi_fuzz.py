@@ -36,6 +36,7 @@ from schemathesis.specs.openapi.checks import (
     response_schema_conformance,
     status_code_conformance,
 )
+from schemathesis.transport.serialization import Binary
 
 from service.app import create_app
 from service.auth import generate_key, hash_key_line
@@ -66,7 +67,13 @@ def _operations() -> list[tuple[str, str]]:
 
 OPERATIONS = _operations()
 #: Operations without parameters or body: hypothesis can only generate one distinct request.
-NO_INPUT = {("GET", "/"), ("GET", "/healthz"), ("GET", "/readyz"), ("GET", "/metrics")}
+NO_INPUT = {
+    ("GET", "/"),
+    ("GET", "/healthz"),
+    ("GET", "/readyz"),
+    ("GET", "/metrics"),
+    ("GET", "/v1/gallery/export"),
+}
 #: POSTs whose only input is their path (no body, no query): no hostile body value can be generated.
 NO_BODY = {("POST", "/v1/sessions/{session_id}/correction")}
 
@@ -191,7 +198,9 @@ def test_stateful_phase_follows_the_links_to_every_operation_without_a_failure(
     for seed in STATEFUL_SEEDS:
         loaded = schemathesis.openapi.from_asgi(
             "/openapi.json", app, config=SchemathesisConfig.from_path(LIVE_CONFIG)
-        )
+        ).exclude(path_regex="^/v1/gallery/")
+        # The archive routes are in no link chain (no id in, none out): left out, so the steps of a run
+        # go to the chains (they are fuzzed by test_operation_conforms_to_its_schema and the live run).
         loaded.hook("map_case")(with_real_faces)
         loaded.config.phases.update(phases=["stateful"])
         loaded.config.seed = seed
@@ -287,7 +296,8 @@ _PLACEHOLDER = "__hostile__"
 def _is_hostile(case: schemathesis.Case[Any]) -> bool:
     texts = {v.decode("utf-8", "replace") for v in HOSTILE_TEXT.values()}
     body = case.body
-    if isinstance(body, bytes):
+    # Raw JSON bytes (a hostile variant), or a generated binary body (the gallery archive): arbitrary bytes.
+    if isinstance(body, bytes | Binary):
         return True
     if isinstance(body, dict) and any(
         v in HOSTILE_TEXT.values() for v in body.values() if isinstance(v, bytes)
@@ -361,7 +371,10 @@ def _baseline(path: str, fields: dict[str, list[str]]) -> dict[str, Any] | None:
     return None
 
 
-INPUT_OPERATIONS = [op for op in OPERATIONS if op not in NO_INPUT]
+#: One opaque binary body and no field to replace: its hostile archives (traversal, links, pax headers,
+#: huge members, bad JSON, versions, truncation) are tests/service/api/test_gallery_transfer.py's.
+FIELDLESS = {("POST", "/v1/gallery/import")}
+INPUT_OPERATIONS = [op for op in OPERATIONS if op not in NO_INPUT and op not in FIELDLESS]
 
 
 @pytest.mark.parametrize(("method", "path"), INPUT_OPERATIONS, ids=[f"{m} {p}" for m, p in INPUT_OPERATIONS])
