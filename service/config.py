@@ -103,6 +103,14 @@ class Settings(BaseSettings):
     # below this (0.02: 50 to 1 against; the move-cost knob). A ratio, not a posterior: see PolicyConfig.
     unknown_below: float = Field(0.02, ge=0.0, le=1.0)
 
+    # Liveness from the robot's moves (issue 22, service.active.liveness). "required": a session names
+    # someone only once a move has shown a 3D head (it asks one move of θ when it would otherwise name
+    # before moving); "optional": answers only report it. A session's first frame may set it.
+    liveness: Literal["optional", "required"] = "optional"
+    # The liveness operating point (score >= it: live), fitted on Pointing'04 series 1 sessions and
+    # rendered attacks at BPCER 1 % (bench/liveness.py --fit; docs/results/liveness.md).
+    liveness_threshold: float = Field(0.5, ge=0.0, le=1.0)
+
     # Active policy defaults (overridable per session).
     theta_deg: float = Field(15.0, ge=MIN_STEP_DEG, le=MAX_STEP_DEG)
     max_steps: int = Field(2, ge=0, le=8)

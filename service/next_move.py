@@ -72,6 +72,8 @@ def session_defaults(settings: Settings) -> dict[str, Any]:
         "fusion": settings.fusion,
         "stop": settings.stop,
         "unknown_below": settings.unknown_below,
+        "liveness": settings.liveness,
+        "liveness_threshold": settings.liveness_threshold,
     }
 
 
@@ -284,6 +286,7 @@ class NextMoveService:
                 moved_deg=request.moved_deg,
                 could_not_move=request.could_not_move,
                 moved_pitch_deg=moved_pitch,
+                landmarks=tuple((float(x), float(y)) for x, y in face.detection.landmarks),
             )
         timings["search"] = (time.perf_counter() - t1) * 1e3
         synth_reasons: dict[float, str] = {}

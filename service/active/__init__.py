@@ -33,6 +33,14 @@ from service.active.direction import (
     yaw_change_sign,
 )
 from service.active.fusion import Fused, fuse
+from service.active.liveness import (
+    LIVENESS_DECISIONS,
+    LIVENESS_MODES,
+    Liveness,
+    LivenessDecision,
+    LivenessMode,
+    assess,
+)
 from service.active.observation import (
     Candidate,
     Decision,
@@ -70,6 +78,8 @@ __all__ = [
     "DEFAULT_THETA",
     "DEFAULT_THRESHOLD_T",
     "FUSIONS",
+    "LIVENESS_DECISIONS",
+    "LIVENESS_MODES",
     "MAX_MAX_STEPS",
     "MAX_STEP_DEG",
     "MIN_STEP_DEG",
@@ -87,6 +97,9 @@ __all__ = [
     "Fusion",
     "Identity",
     "LearnedPolicy",
+    "Liveness",
+    "LivenessDecision",
+    "LivenessMode",
     "Observation",
     "Policy",
     "PolicyConfig",
@@ -104,6 +117,7 @@ __all__ = [
     "SyntheticFrontalPolicy",
     "ViewScore",
     "action_for",
+    "assess",
     "box_iou",
     "delta_key",
     "frc_from_distance",

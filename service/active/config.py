@@ -7,6 +7,8 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Literal, get_args
 
+from service.active.liveness import LIVENESS_MODES, LivenessMode
+
 __all__ = [
     "AXES",
     "DEFAULT_MAX_STEPS",
@@ -95,6 +97,12 @@ class PolicyConfig:
             move up/down). Only ``pose-steps`` uses pitch; the other policies ignore it.
         pitch_theta: the pitch step θp in degrees of observed pitch, 1 ≤ θp ≤ 90; a face whose
             |pitch| < θp/2 counts as frontal in pitch.
+        liveness: ``"optional"`` (the answers report liveness, nothing else changes) or ``"required"``:
+            a name needs a ``live`` decision, so when a session would name someone before any yaw move
+            it first asks one move of θ (``liveness_move``, towards frontal, the other side if refused)
+            and answers on the next frame showing the face (``liveness_checked``).
+        liveness_threshold: the liveness operating point (score ≥ it: ``live``), set by the service
+            from ``Settings.liveness_threshold``, never by a client.
 
     Usage::
 
@@ -119,6 +127,8 @@ class PolicyConfig:
     prior: float = 0.1
     axes: Axes = "yaw"
     pitch_theta: float = DEFAULT_PITCH_THETA
+    liveness: LivenessMode = "optional"
+    liveness_threshold: float = 0.5
 
     def __post_init__(self) -> None:
         # bool is an int subclass; refuse it where a count is meant, it is always a caller mistake.
@@ -145,6 +155,7 @@ class PolicyConfig:
             ("unknown_below", 0.0, 1.0, False),
             ("evidence_weight", 0.0, 1.0, True),
             ("prior", 0.0, 1.0, True),
+            ("liveness_threshold", 0.0, 1.0, False),
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
@@ -157,6 +168,8 @@ class PolicyConfig:
         if self.axes not in AXES:
             raise ValueError(f"axes must be one of {', '.join(AXES)}; got {self.axes!r}")
         _check_step("pitch_theta", self.pitch_theta)
+        if self.liveness not in LIVENESS_MODES:
+            raise ValueError(f"liveness must be one of {', '.join(LIVENESS_MODES)}; got {self.liveness!r}")
         object.__setattr__(self, "theta", float(self.theta))
         object.__setattr__(self, "pitch_theta", float(self.pitch_theta))
         object.__setattr__(self, "threshold_t", float(self.threshold_t))
@@ -168,6 +181,11 @@ class PolicyConfig:
         0.8
         """
         return self.min_confidence if views <= 1 else max(self.min_confidence, self.session_min_confidence)
+
+    @property
+    def liveness_required(self) -> bool:
+        """Whether a name needs a ``live`` liveness decision."""
+        return self.liveness == "required"
 
     @property
     def moves_pitch(self) -> bool:

@@ -15,6 +15,7 @@ from types import MappingProxyType
 from typing import Any
 
 from service.active.direction import Action
+from service.active.liveness import UNDECIDED, Landmarks, Liveness, check_landmarks
 
 __all__ = [
     "Candidate",
@@ -217,6 +218,8 @@ class Observation:
         moved_pitch_deg: the pitch twin of ``moved_deg`` (observed-pitch change actually made).
         could_not_move: the robot could not make the move it was asked for (position unchanged);
             one answer moves one axis, so this is about that axis.
+        landmarks: the target face's 5 detector landmarks in this frame (image pixels, YuNet order);
+            the liveness check (:mod:`service.active.liveness`) compares them across frames.
 
     Usage::
 
@@ -232,10 +235,13 @@ class Observation:
     could_not_move: bool = False
     pitch: float | None = None
     moved_pitch_deg: float | None = None
+    landmarks: Landmarks | None = None
 
     def __post_init__(self) -> None:
         if not self.face_found and self.real.candidates:
             raise ValueError("face_found is False but the real view has candidates")
+        if self.landmarks is not None:
+            object.__setattr__(self, "landmarks", check_landmarks(self.landmarks))
         if self.could_not_move and self.moved_deg not in (None, 0.0):
             raise ValueError(f"could_not_move is True but moved_deg is {self.moved_deg!r}")
         if self.could_not_move and self.moved_pitch_deg not in (None, 0.0):
@@ -284,6 +290,7 @@ class Reason(StrEnum):
     TRY_OTHER_SIDE = "try_other_side"  # the asked move was impossible; the other side is worth a try
     TRY_OTHER_AXIS = "try_other_axis"  # the asked move was impossible; the other axis is worth a try
     NO_FACE_RETRY = "no_face_retry"  # no target face: stay and send another frame
+    LIVENESS_MOVE = "liveness_move"  # liveness="required": one move to tell a head from a picture
     # Done.
     REAL_BEST = "real_best"  # the real frame scored at least as well as every synthesized view
     CONFIDENT = "confident"  # real FRC > t, or (stop="settled") the session's confidence names someone
@@ -298,6 +305,7 @@ class Reason(StrEnum):
     STATIC = "static"
     LEARNED_STAY = "learned_stay"  # the learned policy's Q-values favour answering now
     SYNTH_BEST = "synth_best"  # synthetic baselines: a synthesized view gave the answer
+    LIVENESS_CHECKED = "liveness_checked"  # the frame after the liveness move: answered
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -309,7 +317,8 @@ class Decision:
     ``static+synthetic`` baselines whose definition lets a synthesized view win
     (``from_synthetic`` is then True). ``identity`` is the most likely gallery identity even when it
     is not named; :attr:`recognized` says whether it is named: its calibrated ``confidence`` reaches
-    the session's operating point ``min_confidence`` (:attr:`PolicyConfig.min_confidence`).
+    the session's operating point ``min_confidence`` (:attr:`PolicyConfig.min_confidence`) and, when
+    the session requires liveness (``liveness_required``), the ``liveness`` decision is ``live``.
 
     Attributes:
         action: what the robot should do now ("stay" when done or when it should re-send a frame).
@@ -323,6 +332,8 @@ class Decision:
         total_yaw_change_deg: observed-yaw change made since the first frame (as reported).
         pitch_change_deg, total_pitch_change_deg: their pitch twins (0 unless the session declared
             ``axes="yaw,pitch"``). One answer moves one axis: at most one of the two changes is non-zero.
+        liveness: the session's liveness so far (:func:`service.active.liveness.assess`).
+        liveness_required: the session was started with ``liveness="required"``.
 
     Usage::
 
@@ -351,11 +362,19 @@ class Decision:
     candidates: tuple[Candidate, ...] = ()
     pitch_change_deg: float = 0.0
     total_pitch_change_deg: float = 0.0
+    liveness: Liveness = UNDECIDED
+    liveness_required: bool = False
 
     @property
     def recognized(self) -> bool:
-        """True when the identity is named: calibrated confidence at the operating point, and within
-        the embedder threshold (FRC > 0: the paper's rule still bounds it)."""
+        """True when the identity is named: calibrated confidence at the operating point, within the
+        embedder threshold (FRC > 0: the paper's rule still bounds it) and, if the session requires
+        liveness, a ``live`` decision (an ``attack`` or ``undecided`` session names nobody)."""
+        return self.identified and (not self.liveness_required or self.liveness.decision == "live")
+
+    @property
+    def identified(self) -> bool:
+        """:attr:`recognized` before the liveness requirement: the recognition alone would name someone."""
         return self.identity is not None and self.frc > 0.0 and self.confidence >= self.min_confidence
 
     def to_dict(self) -> dict[str, Any]:
@@ -380,4 +399,5 @@ class Decision:
             "candidates": [c.to_dict() for c in self.candidates],
             "pitch_change_deg": self.pitch_change_deg,
             "total_pitch_change_deg": self.total_pitch_change_deg,
+            "liveness": {**self.liveness.to_dict(), "required": self.liveness_required},
         }

@@ -37,6 +37,13 @@ Messy robots, handled the same way by every policy:
   (a None result is a "no face" frame for the policy).
 * ``could_not_move`` / ``moved_deg`` when no move was asked (first frame, after ``stay``): not a
   refusal; a reported angle is added to ``offset_deg`` without counting a move.
+
+Liveness (:mod:`service.active.liveness`): every answer carries the session's liveness. With
+``liveness="required"`` a name needs a ``live`` decision: when a policy would finish naming someone while
+the liveness is still undecided (no yaw move made), it asks one move of θ instead (``liveness_move``;
+towards frontal, the other side as fallback) and finishes on the next frame showing the face
+(``liveness_checked``). An ``attack`` (or, when the robot could not move, ``undecided``) session names
+nobody.
 """
 
 from __future__ import annotations
@@ -62,6 +69,7 @@ from service.active.config import (
 from service.active.direction import action_for, pitch_action_for
 from service.active.fusion import Fused, fuse
 from service.active.learned import STAY, LearnedParameters, features, packaged_parameters, yaw_change
+from service.active.liveness import assess
 from service.active.observation import Decision, Observation, Reason, ViewScore, delta_key
 from service.active.state import RealView, SessionState
 
@@ -166,11 +174,15 @@ class Policy(ABC):
         if missing:
             raise ValueError(f"observation lacks synthesized views for Δ = {missing} (see views_needed)")
         state = self._record(state, obs)
-        settled = self._settled(state)
-        if settled is not None:
+        settled = None if state.liveness_probe else self._settled(state)
+        if state.liveness_probe:
+            state, decision = self._finish(state, obs, Reason.LIVENESS_CHECKED)
+        elif settled is not None:
             state, decision = self._finish(state, obs, settled)
         else:
             state, decision = self._decide(state, obs)
+        if decision.done and self._needs_liveness_move(state, decision):
+            state, decision = self._liveness_move(state, obs)
         synth_frc = tuple((d, obs.synth[d].frc) for d in sorted(needed))
         return state, replace(decision, synth_frc=synth_frc)
 
@@ -208,6 +220,24 @@ class Policy(ABC):
         if fused.evidence < math.log(max(cfg.unknown_below, 1e-300)):
             return Reason.SETTLED_UNKNOWN
         return None
+
+    def _needs_liveness_move(self, state: SessionState, decision: Decision) -> bool:
+        """A name is about to be given in a session that requires liveness but cannot tell yet."""
+        return (
+            self._config.liveness_required
+            and not state.liveness_probe
+            and decision.identified
+            and decision.liveness.decision == "undecided"
+        )
+
+    def _liveness_move(self, state: SessionState, obs: Observation) -> tuple[SessionState, Decision]:
+        """Reopen a finished session for one move of θ, towards frontal when the pose says which way is
+        frontal (the better view for recognition too), else towards the image's right; the other side is
+        the fallback. Either side measures liveness as well."""
+        theta = self._config.theta
+        side = _towards_frontal(obs.yaw, theta) or 1
+        state = replace(state, done=False, liveness_probe=True)
+        return self._move(state, obs, side * theta, Reason.LIVENESS_MOVE, fallback=-side * theta)
 
     def _account(self, state: SessionState, obs: Observation) -> tuple[SessionState, _Axis | None]:
         """Apply the robot's report to ``state``; also returns the axis of the asked move if it was
@@ -264,6 +294,7 @@ class Policy(ABC):
             offset_deg=state.offset_deg,
             pitch=obs.pitch,
             pitch_offset_deg=state.pitch_offset_deg,
+            landmarks=obs.landmarks,
         )
         return replace(state, views=(*state.views, view), no_face_streak=0)
 
@@ -357,6 +388,8 @@ class Policy(ABC):
             confidence=fused.confidence if fused else 0.0,
             min_confidence=self._config.naming_point(_pooled(state)),
             candidates=fused.ranking if fused else (),
+            liveness=assess(state.views, threshold=self._config.liveness_threshold),
+            liveness_required=self._config.liveness_required,
         )
 
     def _frc_confident(self, obs: Observation) -> bool:

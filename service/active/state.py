@@ -8,21 +8,26 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any
 
+from service.active.liveness import Landmarks, check_landmarks
 from service.active.observation import ViewScore
 
 __all__ = ["STATE_VERSION", "RealView", "SessionState"]
 
 # Bump when the dict layout changes, so a session store never feeds an old layout to new code.
 # 2 added the pitch axis (issue 15); a version-1 dict (yaw only) still reads, its pitch fields at rest.
-STATE_VERSION = 2
-_READABLE_VERSIONS = (1, STATE_VERSION)
+# 3 added the views' landmarks and the liveness probe (issue 22); a version-1/2 view has no landmarks,
+# so such a session's liveness stays undecided.
+STATE_VERSION = 3
+_READABLE_VERSIONS = (1, 2, STATE_VERSION)
 
 
 @dataclass(frozen=True, slots=True)
 class RealView:
     """A real frame in which the target face was found: its scores, estimated yaw and pitch, and where
     it was taken (``offset_deg`` / ``pitch_offset_deg``: observed-yaw / -pitch change since the
-    session's first frame).
+    session's first frame). ``landmarks`` are the face's 5 detector landmarks in that frame
+    (:data:`service.active.liveness.Landmarks`; None when unknown), which the liveness check compares
+    across frames.
 
     Usage: ``state.views[decision.best_view].offset_deg`` is where the answering photo was taken.
     """
@@ -32,6 +37,7 @@ class RealView:
     offset_deg: float
     pitch: float | None = None
     pitch_offset_deg: float = 0.0
+    landmarks: Landmarks | None = None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -57,6 +63,8 @@ class SessionState:
         frames: observations consumed.
         rng: ``random`` policy's generator state (splitmix64), so a replay draws the same sides.
         done: the session is over.
+        liveness_probe: a move was asked only to check liveness (``liveness="required"``); the next frame
+            showing the face ends the session.
 
     Usage::
 
@@ -80,6 +88,7 @@ class SessionState:
     pitch_offset_deg: float = 0.0
     pending_pitch_deg: float | None = None
     fallback_pitch_deg: float | None = None
+    liveness_probe: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -91,6 +100,7 @@ class SessionState:
                     "offset_deg": v.offset_deg,
                     "pitch": v.pitch,
                     "pitch_offset_deg": v.pitch_offset_deg,
+                    "landmarks": [list(p) for p in v.landmarks] if v.landmarks is not None else None,
                     **v.score.to_dict(),
                 }
                 for v in self.views
@@ -108,11 +118,12 @@ class SessionState:
             "pitch_offset_deg": self.pitch_offset_deg,
             "pending_pitch_deg": self.pending_pitch_deg,
             "fallback_pitch_deg": self.fallback_pitch_deg,
+            "liveness_probe": self.liveness_probe,
         }
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> SessionState:
-        """Restore a state (this layout or version 1's); raises ValueError on a foreign version or a
+        """Restore a state (this layout or version 1's or 2's); raises ValueError on a foreign version or a
         malformed dict."""
         version = data.get("version")
         if version not in _READABLE_VERSIONS:
@@ -120,15 +131,17 @@ class SessionState:
                 f"session state version {version!r} is not one of {', '.join(map(str, _READABLE_VERSIONS))}"
             )
         # Version 1 had no pitch fields: such a session never moved in pitch.
-        pitch = data if version == STATE_VERSION else _PITCH_AT_REST
+        pitch = data if version != 1 else _PITCH_AT_REST
+        current = version == STATE_VERSION
         try:
             views = tuple(
                 RealView(
                     score=ViewScore.from_dict(v),
                     yaw=_opt_float(v["yaw"]),
                     offset_deg=float(v["offset_deg"]),
-                    pitch=_opt_float(v["pitch"]) if version == STATE_VERSION else None,
-                    pitch_offset_deg=float(v["pitch_offset_deg"]) if version == STATE_VERSION else 0.0,
+                    pitch=_opt_float(v["pitch"]) if version != 1 else None,
+                    pitch_offset_deg=float(v["pitch_offset_deg"]) if version != 1 else 0.0,
+                    landmarks=_opt_landmarks(v["landmarks"]) if current else None,
                 )
                 for v in data["views"]
             )
@@ -148,6 +161,7 @@ class SessionState:
                 pitch_offset_deg=float(pitch["pitch_offset_deg"]),
                 pending_pitch_deg=_opt_float(pitch["pending_pitch_deg"]),
                 fallback_pitch_deg=_opt_float(pitch["fallback_pitch_deg"]),
+                liveness_probe=_bool(data["liveness_probe"]) if current else False,
             )
         except (KeyError, TypeError) as exc:
             raise ValueError(f"malformed session state: {exc!r}") from exc
@@ -167,6 +181,10 @@ _PITCH_AT_REST: Mapping[str, Any] = MappingProxyType(
 
 def _opt_float(value: Any) -> float | None:
     return None if value is None else float(value)
+
+
+def _opt_landmarks(value: Any) -> Landmarks | None:
+    return None if value is None else check_landmarks(value)
 
 
 def _bool(value: Any) -> bool:

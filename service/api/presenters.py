@@ -23,6 +23,7 @@ from service.api.schemas import (
     FaceRefPublic,
     FacesPublic,
     IdentityPublic,
+    LivenessPublic,
     NextMoveResponse,
     OperatingPointPublic,
     PersonPublic,
@@ -223,6 +224,9 @@ def next_move_public(result: NextMoveResult, recognizer: Recognizer, *, k: int) 
         faces_in_frame=result.faces_in_frame,
         total_yaw_change_deg=d.total_yaw_change_deg,
         total_pitch_change_deg=d.total_pitch_change_deg,
+        liveness=LivenessPublic(
+            score=d.liveness.score, decision=d.liveness.decision, required=d.liveness_required
+        ),
         timings_ms=result.timings_ms,
     )
 

@@ -15,6 +15,8 @@ from service.active import (
     Action,
     Axes,
     Fusion,
+    LivenessDecision,
+    LivenessMode,
     PolicyName,
     Reason,
     Side,
@@ -33,6 +35,7 @@ __all__ = [
     "FacesPublic",
     "HealthPublic",
     "IdentityPublic",
+    "LivenessPublic",
     "NextMoveFields",
     "NextMoveResponse",
     "OperatingPointPublic",
@@ -198,6 +201,12 @@ class NextMoveFields(FrameFields):
         description="Observed-pitch change actually made since the last frame (pose.pitch sign); never on "
         "a first frame (422); ignored on a session started with axes=yaw.",
     )
+    liveness: LivenessMode | None = Field(
+        None,
+        description="Session setting: optional (answers report liveness) | required (a name needs a live "
+        "decision: one move of θ is asked when the session would otherwise answer before moving); default "
+        "ACTIVEFACE_LIVENESS.",
+    )
     k: Candidates = DEFAULT_CANDIDATES
 
     @model_validator(mode="after")
@@ -335,6 +344,22 @@ class OperatingPointPublic(BaseModel):
     )
 
 
+class LivenessPublic(BaseModel):
+    """Is the session's face a 3D head or a flat photo or screen, from the geometry of the robot's moves."""
+
+    score: float | None = Field(
+        description="In [0, 1]: how much the face moved like a 3D head (null before a yaw move of 5° or "
+        "more).",
+    )
+    decision: LivenessDecision = Field(
+        description="live (score at the operating point ACTIVEFACE_LIVENESS_THRESHOLD or above) | attack "
+        "(below) | undecided (no yaw move yet)."
+    )
+    required: bool = Field(
+        description="The session was started with liveness=required: it names someone only when live."
+    )
+
+
 class RecognizedFacePublic(BaseModel):
     box: list[float] = Field(description="[x, y, w, h] in pixels.")
     landmarks: list[list[float]] = Field(description="5 × [x, y]: eyes, nose tip, mouth corners.")
@@ -440,6 +465,7 @@ class NextMoveResponse(BaseModel):
     faces_in_frame: int
     total_yaw_change_deg: float
     total_pitch_change_deg: float = 0.0
+    liveness: LivenessPublic
     timings_ms: dict[str, float]
 
 

@@ -1,0 +1,200 @@
+"""Liveness from the robot's own moves: a 3D head, or a flat photo or screen (issue 22)?
+
+A real head seen after the robot has moved by Δ around it (the reported observed-yaw change) looks
+turned by about Δ, and its nose tip, which stands well in front of the plane of the eyes and mouth
+corners, shifts against that plane by about depth · sin Δ (motion parallax). A printed photo or a screen
+IS a plane: however the robot moves, the face in it keeps the pose it was photographed with, and its
+nose moves with the four other landmarks by one plane-to-plane map. For a face a hand-width or two
+across at a robot's distance that map is affine within landmark noise, so the affine map fitted to the
+four near-planar landmarks (eyes, mouth corners) predicts where a photo's nose goes, not a head's.
+
+From the session's first real frame and each later one with a yaw move between them, two numbers:
+
+* ``pose_gain``: the change of the estimated yaw divided by the reported move (≈ 1 for a head, ≈ 0 for
+  a picture, whose face keeps its pose);
+* ``parallax``: the nose's distance from where the affine map of the other four landmarks puts it,
+  along the eye line, signed by the move, divided by the eye-to-mouth distance (face size; unlike the
+  eye distance it does not shrink with yaw) and by sin |Δ| (≈ the nose's relative depth for a head,
+  ≈ 0 for a picture).
+
+Both are pooled over the pairs, weighted by the size of each pair's move, clipped (a landmark failure
+must not dominate) and mapped to a score in [0, 1] by a logistic model fitted on Pointing'04 series 1
+sessions and rendered attacks (``bench/liveness.py --fit``). The decision is ``live`` at or above the
+operating point (``Settings.liveness_threshold``), ``attack`` below it, and ``undecided`` until a move
+of at least :data:`MIN_MOVE_DEG` in yaw was made (pitch moves do not count: the estimated pitch is
+compressed, see ``DEFAULT_PITCH_THETA``). Geometry only, no texture classifier: a classifier trained on
+our own renderings would learn the renderer.
+
+Usage::
+
+    liveness = assess(state.views, threshold=0.5)
+    liveness.decision, liveness.score     # ("live", 0.97)
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal, Protocol
+
+import numpy as np
+
+__all__ = [
+    "LIVENESS_DECISIONS",
+    "LIVENESS_MODES",
+    "MIN_MOVE_DEG",
+    "UNDECIDED",
+    "WEIGHTS",
+    "Landmarks",
+    "Liveness",
+    "LivenessDecision",
+    "LivenessFeatures",
+    "LivenessMode",
+    "assess",
+    "check_landmarks",
+    "liveness_features",
+    "liveness_score",
+]
+
+#: 5 (x, y) image points in YuNet's order: right eye, left eye, nose tip, right and left mouth corner.
+Landmarks = tuple[tuple[float, float], ...]
+LivenessDecision = Literal["live", "attack", "undecided"]
+LIVENESS_DECISIONS: tuple[LivenessDecision, ...] = ("live", "attack", "undecided")
+#: ``optional``: reported only; ``required``: a name needs a ``live`` decision (see PolicyConfig).
+LivenessMode = Literal["optional", "required"]
+LIVENESS_MODES: tuple[LivenessMode, ...] = ("optional", "required")
+
+#: The smallest yaw move (degrees) that says anything: below it, parallax and pose change drown in
+#: landmark noise.
+MIN_MOVE_DEG = 5.0
+#: Clip bounds of the two features: a head gives about (1, 0.3); a landmark failure can give anything.
+_GAIN_CLIP = (-1.0, 2.0)
+_PARALLAX_CLIP = (-1.5, 1.5)
+#: Logistic weights on (pose_gain, parallax, 1), fitted on Pointing'04 series 1 (bench/liveness.py --fit).
+WEIGHTS: tuple[float, float, float] = (6.0, 12.0, -4.0)
+
+_PLANAR = (0, 1, 3, 4)  # eyes and mouth corners
+_NOSE = 2
+
+
+class _View(Protocol):
+    """What :func:`liveness_features` reads of a real view (``service.active.state.RealView``)."""
+
+    @property
+    def yaw(self) -> float | None: ...
+
+    @property
+    def offset_deg(self) -> float: ...
+
+    @property
+    def landmarks(self) -> Landmarks | None: ...
+
+
+def check_landmarks(value: Any) -> Landmarks:
+    """``value`` as :data:`Landmarks` (5 finite (x, y) pairs); ValueError otherwise."""
+    try:
+        points = tuple((float(x), float(y)) for x, y in value)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"landmarks must be 5 (x, y) pairs, got {value!r}") from exc
+    if len(points) != 5 or not all(math.isfinite(c) for p in points for c in p):
+        raise ValueError(f"landmarks must be 5 finite (x, y) pairs, got {value!r}")
+    return points
+
+
+@dataclass(frozen=True, slots=True)
+class LivenessFeatures:
+    """The pooled geometry of a session's moves (see the module docstring); ``pairs`` frames used."""
+
+    pose_gain: float
+    parallax: float
+    pairs: int
+
+    def vector(self) -> tuple[float, float, float]:
+        """The clipped regressors of :data:`WEIGHTS`, bias last."""
+        return (
+            min(max(self.pose_gain, _GAIN_CLIP[0]), _GAIN_CLIP[1]),
+            min(max(self.parallax, _PARALLAX_CLIP[0]), _PARALLAX_CLIP[1]),
+            1.0,
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class Liveness:
+    """A session's liveness: ``score`` in [0, 1] (None before a usable move) and its ``decision``.
+
+    Usage: ``Liveness(0.93, "live").to_dict()`` → ``{"score": 0.93, "decision": "live"}``.
+    """
+
+    score: float | None
+    decision: LivenessDecision
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"score": self.score, "decision": self.decision}
+
+
+#: The liveness of a session that has not moved (enough) yet.
+UNDECIDED = Liveness(None, "undecided")
+
+
+def _nose_parallax(a: np.ndarray, b: np.ndarray) -> tuple[float, float] | None:
+    """The nose's transfer error from frame ``a`` to ``b`` along b's eye line (pixels), and b's
+    eye-to-mouth distance; None for degenerate landmarks."""
+    src = np.hstack([a[list(_PLANAR)], np.ones((4, 1))])
+    affine, _, rank, _ = np.linalg.lstsq(src, b[list(_PLANAR)], rcond=None)
+    if rank < 3:
+        return None
+    predicted = np.array([a[_NOSE, 0], a[_NOSE, 1], 1.0]) @ affine
+    eye_line = b[1] - b[0]
+    eye_mid, mouth_mid = (b[0] + b[1]) / 2.0, (b[3] + b[4]) / 2.0
+    length, size = float(np.linalg.norm(eye_line)), float(np.linalg.norm(mouth_mid - eye_mid))
+    if length < 1e-6 or size < 1e-6:
+        return None
+    return float((b[_NOSE] - predicted) @ (eye_line / length)), size
+
+
+def liveness_features(views: Sequence[_View]) -> LivenessFeatures | None:
+    """Pool the first view against each later one moved at least :data:`MIN_MOVE_DEG` in yaw; None when
+    no such pair has a pose and landmarks in both frames."""
+    if not views:
+        return None
+    first = views[0]
+    if first.yaw is None or first.landmarks is None:
+        return None
+    a = np.asarray(first.landmarks, np.float64)
+    turn = gain = parallax = sines = 0.0
+    pairs = 0
+    for view in views[1:]:
+        move = view.offset_deg - first.offset_deg
+        if abs(move) < MIN_MOVE_DEG or view.yaw is None or view.landmarks is None:
+            continue
+        shift = _nose_parallax(a, np.asarray(view.landmarks, np.float64))
+        if shift is None:
+            continue
+        error, size = shift
+        sign = 1.0 if move > 0 else -1.0
+        # Sums, not means of ratios: a 30° pair weighs twice a 15° one, as it measures twice the signal.
+        gain += sign * (view.yaw - first.yaw)
+        turn += abs(move)
+        parallax += sign * error / size
+        sines += math.sin(math.radians(min(abs(move), 90.0)))
+        pairs += 1
+    if pairs == 0:
+        return None
+    return LivenessFeatures(pose_gain=gain / turn, parallax=parallax / sines, pairs=pairs)
+
+
+def liveness_score(features: LivenessFeatures, weights: Sequence[float] = WEIGHTS) -> float:
+    """Probability-like score in [0, 1] that the features come from a 3D head."""
+    z = sum(w * x for w, x in zip(weights, features.vector(), strict=True))
+    # Split by sign so exp never overflows.
+    return 1.0 / (1.0 + math.exp(-z)) if z >= 0 else math.exp(z) / (1.0 + math.exp(z))
+
+
+def assess(views: Sequence[_View], *, threshold: float) -> Liveness:
+    """The session's liveness at the operating point ``threshold`` (``Settings.liveness_threshold``)."""
+    features = liveness_features(views)
+    if features is None:
+        return UNDECIDED
+    score = liveness_score(features)
+    return Liveness(score, "live" if score >= threshold else "attack")
