@@ -132,7 +132,7 @@ def _moire_and_gloss(frame: np.ndarray, yaw_change_deg: float) -> np.ndarray:
     sigma = _GLOSS_SIGMA * w
     gloss = _GLOSS_PEAK * np.exp(-((xs - gx) ** 2 + (ys - gy) ** 2) / (2.0 * sigma * sigma))
     out = frame.astype(np.float64) * moire[..., None] + gloss[..., None]
-    return np.clip(out, 0, 255).astype(np.uint8)
+    return np.asarray(np.clip(out, 0, 255), np.uint8)
 
 
 def render_attack(photo: np.ndarray, kind: AttackKind, *, yaw_change_deg: float) -> np.ndarray:

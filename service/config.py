@@ -110,6 +110,8 @@ class Settings(BaseSettings):
     # The liveness operating point (score >= it: live), fitted on Pointing'04 series 1 sessions and
     # rendered attacks at BPCER 1 % (bench/liveness.py --fit; docs/results/liveness.md).
     liveness_threshold: float = Field(0.5, ge=0.0, le=1.0)
+    # The move (observed-yaw degrees) liveness=required asks before naming; >= 25, the smallest that decides.
+    liveness_move_deg: float = Field(30.0, ge=25.0, le=MAX_STEP_DEG)
 
     # Active policy defaults (overridable per session).
     theta_deg: float = Field(15.0, ge=MIN_STEP_DEG, le=MAX_STEP_DEG)

@@ -74,6 +74,7 @@ def session_defaults(settings: Settings) -> dict[str, Any]:
         "unknown_below": settings.unknown_below,
         "liveness": settings.liveness,
         "liveness_threshold": settings.liveness_threshold,
+        "liveness_move": settings.liveness_move_deg,
     }
 
 

@@ -280,6 +280,7 @@ class _Endpoints:
         moved_pitch_deg: float | None = None,
         axes: str | None = None,
         pitch_theta_deg: float | None = None,
+        liveness: str | None = None,
     ) -> _Call[NextMoveResponse]:
         if seq is not None and seq < 1:
             raise ValueError(f"seq is the frame's number in its session (1 for the first), got {seq}")
@@ -302,6 +303,7 @@ class _Endpoints:
                 "moved_pitch_deg": moved_pitch_deg,
                 "axes": axes,
                 "pitch_theta_deg": pitch_theta_deg,
+                "liveness": liveness,
             }
         )
         # Each frame advances the session's state machine, so a frame is replayed only when it carries
@@ -718,6 +720,7 @@ class ActiveFaceClient(_BaseClient):
         moved_pitch_deg: float | None = None,
         axes: str | None = None,
         pitch_theta_deg: float | None = None,
+        liveness: str | None = None,
     ) -> NextMoveResponse:
         """``POST /v1/next-move``: one robot frame; omit ``session_id`` on the first.
 
@@ -732,6 +735,8 @@ class ActiveFaceClient(_BaseClient):
         default); ``k`` is how many candidates the answer lists. A robot whose camera can also move
         up/down passes ``axes="yaw,pitch"`` (and optionally ``pitch_theta_deg``) on the first frame and
         reports pitch moves (answers with ``pitch_change_deg``, action up/down) as ``moved_pitch_deg``.
+        ``liveness="required"`` (first frame) names someone only once the robot's moves showed a 3D head
+        (the answer's ``liveness``).
         """
         return self._send(
             _Endpoints.next_move(
@@ -752,6 +757,7 @@ class ActiveFaceClient(_BaseClient):
                 moved_pitch_deg=moved_pitch_deg,
                 axes=axes,
                 pitch_theta_deg=pitch_theta_deg,
+                liveness=liveness,
             )
         )
 
@@ -918,6 +924,7 @@ class AsyncActiveFaceClient(_BaseClient):
         moved_pitch_deg: float | None = None,
         axes: str | None = None,
         pitch_theta_deg: float | None = None,
+        liveness: str | None = None,
     ) -> NextMoveResponse:
         return await self._send(
             _Endpoints.next_move(
@@ -938,6 +945,7 @@ class AsyncActiveFaceClient(_BaseClient):
                 moved_pitch_deg=moved_pitch_deg,
                 axes=axes,
                 pitch_theta_deg=pitch_theta_deg,
+                liveness=liveness,
             )
         )
 

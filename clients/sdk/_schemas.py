@@ -21,6 +21,7 @@ __all__ = [
     "FacesPublic",
     "HealthPublic",
     "IdentityPublic",
+    "LivenessPublic",
     "NextMoveResponse",
     "OperatingPointPublic",
     "PersonCreate",
@@ -56,6 +57,7 @@ Reason: TypeAlias = Literal[
     "try_other_side",
     "try_other_axis",
     "no_face_retry",
+    "liveness_move",
     "real_best",
     "confident",
     "settled_unknown",
@@ -69,6 +71,7 @@ Reason: TypeAlias = Literal[
     "static",
     "learned_stay",
     "synth_best",
+    "liveness_checked",
 ]
 """Why the policy answered what it did (stable, machine-readable)."""
 
@@ -136,6 +139,20 @@ class IdentityPublic(_Model):
     name: str
 
 
+class LivenessPublic(_Model):
+    """Is the session's face a 3D head or a flat photo or screen, from the geometry of the robot's moves."""
+
+    score: float | None = Field(
+        description="In [0, 1]: how much the face moved like a 3D head (null before a yaw move of 5° or more)."
+    )
+    decision: Literal["live", "attack", "undecided"] = Field(
+        description="live (score at the operating point ACTIVEFACE_LIVENESS_THRESHOLD or above) | attack (below) | undecided (no yaw move yet)."
+    )
+    required: bool = Field(
+        description="The session was started with liveness=required: it names someone only when live."
+    )
+
+
 class NextMoveResponse(_Model):
     session_id: str
     seq: int = Field(description="The number of the frame this answers (1 for a session's first frame).")
@@ -173,6 +190,7 @@ class NextMoveResponse(_Model):
     faces_in_frame: int
     total_yaw_change_deg: float
     total_pitch_change_deg: float = 0.0
+    liveness: LivenessPublic
     timings_ms: dict[str, float]
 
 
@@ -347,6 +365,7 @@ FaceRefPublic.model_rebuild()
 FacesPublic.model_rebuild()
 HealthPublic.model_rebuild()
 IdentityPublic.model_rebuild()
+LivenessPublic.model_rebuild()
 NextMoveResponse.model_rebuild()
 OperatingPointPublic.model_rebuild()
 PersonCreate.model_rebuild()

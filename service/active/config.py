@@ -7,7 +7,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Literal, get_args
 
-from service.active.liveness import LIVENESS_MODES, LivenessMode
+from service.active.liveness import LIVENESS_MODES, MIN_MOVE_DEG, LivenessMode
 
 __all__ = [
     "AXES",
@@ -98,11 +98,14 @@ class PolicyConfig:
         pitch_theta: the pitch step θp in degrees of observed pitch, 1 ≤ θp ≤ 90; a face whose
             |pitch| < θp/2 counts as frontal in pitch.
         liveness: ``"optional"`` (the answers report liveness, nothing else changes) or ``"required"``:
-            a name needs a ``live`` decision, so when a session would name someone before any yaw move
-            it first asks one move of θ (``liveness_move``, towards frontal, the other side if refused)
-            and answers on the next frame showing the face (``liveness_checked``).
-        liveness_threshold: the liveness operating point (score ≥ it: ``live``), set by the service
-            from ``Settings.liveness_threshold``, never by a client.
+            a name needs a ``live`` decision, so when a session would name someone while its liveness is
+            undecided it first asks one move of ``liveness_move`` (reason ``liveness_move``, towards
+            frontal, the other side if refused) and answers on the next frame showing the face
+            (``liveness_checked``).
+        liveness_threshold, liveness_move: the liveness operating point (score ≥ it: ``live``) and the
+            size in degrees of the move ``liveness="required"`` asks (at least
+            :data:`service.active.liveness.MIN_MOVE_DEG`, so it decides); set by the service from
+            ``Settings``, never by a client.
 
     Usage::
 
@@ -129,6 +132,7 @@ class PolicyConfig:
     pitch_theta: float = DEFAULT_PITCH_THETA
     liveness: LivenessMode = "optional"
     liveness_threshold: float = 0.5
+    liveness_move: float = 30.0
 
     def __post_init__(self) -> None:
         # bool is an int subclass; refuse it where a count is meant, it is always a caller mistake.
@@ -170,6 +174,12 @@ class PolicyConfig:
         _check_step("pitch_theta", self.pitch_theta)
         if self.liveness not in LIVENESS_MODES:
             raise ValueError(f"liveness must be one of {', '.join(LIVENESS_MODES)}; got {self.liveness!r}")
+        _check_step("liveness_move", self.liveness_move)
+        if self.liveness_move < MIN_MOVE_DEG:
+            raise ValueError(
+                f"liveness_move must be at least {MIN_MOVE_DEG:g} degrees, got {self.liveness_move!r}"
+            )
+        object.__setattr__(self, "liveness_move", float(self.liveness_move))
         object.__setattr__(self, "theta", float(self.theta))
         object.__setattr__(self, "pitch_theta", float(self.pitch_theta))
         object.__setattr__(self, "threshold_t", float(self.threshold_t))

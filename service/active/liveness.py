@@ -8,7 +8,9 @@ nose moves with the four other landmarks by one plane-to-plane map. For a face a
 across at a robot's distance that map is affine within landmark noise, so the affine map fitted to the
 four near-planar landmarks (eyes, mouth corners) predicts where a photo's nose goes, not a head's.
 
-From the session's first real frame and each later one with a yaw move between them, two numbers:
+From the session's first real frame within :data:`MAX_ABS_YAW_DEG` of frontal (near a profile the far eye
+is hidden and both the landmarks and the pose saturate) and each later such frame at least
+:data:`MIN_MOVE_DEG` of reported yaw away, two numbers:
 
 * ``pose_gain``: the change of the estimated yaw divided by the reported move (≈ 1 for a head, ≈ 0 for
   a picture, whose face keeps its pose);
@@ -17,13 +19,15 @@ From the session's first real frame and each later one with a yaw move between t
   eye distance it does not shrink with yaw) and by sin |Δ| (≈ the nose's relative depth for a head,
   ≈ 0 for a picture).
 
-Both are pooled over the pairs, weighted by the size of each pair's move, clipped (a landmark failure
-must not dominate) and mapped to a score in [0, 1] by a logistic model fitted on Pointing'04 series 1
-sessions and rendered attacks (``bench/liveness.py --fit``). The decision is ``live`` at or above the
-operating point (``Settings.liveness_threshold``), ``attack`` below it, and ``undecided`` until a move
-of at least :data:`MIN_MOVE_DEG` in yaw was made (pitch moves do not count: the estimated pitch is
-compressed, see ``DEFAULT_PITCH_THETA``). Geometry only, no texture classifier: a classifier trained on
-our own renderings would learn the renderer.
+Both are pooled over the pairs, weighted by the size of each pair's move. The score asks both to look
+like a head: each feature, divided by its scale (:data:`SCALES`), counts fully from 1 to 2 and falls
+off linearly to 0 below 0 and above 3 (a picture gives ≈ 0; a screen's moiré and gloss can throw the
+landmarks anywhere, a head does not turn by 3 × the move), and the score is the smaller of the two,
+clipped to [0, 1]. The scales are fitted on Pointing'04 series 1 sessions and rendered attacks
+(``bench/liveness.py --fit``), like the operating point (``Settings.liveness_threshold``): ``live`` at or
+above it, ``attack`` below, ``undecided`` until such a pair exists. Pitch moves do not count (the
+estimated pitch is compressed, see ``DEFAULT_PITCH_THETA``). Geometry only, no texture classifier: a
+classifier trained on our own renderings would learn the renderer.
 
 Usage::
 
@@ -43,9 +47,10 @@ import numpy as np
 __all__ = [
     "LIVENESS_DECISIONS",
     "LIVENESS_MODES",
+    "MAX_ABS_YAW_DEG",
     "MIN_MOVE_DEG",
+    "SCALES",
     "UNDECIDED",
-    "WEIGHTS",
     "Landmarks",
     "Liveness",
     "LivenessDecision",
@@ -65,14 +70,14 @@ LIVENESS_DECISIONS: tuple[LivenessDecision, ...] = ("live", "attack", "undecided
 LivenessMode = Literal["optional", "required"]
 LIVENESS_MODES: tuple[LivenessMode, ...] = ("optional", "required")
 
-#: The smallest yaw move (degrees) that says anything: below it, parallax and pose change drown in
-#: landmark noise.
-MIN_MOVE_DEG = 5.0
-#: Clip bounds of the two features: a head gives about (1, 0.3); a landmark failure can give anything.
-_GAIN_CLIP = (-1.0, 2.0)
-_PARALLAX_CLIP = (-1.5, 1.5)
-#: Logistic weights on (pose_gain, parallax, 1), fitted on Pointing'04 series 1 (bench/liveness.py --fit).
-WEIGHTS: tuple[float, float, float] = (6.0, 12.0, -4.0)
+#: The smallest yaw change (degrees) between two frames that decides: on Pointing'04 series 1 a 15° change
+#: drowns in landmark and pose noise (APCER at 1 % BPCER above 25 %), a 30° one does not.
+MIN_MOVE_DEG = 25.0
+#: Frames whose estimated |yaw| exceeds this are not used (past it YuNet's far-eye landmark and the pose
+#: saturate; series 1 bona fide pairs beyond it looked flat).
+MAX_ABS_YAW_DEG = 45.0
+#: (pose_gain, parallax) at which each starts to count fully (bench/liveness.py --fit, series 1).
+SCALES: tuple[float, float] = (0.6, 0.6)
 
 _PLANAR = (0, 1, 3, 4)  # eyes and mouth corners
 _NOSE = 2
@@ -110,14 +115,6 @@ class LivenessFeatures:
     parallax: float
     pairs: int
 
-    def vector(self) -> tuple[float, float, float]:
-        """The clipped regressors of :data:`WEIGHTS`, bias last."""
-        return (
-            min(max(self.pose_gain, _GAIN_CLIP[0]), _GAIN_CLIP[1]),
-            min(max(self.parallax, _PARALLAX_CLIP[0]), _PARALLAX_CLIP[1]),
-            1.0,
-        )
-
 
 @dataclass(frozen=True, slots=True)
 class Liveness:
@@ -154,17 +151,19 @@ def _nose_parallax(a: np.ndarray, b: np.ndarray) -> tuple[float, float] | None:
 
 
 def liveness_features(views: Sequence[_View]) -> LivenessFeatures | None:
-    """Pool the first view against each later one moved at least :data:`MIN_MOVE_DEG` in yaw; None when
-    no such pair has a pose and landmarks in both frames."""
-    if not views:
+    """Pool the first usable view (pose and landmarks, |yaw| ≤ :data:`MAX_ABS_YAW_DEG`) against each
+    later usable one at least :data:`MIN_MOVE_DEG` of reported yaw away; None when there is no such pair."""
+    usable = [
+        v for v in views if v.yaw is not None and v.landmarks is not None and abs(v.yaw) <= MAX_ABS_YAW_DEG
+    ]
+    if not usable:
         return None
-    first = views[0]
-    if first.yaw is None or first.landmarks is None:
-        return None
+    first = usable[0]
+    assert first.yaw is not None and first.landmarks is not None  # usable
     a = np.asarray(first.landmarks, np.float64)
     turn = gain = parallax = sines = 0.0
     pairs = 0
-    for view in views[1:]:
+    for view in usable[1:]:
         move = view.offset_deg - first.offset_deg
         if abs(move) < MIN_MOVE_DEG or view.yaw is None or view.landmarks is None:
             continue
@@ -184,11 +183,16 @@ def liveness_features(views: Sequence[_View]) -> LivenessFeatures | None:
     return LivenessFeatures(pose_gain=gain / turn, parallax=parallax / sines, pairs=pairs)
 
 
-def liveness_score(features: LivenessFeatures, weights: Sequence[float] = WEIGHTS) -> float:
-    """Probability-like score in [0, 1] that the features come from a 3D head."""
-    z = sum(w * x for w, x in zip(weights, features.vector(), strict=True))
-    # Split by sign so exp never overflows.
-    return 1.0 / (1.0 + math.exp(-z)) if z >= 0 else math.exp(z) / (1.0 + math.exp(z))
+def _ramp(x: float) -> float:
+    """0 at x ≤ 0, rising to 1 at 1, 1 up to 2, falling to 0 at 3 and below beyond."""
+    return min(x, 1.0, 3.0 - x)
+
+
+def liveness_score(features: LivenessFeatures, scales: Sequence[float] = SCALES) -> float:
+    """In [0, 1]: how well both features look like a head's (1: fully; see the module docstring)."""
+    gain_scale, parallax_scale = scales
+    score = min(_ramp(features.pose_gain / gain_scale), _ramp(features.parallax / parallax_scale))
+    return min(max(score, 0.0), 1.0)
 
 
 def assess(views: Sequence[_View], *, threshold: float) -> Liveness:

@@ -40,10 +40,10 @@ Messy robots, handled the same way by every policy:
 
 Liveness (:mod:`service.active.liveness`): every answer carries the session's liveness. With
 ``liveness="required"`` a name needs a ``live`` decision: when a policy would finish naming someone while
-the liveness is still undecided (no yaw move made), it asks one move of θ instead (``liveness_move``;
-towards frontal, the other side as fallback) and finishes on the next frame showing the face
-(``liveness_checked``). An ``attack`` (or, when the robot could not move, ``undecided``) session names
-nobody.
+the liveness is still undecided (no yaw move large enough), it asks one move of ``liveness_move`` degrees
+instead (reason ``liveness_move``; towards frontal, the other side as fallback) and finishes on the next
+frame showing the face (``liveness_checked``). An ``attack`` (or, when the robot could not move or the
+frames are too far from frontal, ``undecided``) session names nobody.
 """
 
 from __future__ import annotations
@@ -154,7 +154,8 @@ class Policy(ABC):
         the policy skip renders whose result could not change its answer.
         """
         state, blocked = self._account(state, obs)
-        if blocked is not None or not obs.face_found:
+        # The frame after a liveness move ends the session whatever it shows: nothing to render.
+        if blocked is not None or not obs.face_found or state.liveness_probe:
             return ()
         return tuple(delta_key(d) for d in self._views(state, obs))
 
@@ -169,7 +170,7 @@ class Policy(ABC):
             return self._on_blocked(state, obs, blocked)
         if not obs.face_found:
             return self._on_no_face(state, obs)
-        needed = tuple(delta_key(d) for d in self._views(state, obs))
+        needed = () if state.liveness_probe else tuple(delta_key(d) for d in self._views(state, obs))
         missing = [d for d in needed if d not in obs.synth]
         if missing:
             raise ValueError(f"observation lacks synthesized views for Δ = {missing} (see views_needed)")
@@ -231,13 +232,14 @@ class Policy(ABC):
         )
 
     def _liveness_move(self, state: SessionState, obs: Observation) -> tuple[SessionState, Decision]:
-        """Reopen a finished session for one move of θ, towards frontal when the pose says which way is
-        frontal (the better view for recognition too), else towards the image's right; the other side is
-        the fallback. Either side measures liveness as well."""
-        theta = self._config.theta
-        side = _towards_frontal(obs.yaw, theta) or 1
+        """Reopen a finished session for one move of ``liveness_move``, towards frontal (it keeps both
+        frames near frontal, where the landmarks measure liveness, for any start within
+        ``liveness_move`` of frontal; without a pose: towards the image's right); the other side is the
+        fallback."""
+        size = self._config.liveness_move
+        side = -1 if obs.yaw is not None and obs.yaw > 0 else 1
         state = replace(state, done=False, liveness_probe=True)
-        return self._move(state, obs, side * theta, Reason.LIVENESS_MOVE, fallback=-side * theta)
+        return self._move(state, obs, side * size, Reason.LIVENESS_MOVE, fallback=-side * size)
 
     def _account(self, state: SessionState, obs: Observation) -> tuple[SessionState, _Axis | None]:
         """Apply the robot's report to ``state``; also returns the axis of the asked move if it was

@@ -65,16 +65,16 @@ async def next_move(
     principal: Caller,
 ) -> JSONResponse:
     """The first frame (no `session_id`) starts a session; send each next frame with that `session_id`,
-        its `seq` and `moved_deg` (the observed-yaw change actually made) or `moved=false` if the robot could
-        not move. Turn `yaw_change_deg` into a move on a circle around the person (README, robot
-        integration). A robot whose camera can also go up/down declares `axes=yaw,pitch` on the first frame;
-        an answer then moves one axis: `pitch_change_deg` (action `up` / `down`, reported back as
-        `moved_pitch_deg`) or `yaw_change_deg`. Stop when `done` is true: `identity` is then the session's
-        answer from the evidence of all its real frames (`null` = unknown at the operating point), with its
-        `confidence` and `candidates`. Every answer carries `liveness` (a 3D head or a flat picture, judged
-        from the geometry of the robot's own moves; `undecided` until a yaw move); `liveness=required` on the
-        first frame (or ACTIVEFACE_LIVENESS=required) names someone only with a `live` decision, asking one
-        move of θ (`liveness_move`) when the session would otherwise answer before moving."""
+    its `seq` and `moved_deg` (the observed-yaw change actually made) or `moved=false` if the robot could
+    not move. Turn `yaw_change_deg` into a move on a circle around the person (README, robot
+    integration). A robot whose camera can also go up/down declares `axes=yaw,pitch` on the first frame;
+    an answer then moves one axis: `pitch_change_deg` (action `up` / `down`, reported back as
+    `moved_pitch_deg`) or `yaw_change_deg`. Stop when `done` is true: `identity` is then the session's
+    answer from the evidence of all its real frames (`null` = unknown at the operating point), with its
+    `confidence` and `candidates`. Every answer carries `liveness` (a 3D head or a flat picture, judged
+    from the geometry of the robot's own moves; `undecided` until a yaw move); `liveness=required` on the
+    first frame (or ACTIVEFACE_LIVENESS=required) names someone only with a `live` decision, asking one
+    move of θ (`liveness_move`) when the session would otherwise answer before moving."""
     service = NextMoveService(core=core, sessions=core.sessions)
 
     def render(result: NextMoveResult) -> dict[str, Any]:

@@ -185,7 +185,17 @@ class TestScores:
 
 def test_exported_members_match_all() -> None:
     exported = {name for name in dir(active) if not name.startswith("_")}
-    modules = {"config", "direction", "fusion", "learned", "observation", "policies", "state", "target"}
+    modules = {
+        "config",
+        "direction",
+        "fusion",
+        "learned",
+        "liveness",
+        "observation",
+        "policies",
+        "state",
+        "target",
+    }
     assert exported - modules == set(active.__all__)
 
 

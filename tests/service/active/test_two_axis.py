@@ -20,6 +20,8 @@ from tests.service.active.scripted import one
 from tests.service.active.yaw_replay import FIXTURE, replay
 
 _PITCH_KEYS = {"pitch_change_deg": 0.0, "total_pitch_change_deg": 0.0}
+# Added since the recording too (issue 22): the scripted frames carry no landmarks, so never decided.
+_LIVENESS_KEYS = {"liveness": {"score": None, "decision": "undecided", "required": False}}
 
 
 def test_yaw_only_sessions_decide_exactly_as_before_the_pitch_axis() -> None:
@@ -32,7 +34,7 @@ def test_yaw_only_sessions_decide_exactly_as_before_the_pitch_axis() -> None:
     assert len(now) == len(before)
     for old, new in zip(before, now, strict=True):
         assert (new["policy"], new["episode"]) == (old["policy"], old["episode"])
-        assert [{**d, **_PITCH_KEYS} for d in old["decisions"]] == new["decisions"]
+        assert [{**d, **_PITCH_KEYS, **_LIVENESS_KEYS} for d in old["decisions"]] == new["decisions"]
 
 
 def test_pitch_action_names_and_signs() -> None:
@@ -113,7 +115,7 @@ def test_state_round_trips_with_pitch_and_reads_version_1() -> None:
     policy = get_policy("pose-steps", axes="yaw,pitch", pitch_theta=20, max_steps=4)
     state, _ = policy.step(policy.start(), Observation(real=one(0.1), yaw=0.0, pitch=40.0))
     data = json.loads(json.dumps(state.to_dict()))
-    assert data["version"] == STATE_VERSION == 2
+    assert data["version"] == STATE_VERSION == 3
     assert SessionState.from_dict(data) == state
     old = dict(data, version=1)
     for key in ("pitch_moves", "pitch_offset_deg", "pending_pitch_deg", "fallback_pitch_deg"):
@@ -122,7 +124,7 @@ def test_state_round_trips_with_pitch_and_reads_version_1() -> None:
     restored = SessionState.from_dict(old)
     assert restored.pending_pitch_deg is None and restored.views[0].pitch is None
     with pytest.raises(ValueError, match="version"):
-        SessionState.from_dict(dict(data, version=3))
+        SessionState.from_dict(dict(data, version=4))
     with pytest.raises(ValueError, match="both axes"):
         SessionState.from_dict(dict(data, pending_deg=15.0))
 
