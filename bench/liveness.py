@@ -15,12 +15,13 @@ robot sees, after rendering (it is the camera's).
 Liveness sessions (the APCER tables): policy ``static`` with ``liveness=required``, so a first frame the
 service would name gets exactly the one move the product asks (``ACTIVEFACE_LIVENESS_MOVE_DEG``, towards
 frontal), judged on the frame after it; a first frame it would not name gets no move and no name (counted
-apart). Move sizes 30° and 45° (one in-process service per size; with ``--url`` the server's own). Starts:
-series 2, tilts −15/0/+15, |yaw| ≤ 45 (all 15 persons, 315 starts) on clean frames; tilt 0 only (105
-starts) and 30° under the nine degradations, to keep the run near 20 minutes on one core. Move cost: the
-service's default policy (``pose-steps``, ``stop=settled``) on clean series 2 starts at tilt 0, |yaw| ≤ 75
-(165) with ``liveness=optional`` and ``required``: the extra moves, real people no longer named, and how
-often a flat print or screen still gets a name.
+apart). Move sizes 30° and 45° (one in-process service per size; with ``--url`` the server's own). Starts,
+all from series 2 and all 15 persons, cut to keep the run near 20 minutes on one core: 30° on clean
+frames at tilts −15/0/+15 and |yaw| ≤ 45 (315 starts); 45° on clean frames at tilt 0 (105 starts); 30°
+under each of the nine degradations at tilt 0 and yaw −30/0/+30 (45 starts). Move cost: the service's
+default policy (``pose-steps``, ``stop=settled``) on clean starts at tilt 0, |yaw| ≤ 75 (165) with
+``liveness=optional`` and ``required``: the extra moves, real people no longer named, and how often a
+flat print still gets a name.
 
 ``--fit`` (series 1, same starts and moves, in-process: the same pipeline and feature code as the
 service, without HTTP) picks the score's two scales on a grid (the smallest worst-of-flat-and-screen
@@ -64,9 +65,11 @@ MOVES = (30.0, 45.0)
 TILTS = (-15.0, 0.0, 15.0)
 MAX_START_YAW = 45.0
 COST_MAX_START_YAW = 75.0
+DEGRADED_YAWS = (-30.0, 0.0, 30.0)
 BPCER_TARGET = 0.01
 _FIT_ATTACKS = ("flat", "screen")
 _SCALE_GRID = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 1.0)
+_YAW_LIMIT_GRID = (45.0, 50.0, 55.0, 60.0)
 
 
 def dataset_root() -> Path:
@@ -209,14 +212,14 @@ def fit(ds: Dataset) -> None:
             marks = tuple((float(x), float(y)) for x, y in face.detection.landmarks)
             return _View(face.pose.yaw, offset, marks)
 
-        rows: list[tuple[str, float, LivenessFeatures | None]] = []
+        rows: list[tuple[str, float, list[_View]]] = []
         for start in starts(ds, "1", tilts=TILTS, max_yaw=MAX_START_YAW):
             for move in MOVES:
                 for kind in (BONA_FIDE, *ATTACKS):
                     presenter = Presenter(ds, start, kind, "clean")
                     first = view(presenter.frame(), 0.0)
                     if first is None:
-                        rows.append((kind, move, None))
+                        rows.append((kind, move, []))
                         continue
                     # The service's liveness move: towards frontal by the first frame's estimated yaw.
                     side = -1.0 if first.yaw is not None and first.yaw > 0 else 1.0
@@ -224,40 +227,51 @@ def fit(ds: Dataset) -> None:
                     if moved is None:
                         moved = presenter.move(-side * move)
                     later = view(presenter.frame(), moved) if moved is not None else None
-                    rows.append((kind, move, liveness_features([first, later]) if later else None))
-    best: tuple[float, tuple[float, float], float] | None = None
-    for scales in ((g, p) for g in _SCALE_GRID for p in _SCALE_GRID):
-        bona = [_score(f, scales) for k, _, f in rows if k == BONA_FIDE]
-        cut = _threshold(bona)
-        worst = max(
-            statistics.fmean(_score(f, scales) >= cut for k, _, f in rows if k == a) for a in _FIT_ATTACKS
-        )
-        if best is None or worst < best[0]:
-            best = (worst, scales, cut)
-    assert best is not None
-    _, scales, cut = best
-    print(f"series 1, {len(rows)} sessions: SCALES = {scales}; liveness_threshold = {cut:.4f}", end=" ")
-    print(f"(BPCER {BPCER_TARGET:.0%})")
+                    rows.append((kind, move, [first] if later is None else [first, later]))
+    # Grid: the frames' yaw limit and the two scales. Rates over decided sessions (BPCER 1 % among the bona
+    # fide the check decides); among the limits whose worst flat/screen APCER is at most 5 %, the one that
+    # leaves the fewest bona fide undecided, else the smallest worst APCER.
+    candidates = []
+    for limit in _YAW_LIMIT_GRID:
+        features = [(k, m, liveness_features(v, max_abs_yaw=limit)) for k, m, v in rows]
+        undecided = statistics.fmean(f is None for k, _, f in features if k == BONA_FIDE)
+        for scales in ((g, p) for g in _SCALE_GRID for p in _SCALE_GRID):
+            bona = [liveness_score(f, scales) for k, _, f in features if k == BONA_FIDE and f is not None]
+            cut = _threshold(bona)
+            worst = max(_apcer(features, a, scales, cut) for a in _FIT_ATTACKS)
+            candidates.append(
+                (worst > 0.05, undecided if worst <= 0.05 else worst, worst, limit, scales, cut)
+            )
+    _, _, worst, limit, scales, cut = min(candidates)
+    features = [(k, m, liveness_features(v, max_abs_yaw=limit)) for k, m, v in rows]
+    print(f"series 1, {len(rows)} sessions: MAX_ABS_YAW_DEG = {limit:g}; SCALES = {scales};", end=" ")
+    print(f"liveness_threshold = {cut:.4f} (BPCER {BPCER_TARGET:.0%} of the decided bona fide)")
     print()
-    print("| presentation | move | sessions | undecided | share live at the operating point |")
+    print("| presentation | move | sessions | undecided | live at the operating point (of the decided) |")
     print("|---|---|---|---|---|")
     for kind in (BONA_FIDE, *ATTACKS):
         for move in MOVES:
-            got = [f for k, m, f in rows if k == kind and m == move]
-            print(
-                f"| {kind} | {move:g}° | {len(got)} | {sum(f is None for f in got)} | "
-                f"{_share([_score(f, scales) >= cut for f in got])} |"
-            )
+            got = [f for k, m, f in features if k == kind and m == move]
+            decided = [liveness_score(f, scales) >= cut for f in got if f is not None]
+            share_undecided = _share([f is None for f in got])
+            print(f"| {kind} | {move:g}° | {len(got)} | {share_undecided} | {_share(decided)} |")
 
 
-def _score(features: LivenessFeatures | None, scales: Sequence[float]) -> float:
-    return 0.0 if features is None else liveness_score(features, scales)
+def _apcer(
+    features: Sequence[tuple[str, float, LivenessFeatures | None]],
+    kind: str,
+    scales: Sequence[float],
+    cut: float,
+) -> float:
+    """Share of the decided ``kind`` attacks scored live at ``cut``."""
+    scores = [liveness_score(f, scales) for k, _, f in features if k == kind and f is not None]
+    return sum(s >= cut for s in scores) / len(scores) if scores else 0.0
 
 
 def _threshold(bona_scores: Sequence[float]) -> float:
     """The highest threshold that rejects at most BPCER_TARGET of ``bona_scores`` (rejected: score < it)."""
     ranked = sorted(bona_scores)
-    return ranked[math.floor(BPCER_TARGET * len(ranked))]
+    return ranked[math.floor(BPCER_TARGET * len(ranked))] if ranked else 0.0
 
 
 def _share(flags: Sequence[bool]) -> str:
@@ -300,19 +314,26 @@ def enroll(client: ActiveFaceClient, ds: Dataset) -> dict[str, str]:
     return person_of
 
 
-def report(ds: Dataset, *, url: str | None, api_key: str | None) -> None:
+def report(ds: Dataset, *, url: str | None, api_key: str | None, persons: int | None) -> None:
     t0 = time.perf_counter()
-    clean = starts(ds, "2", tilts=TILTS, max_yaw=MAX_START_YAW)
-    degraded = starts(ds, "2", tilts=(0.0,), max_yaw=MAX_START_YAW)
-    costly = starts(ds, "2", tilts=(0.0,), max_yaw=COST_MAX_START_YAW)
+    chosen_ids = sorted({im.identity for im in ds.images})[:persons]
+
+    def of(images: list[DatasetImage]) -> list[DatasetImage]:
+        return [im for im in images if im.identity in chosen_ids]
+
+    clean = of(starts(ds, "2", tilts=TILTS, max_yaw=MAX_START_YAW))
+    level = of(starts(ds, "2", tilts=(0.0,), max_yaw=MAX_START_YAW))
+    degraded = [im for im in level if im.yaw_deg in DEGRADED_YAWS]
+    costly = of(starts(ds, "2", tilts=(0.0,), max_yaw=COST_MAX_START_YAW))
     sessions: list[Session] = []
     costs: list[tuple[str, str, Session]] = []
     for move in MOVES if url is None else (Settings().liveness_move_deg,):
+        main = move == MOVES[0] or url is not None
         with service_client(url, api_key, move=move) as client:
             person_of = enroll(client, ds)
             try:
-                plan = [("clean", clean)]
-                if move == MOVES[0]:
+                plan = [("clean", clean if main else level)]
+                if main:
                     plan += [(d, degraded) for d in DEGRADATIONS if d != "clean"]
                 for degradation, chosen in plan:
                     for start in chosen:
@@ -327,9 +348,9 @@ def report(ds: Dataset, *, url: str | None, api_key: str | None) -> None:
                                 liveness="required",
                             )
                             sessions.append(session)
-                if move == MOVES[0]:
+                if main:
                     for start in costly:
-                        for kind in (BONA_FIDE, "flat", "screen"):
+                        for kind in (BONA_FIDE, "flat"):
                             for mode in ("optional", "required"):
                                 session = run_session(
                                     client,
@@ -364,31 +385,33 @@ def print_report(
     print("Sessions: policy static, liveness=required;")
     print("only sessions whose first frame would be named get the liveness move (the others are named nobody")
     print("and are left out of the rates; 'no move' counts them over all presentations of the row).\n")
-    print(f"APCER at BPCER = {BPCER_TARGET:.0%} (threshold set on that row's bona fide scores):\n")
-    print("| degradation | move | bona fide | no move | " + " | ".join(ATTACKS) + " |")
-    print("|---|---|---|---|" + "---|" * len(ATTACKS))
+    print(f"APCER at BPCER = {BPCER_TARGET:.0%} (threshold set on that row's decided bona fide scores; an")
+    print("undecided attack is not accepted):\n")
+    print("| degradation | move | bona fide | no move | bona fide undecided | " + " | ".join(ATTACKS) + " |")
+    print("|---|---|---|---|---|" + "---|" * len(ATTACKS))
     for key, by_kind in groups.items():
         degradation, move = key
-        bona = [s.score if s.score is not None else 0.0 for s in by_kind[BONA_FIDE]]
-        cut = _threshold(bona)
-        cells = [_share([(s.score or 0.0) >= cut for s in by_kind[k]]) for k in ATTACKS]
+        bona = by_kind[BONA_FIDE]
+        cut = _threshold([s.score for s in bona if s.score is not None])
+        cells = [_share([s.score is not None and s.score >= cut for s in by_kind[k]]) for k in ATTACKS]
+        undecided = _share([s.score is None for s in bona])
         print(
-            f"| {degradation} | {move:g}° | {len(bona)} | {unprobed[key]}/{totals[key]} | "
+            f"| {degradation} | {move:g}° | {len(bona)} | {unprobed[key]}/{totals[key]} | {undecided} | "
             + " | ".join(cells)
             + " |"
         )
     print(f"\nAt the service's operating point (ACTIVEFACE_LIVENESS_THRESHOLD = {threshold:g},", end=" ")
-    print("fitted on series 1):\n")
+    print("fitted on series 1); BPCER over the decided bona fide:\n")
     print("| degradation | move | BPCER | " + " | ".join(f"APCER {k}" for k in ATTACKS) + " |")
     print("|---|---|---|" + "---|" * len(ATTACKS))
     for (degradation, move), by_kind in groups.items():
-        bpcer = _share([s.decision != "live" for s in by_kind[BONA_FIDE]])
+        bpcer = _share([s.decision == "attack" for s in by_kind[BONA_FIDE] if s.score is not None])
         cells = [_share([s.decision == "live" for s in by_kind[k]]) for k in ATTACKS]
         print(f"| {degradation} | {move:g}° | {bpcer} | " + " | ".join(cells) + " |")
     print("\nMove cost of liveness=required (default policy, clean series 2, tilt 0, |yaw| ≤ 75):\n")
     print("| presentation | liveness | sessions | mean moves | named | named correctly | decision live |")
     print("|---|---|---|---|---|---|---|")
-    for kind in (BONA_FIDE, "flat", "screen"):
+    for kind in (BONA_FIDE, "flat"):
         for mode in ("optional", "required"):
             got = [s for k, m, s in costs if k == kind and m == mode]
             if not got:
@@ -405,13 +428,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--fit", action="store_true", help="fit weights and operating point on series 1")
     parser.add_argument("--url", help="a running service (default: one built in-process)")
     parser.add_argument("--api-key", help="robot key for --url")
+    parser.add_argument("--persons", type=int, help="starts of the first N persons only (a quick check)")
     args = parser.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     ds = load_dataset("pointing04", root=dataset_root())
     if args.fit:
         fit(ds)
     else:
-        report(ds, url=args.url, api_key=args.api_key)
+        report(ds, url=args.url, api_key=args.api_key, persons=args.persons)
 
 
 if __name__ == "__main__":

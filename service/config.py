@@ -104,8 +104,8 @@ class Settings(BaseSettings):
     unknown_below: float = Field(0.02, ge=0.0, le=1.0)
 
     # Liveness from the robot's moves (issue 22, service.active.liveness). "required": a session names
-    # someone only once a move has shown a 3D head (it asks one move of θ when it would otherwise name
-    # before moving); "optional": answers only report it. A session's first frame may set it.
+    # someone only once its moves have shown a 3D head (it asks one move of liveness_move_deg when it would
+    # otherwise name first); "optional": answers only report it. A session's first frame may set it.
     liveness: Literal["optional", "required"] = "optional"
     # The liveness operating point (score >= it: live), fitted on Pointing'04 series 1 sessions and
     # rendered attacks at BPCER 1 % (bench/liveness.py --fit; docs/results/liveness.md).
