@@ -19,6 +19,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from common.recognition import SFACE_L2_THRESHOLD
 from gallery.index_config import DEFAULT_APPROXIMATE_FROM, IndexConfig
 from service.active.config import DEFAULT_PITCH_THETA, MAX_STEP_DEG, MIN_STEP_DEG
+from service.active.liveness import DEFAULT_LIVENESS_MOVE_DEG, DEFAULT_LIVENESS_THRESHOLD, MIN_MOVE_DEG
 from service.vision.types import DetectorView
 
 __all__ = ["Settings", "SettingsError", "get_settings"]
@@ -109,9 +110,10 @@ class Settings(BaseSettings):
     liveness: Literal["optional", "required"] = "optional"
     # The liveness operating point (score >= it: live), fitted on Pointing'04 series 1 sessions and
     # rendered attacks at BPCER 1 % (bench/liveness.py --fit; docs/results/liveness.md).
-    liveness_threshold: float = Field(0.5, ge=0.0, le=1.0)
-    # The move (observed-yaw degrees) liveness=required asks before naming; >= 25, the smallest that decides.
-    liveness_move_deg: float = Field(30.0, ge=25.0, le=MAX_STEP_DEG)
+    liveness_threshold: float = Field(DEFAULT_LIVENESS_THRESHOLD, ge=0.0, le=1.0)
+    # The move (observed-yaw degrees) liveness=required asks before naming; at least 25, the smallest that
+    # decides (a smaller yaw change leaves the liveness undecided).
+    liveness_move_deg: float = Field(DEFAULT_LIVENESS_MOVE_DEG, ge=MIN_MOVE_DEG, le=MAX_STEP_DEG)
 
     # Active policy defaults (overridable per session).
     theta_deg: float = Field(15.0, ge=MIN_STEP_DEG, le=MAX_STEP_DEG)

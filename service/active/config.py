@@ -7,7 +7,13 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Literal, get_args
 
-from service.active.liveness import LIVENESS_MODES, MIN_MOVE_DEG, LivenessMode
+from service.active.liveness import (
+    DEFAULT_LIVENESS_MOVE_DEG,
+    DEFAULT_LIVENESS_THRESHOLD,
+    LIVENESS_MODES,
+    MIN_MOVE_DEG,
+    LivenessMode,
+)
 
 __all__ = [
     "AXES",
@@ -131,8 +137,8 @@ class PolicyConfig:
     axes: Axes = "yaw"
     pitch_theta: float = DEFAULT_PITCH_THETA
     liveness: LivenessMode = "optional"
-    liveness_threshold: float = 0.5
-    liveness_move: float = 30.0
+    liveness_threshold: float = DEFAULT_LIVENESS_THRESHOLD
+    liveness_move: float = DEFAULT_LIVENESS_MOVE_DEG
 
     def __post_init__(self) -> None:
         # bool is an int subclass; refuse it where a count is meant, it is always a caller mistake.

@@ -45,6 +45,8 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 __all__ = [
+    "DEFAULT_LIVENESS_MOVE_DEG",
+    "DEFAULT_LIVENESS_THRESHOLD",
     "LIVENESS_DECISIONS",
     "LIVENESS_MODES",
     "MAX_ABS_YAW_DEG",
@@ -77,7 +79,12 @@ MIN_MOVE_DEG = 25.0
 #: saturate; series 1 bona fide pairs beyond it looked flat).
 MAX_ABS_YAW_DEG = 45.0
 #: (pose_gain, parallax) at which each starts to count fully (bench/liveness.py --fit, series 1).
-SCALES: tuple[float, float] = (0.6, 0.6)
+SCALES: tuple[float, float] = (0.8, 0.7)
+#: The operating point: 1 % BPCER among the series-1 bona fide sessions the check decides
+#: (bench/liveness.py --fit); ``Settings.liveness_threshold`` defaults to it.
+DEFAULT_LIVENESS_THRESHOLD = 0.442
+#: The move ``liveness="required"`` asks: the smallest multiple of the default θ (15°) past MIN_MOVE_DEG.
+DEFAULT_LIVENESS_MOVE_DEG = 30.0
 
 _PLANAR = (0, 1, 3, 4)  # eyes and mouth corners
 _NOSE = 2
