@@ -143,10 +143,10 @@ class LivenessPublic(_Model):
     """Is the session's face a 3D head or a flat photo or screen, from the geometry of the robot's moves."""
 
     score: float | None = Field(
-        description="In [0, 1]: how much the face moved like a 3D head (null before a yaw move of 5° or more)."
+        description="In [0, 1]: how much the face moved like a 3D head (null while undecided)."
     )
     decision: Literal["live", "attack", "undecided"] = Field(
-        description="live (score at the operating point ACTIVEFACE_LIVENESS_THRESHOLD or above) | attack (below) | undecided (no yaw move yet)."
+        description="live (score at the operating point ACTIVEFACE_LIVENESS_THRESHOLD or above) | attack (below) | undecided (no two frames within 45° of frontal and 25° of reported yaw apart yet)."
     )
     required: bool = Field(
         description="The session was started with liveness=required: it names someone only when live."

@@ -204,8 +204,8 @@ class NextMoveFields(FrameFields):
     liveness: LivenessMode | None = Field(
         None,
         description="Session setting: optional (answers report liveness) | required (a name needs a live "
-        "decision: one move of θ is asked when the session would otherwise answer before moving); default "
-        "ACTIVEFACE_LIVENESS.",
+        "decision: one move of ACTIVEFACE_LIVENESS_MOVE_DEG is asked when the session would otherwise name "
+        "someone while undecided); default ACTIVEFACE_LIVENESS.",
     )
     k: Candidates = DEFAULT_CANDIDATES
 
@@ -348,12 +348,11 @@ class LivenessPublic(BaseModel):
     """Is the session's face a 3D head or a flat photo or screen, from the geometry of the robot's moves."""
 
     score: float | None = Field(
-        description="In [0, 1]: how much the face moved like a 3D head (null before a yaw move of 5° or "
-        "more).",
+        description="In [0, 1]: how much the face moved like a 3D head (null while undecided).",
     )
     decision: LivenessDecision = Field(
         description="live (score at the operating point ACTIVEFACE_LIVENESS_THRESHOLD or above) | attack "
-        "(below) | undecided (no yaw move yet)."
+        "(below) | undecided (no two frames within 45° of frontal and 25° of reported yaw apart yet)."
     )
     required: bool = Field(
         description="The session was started with liveness=required: it names someone only when live."

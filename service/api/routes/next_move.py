@@ -72,9 +72,10 @@ async def next_move(
     `moved_pitch_deg`) or `yaw_change_deg`. Stop when `done` is true: `identity` is then the session's
     answer from the evidence of all its real frames (`null` = unknown at the operating point), with its
     `confidence` and `candidates`. Every answer carries `liveness` (a 3D head or a flat picture, judged
-    from the geometry of the robot's own moves; `undecided` until a yaw move); `liveness=required` on the
-    first frame (or ACTIVEFACE_LIVENESS=required) names someone only with a `live` decision, asking one
-    move of θ (`liveness_move`) when the session would otherwise answer before moving."""
+    from the geometry of the robot's own moves; `undecided` until it moved 25° in yaw near frontal);
+    `liveness=required` on the first frame (or ACTIVEFACE_LIVENESS=required) names someone only with a
+    `live` decision, asking one move of ACTIVEFACE_LIVENESS_MOVE_DEG (`liveness_move`) when the session
+    would otherwise name someone while undecided."""
     service = NextMoveService(core=core, sessions=core.sessions)
 
     def render(result: NextMoveResult) -> dict[str, Any]:
