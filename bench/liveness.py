@@ -25,8 +25,9 @@ flat print still gets a name.
 
 ``--fit`` (series 1, same starts and moves, in-process: the same pipeline and feature code as the
 service, without HTTP) picks the score's two scales on a grid (the smallest worst-of-flat-and-screen
-APCER at 1 % BPCER; bent and follow are held out) and the operating point at 1 % BPCER on its bona fide,
-and prints them for ``service/active/liveness.py`` ``SCALES`` and ``Settings.liveness_threshold``.
+APCER at 1 % BPCER among the decided sessions; bent and follow are held out) and the operating point at
+1 % BPCER on its decided bona fide, and prints them for ``service/active/liveness.py`` ``SCALES`` and
+``DEFAULT_LIVENESS_THRESHOLD`` (``Settings.liveness_threshold``).
 
 The gallery: each identity's most frontal series-1 image (protocol (b)'s), so attacks use an enrolled
 person's photo. ISO/IEC 30107-3 terms: APCER = share of attack presentations accepted as bona fide
@@ -57,7 +58,7 @@ from clients.evaluation.analysis import labelled_box
 from clients.evaluation.degradations import DEGRADATIONS
 from clients.sdk import ActiveFaceClient
 from clients.simulator import VirtualRobot
-from service.active.liveness import LivenessFeatures, liveness_features, liveness_score
+from service.active.liveness import MAX_ABS_YAW_DEG, LivenessFeatures, liveness_features, liveness_score
 from service.config import Settings
 
 BONA_FIDE = "bona fide"
@@ -69,7 +70,6 @@ DEGRADED_YAWS = (-30.0, 0.0, 30.0)
 BPCER_TARGET = 0.01
 _FIT_ATTACKS = ("flat", "screen")
 _SCALE_GRID = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 1.0)
-_YAW_LIMIT_GRID = (45.0, 50.0, 55.0, 60.0)
 
 
 def dataset_root() -> Path:
@@ -228,22 +228,18 @@ def fit(ds: Dataset) -> None:
                         moved = presenter.move(-side * move)
                     later = view(presenter.frame(), moved) if moved is not None else None
                     rows.append((kind, move, [first] if later is None else [first, later]))
-    # Grid: the frames' yaw limit and the two scales. Rates over decided sessions (BPCER 1 % among the bona
-    # fide the check decides); among the limits whose worst flat/screen APCER is at most 5 %, the one that
-    # leaves the fewest bona fide undecided, else the smallest worst APCER.
+    # Grid over the two scales; rates over decided sessions (BPCER 1 % among the bona fide the check
+    # decides): the smallest worst flat/screen APCER. (The frames' yaw limit, MAX_ABS_YAW_DEG, was chosen
+    # on series 1 before: wider limits let in near-profile real pairs whose landmarks move like a plane.)
+    features = [(k, m, liveness_features(v)) for k, m, v in rows]
     candidates = []
-    for limit in _YAW_LIMIT_GRID:
-        features = [(k, m, liveness_features(v, max_abs_yaw=limit)) for k, m, v in rows]
-        undecided = statistics.fmean(f is None for k, _, f in features if k == BONA_FIDE)
-        for scales in ((g, p) for g in _SCALE_GRID for p in _SCALE_GRID):
-            bona = [liveness_score(f, scales) for k, _, f in features if k == BONA_FIDE and f is not None]
-            cut = _threshold(bona)
-            worst = max(_apcer(features, a, scales, cut) for a in _FIT_ATTACKS)
-            candidates.append(
-                (worst > 0.05, undecided if worst <= 0.05 else worst, worst, limit, scales, cut)
-            )
-    _, _, worst, limit, scales, cut = min(candidates)
-    features = [(k, m, liveness_features(v, max_abs_yaw=limit)) for k, m, v in rows]
+    for scales in ((g, p) for g in _SCALE_GRID for p in _SCALE_GRID):
+        bona = [liveness_score(f, scales) for k, _, f in features if k == BONA_FIDE and f is not None]
+        cut = _threshold(bona)
+        worst = max(_apcer(features, a, scales, cut) for a in _FIT_ATTACKS)
+        candidates.append((worst, scales, cut))
+    worst, scales, cut = min(candidates)
+    limit = MAX_ABS_YAW_DEG
     print(f"series 1, {len(rows)} sessions: MAX_ABS_YAW_DEG = {limit:g}; SCALES = {scales};", end=" ")
     print(f"liveness_threshold = {cut:.4f} (BPCER {BPCER_TARGET:.0%} of the decided bona fide)")
     print()

@@ -157,9 +157,7 @@ def _nose_parallax(a: np.ndarray, b: np.ndarray) -> tuple[float, float] | None:
     return float((b[_NOSE] - predicted) @ (eye_line / length)), size
 
 
-def liveness_features(
-    views: Sequence[_View], *, max_abs_yaw: float = MAX_ABS_YAW_DEG
-) -> LivenessFeatures | None:
+def liveness_features(views: Sequence[_View]) -> LivenessFeatures | None:
     """Pool the first usable view (pose and landmarks, |yaw| ≤ :data:`MAX_ABS_YAW_DEG`) against each
     later usable one at least :data:`MIN_MOVE_DEG` of reported yaw away; None when there is no such pair."""
     usable = [
