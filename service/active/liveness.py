@@ -72,8 +72,9 @@ LIVENESS_DECISIONS: tuple[LivenessDecision, ...] = ("live", "attack", "undecided
 LivenessMode = Literal["optional", "required"]
 LIVENESS_MODES: tuple[LivenessMode, ...] = ("optional", "required")
 
-#: The smallest yaw change (degrees) between two frames that decides: on Pointing'04 series 1 a 15° change
-#: drowns in landmark and pose noise (APCER at 1 % BPCER above 25 %), a 30° one does not.
+#: The smallest yaw change (degrees) between two frames that decides: in an exploration on Pointing'04
+#: series 1 a 15° change drowned in landmark and pose noise (the worse of flat and screen APCER at 1 % BPCER
+#: stayed near 25 % or above with every score tried), a 30° one did not.
 MIN_MOVE_DEG = 25.0
 #: Frames whose estimated |yaw| exceeds this are not used (past it YuNet's far-eye landmark and the pose
 #: saturate; series 1 bona fide pairs beyond it looked flat).
