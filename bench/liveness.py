@@ -175,6 +175,8 @@ def run_session(
     else:
         raise RuntimeError(f"session {reply.session_id} not done after 16 frames")
     named = reply.identity is not None
+    if reply.liveness is None:
+        raise RuntimeError("the service answered without liveness: it predates issue 22")
     return Session(
         kind=presenter.kind,
         degradation=presenter.degradation,

@@ -464,7 +464,11 @@ class NextMoveResponse(BaseModel):
     faces_in_frame: int
     total_yaw_change_deg: float
     total_pitch_change_deg: float = 0.0
-    liveness: LivenessPublic
+    liveness: LivenessPublic | None = Field(
+        default=None,
+        description="A 3D head or a flat picture, from the geometry of the session's moves (null from an "
+        "older server).",
+    )
     timings_ms: dict[str, float]
 
 

@@ -131,7 +131,7 @@ def test_openapi_declares_liveness(client: TestClient, component: str) -> None:
     document = client.get("/openapi.json").json()
     schemas = document["components"]["schemas"]
     if component == "NextMoveResponse":
-        assert "liveness" in schemas[component]["required"]
+        assert "LivenessPublic" in str(schemas[component]["properties"]["liveness"])
         body = document["paths"]["/v1/next-move"]["post"]["requestBody"]["content"]
         form = next(iter(body.values()))["schema"]
         form = schemas[form["$ref"].rsplit("/", 1)[1]] if "$ref" in form else form
