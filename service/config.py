@@ -19,6 +19,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from common.recognition import SFACE_L2_THRESHOLD
 from gallery.index_config import DEFAULT_APPROXIMATE_FROM, IndexConfig
 from service.active.config import DEFAULT_PITCH_THETA, MAX_STEP_DEG, MIN_STEP_DEG
+from service.active.liveness import DEFAULT_LIVENESS_MOVE_DEG, DEFAULT_LIVENESS_THRESHOLD, MIN_MOVE_DEG
 from service.vision.types import DetectorView
 
 __all__ = ["Settings", "SettingsError", "get_settings"]
@@ -108,6 +109,17 @@ class Settings(BaseSettings):
     # X's own photos stay within 1 %; on the other half no corrected name came back at the default FAR
     # (docs/results/feedback.md). Lower covers more of the stranger's photos and refuses more of X's.
     correction_radius: float = Field(0.5, ge=-1.0, le=1.0)
+
+    # Liveness from the robot's moves (issue 22, service.active.liveness). "required": a session names
+    # someone only once its moves have shown a 3D head (it asks one move of liveness_move_deg when it would
+    # otherwise name first); "optional": answers only report it. A session's first frame may set it.
+    liveness: Literal["optional", "required"] = "optional"
+    # The liveness operating point (score >= it: live), fitted on Pointing'04 series 1 sessions and
+    # rendered attacks at BPCER 1 % (bench/liveness.py --fit; docs/results/liveness.md).
+    liveness_threshold: float = Field(DEFAULT_LIVENESS_THRESHOLD, ge=0.0, le=1.0)
+    # The move (observed-yaw degrees) liveness=required asks before naming; at least 25, the smallest that
+    # decides (a smaller yaw change leaves the liveness undecided).
+    liveness_move_deg: float = Field(DEFAULT_LIVENESS_MOVE_DEG, ge=MIN_MOVE_DEG, le=MAX_STEP_DEG)
 
     # Active policy defaults (overridable per session).
     theta_deg: float = Field(15.0, ge=MIN_STEP_DEG, le=MAX_STEP_DEG)

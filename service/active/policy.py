@@ -41,6 +41,13 @@ Messy robots, handled the same way by every policy:
   (a None result is a "no face" frame for the policy).
 * ``could_not_move`` / ``moved_deg`` when no move was asked (first frame, after ``stay``): not a
   refusal; a reported angle is added to ``offset_deg`` without counting a move.
+
+Liveness (:mod:`service.active.liveness`): every answer carries the session's liveness. With
+``liveness="required"`` a name needs a ``live`` decision: when a policy would finish naming someone while
+the liveness is still undecided (no yaw move large enough), it asks one move of ``liveness_move`` degrees
+instead (reason ``liveness_move``; towards frontal, the other side as fallback) and finishes on the next
+frame showing the face (``liveness_checked``). An ``attack`` (or, when the robot could not move or the
+frames are too far from frontal, ``undecided``) session names nobody.
 """
 
 from __future__ import annotations
@@ -56,6 +63,7 @@ from service.active.config import (
 )
 from service.active.direction import action_for, pitch_action_for
 from service.active.fusion import Fused, fuse
+from service.active.liveness import assess
 from service.active.observation import Decision, Observation, Reason, ViewScore, delta_key
 from service.active.state import RealView, SessionState
 
@@ -128,7 +136,8 @@ class Policy(ABC):
         the policy skip renders whose result could not change its answer.
         """
         state, blocked = self._account(state, obs)
-        if blocked is not None or not obs.face_found:
+        # The frame after a liveness move ends the session whatever it shows: nothing to render.
+        if blocked is not None or not obs.face_found or state.liveness_probe:
             return ()
         return tuple(delta_key(d) for d in self._views(state, obs))
 
@@ -143,16 +152,20 @@ class Policy(ABC):
             return self._on_blocked(state, obs, blocked)
         if not obs.face_found:
             return self._on_no_face(state, obs)
-        needed = tuple(delta_key(d) for d in self._views(state, obs))
+        needed = () if state.liveness_probe else tuple(delta_key(d) for d in self._views(state, obs))
         missing = [d for d in needed if d not in obs.synth]
         if missing:
             raise ValueError(f"observation lacks synthesized views for Δ = {missing} (see views_needed)")
         state = self._record(state, obs)
-        settled = self._settled(state)
-        if settled is not None:
+        settled = None if state.liveness_probe else self._settled(state)
+        if state.liveness_probe:
+            state, decision = self._finish(state, obs, Reason.LIVENESS_CHECKED)
+        elif settled is not None:
             state, decision = self._finish(state, obs, settled)
         else:
             state, decision = self._decide(state, obs)
+        if decision.done and self._needs_liveness_move(state, decision):
+            state, decision = self._liveness_move(state, obs)
         synth_frc = tuple((d, obs.synth[d].frc) for d in sorted(needed))
         return state, replace(decision, synth_frc=synth_frc)
 
@@ -190,6 +203,25 @@ class Policy(ABC):
         if fused.evidence < math.log(max(cfg.unknown_below, 1e-300)):
             return Reason.SETTLED_UNKNOWN
         return None
+
+    def _needs_liveness_move(self, state: SessionState, decision: Decision) -> bool:
+        """A name is about to be given in a session that requires liveness but cannot tell yet."""
+        return (
+            self._config.liveness_required
+            and not state.liveness_probe
+            and decision.identified
+            and decision.liveness.decision == "undecided"
+        )
+
+    def _liveness_move(self, state: SessionState, obs: Observation) -> tuple[SessionState, Decision]:
+        """Reopen a finished session for one move of ``liveness_move``, towards frontal (it keeps both
+        frames near frontal, where the landmarks measure liveness, for any start within
+        ``liveness_move`` of frontal; without a pose: towards the image's right); the other side is the
+        fallback."""
+        size = self._config.liveness_move
+        side = -1 if obs.yaw is not None and obs.yaw > 0 else 1
+        state = replace(state, done=False, liveness_probe=True)
+        return self._move(state, obs, side * size, Reason.LIVENESS_MOVE, fallback=-side * size)
 
     def _account(self, state: SessionState, obs: Observation) -> tuple[SessionState, _Axis | None]:
         """Apply the robot's report to ``state``; also returns the axis of the asked move if it was
@@ -246,6 +278,7 @@ class Policy(ABC):
             offset_deg=state.offset_deg,
             pitch=obs.pitch,
             pitch_offset_deg=state.pitch_offset_deg,
+            landmarks=obs.landmarks,
         )
         return replace(state, views=(*state.views, view), no_face_streak=0)
 
@@ -339,6 +372,8 @@ class Policy(ABC):
             confidence=fused.confidence if fused else 0.0,
             min_confidence=self._config.naming_point(_pooled(state)),
             candidates=fused.ranking if fused else (),
+            liveness=assess(state.views, threshold=self._config.liveness_threshold),
+            liveness_required=self._config.liveness_required,
         )
 
     def _frc_confident(self, obs: Observation) -> bool:

@@ -15,6 +15,8 @@ from service.active import (
     Action,
     Axes,
     Fusion,
+    LivenessDecision,
+    LivenessMode,
     PolicyName,
     Reason,
     Side,
@@ -34,6 +36,7 @@ __all__ = [
     "FacesPublic",
     "HealthPublic",
     "IdentityPublic",
+    "LivenessPublic",
     "NextMoveFields",
     "NextMoveResponse",
     "OperatingPointPublic",
@@ -212,6 +215,12 @@ class NextMoveFields(FrameFields):
         None,
         description="Observed-pitch change actually made since the last frame (pose.pitch sign); never on "
         "a first frame (422); ignored on a session started with axes=yaw.",
+    )
+    liveness: LivenessMode | None = Field(
+        None,
+        description="Session setting: optional (answers report liveness) | required (a name needs a live "
+        "decision: one move of ACTIVEFACE_LIVENESS_MOVE_DEG is asked when the session would otherwise name "
+        "someone while undecided); default ACTIVEFACE_LIVENESS.",
     )
     k: Candidates = DEFAULT_CANDIDATES
 
@@ -416,6 +425,21 @@ class OperatingPointPublic(BaseModel):
     )
 
 
+class LivenessPublic(BaseModel):
+    """Is the session's face a 3D head or a flat photo or screen, from the geometry of the robot's moves."""
+
+    score: float | None = Field(
+        description="In [0, 1]: how much the face moved like a 3D head (null while undecided).",
+    )
+    decision: LivenessDecision = Field(
+        description="live (score at the operating point ACTIVEFACE_LIVENESS_THRESHOLD or above) | attack "
+        "(below) | undecided (no two frames within 45° of frontal and 25° of reported yaw apart yet)."
+    )
+    required: bool = Field(
+        description="The session was started with liveness=required: it names someone only when live."
+    )
+
+
 class RecognizedFacePublic(BaseModel):
     box: list[float] = Field(description="[x, y, w, h] in pixels.")
     landmarks: list[list[float]] = Field(description="5 × [x, y]: eyes, nose tip, mouth corners.")
@@ -521,6 +545,11 @@ class NextMoveResponse(BaseModel):
     faces_in_frame: int
     total_yaw_change_deg: float
     total_pitch_change_deg: float = 0.0
+    liveness: LivenessPublic | None = Field(
+        default=None,
+        description="A 3D head or a flat picture, from the geometry of the session's moves (null from an "
+        "older server).",
+    )
     timings_ms: dict[str, float]
 
 

@@ -35,6 +35,7 @@ def _request(frame: Frame[NextMoveFields], *, owner: str) -> NextMoveRequest:
         "unknown_below": fields.unknown_below,
         "axes": fields.axes,
         "pitch_theta": fields.pitch_theta_deg,
+        "liveness": fields.liveness,
     }
     return NextMoveRequest(
         data=frame.data,
@@ -70,7 +71,11 @@ async def next_move(
     an answer then moves one axis: `pitch_change_deg` (action `up` / `down`, reported back as
     `moved_pitch_deg`) or `yaw_change_deg`. Stop when `done` is true: `identity` is then the session's
     answer from the evidence of all its real frames (`null` = unknown at the operating point), with its
-    `confidence` and `candidates`."""
+    `confidence` and `candidates`. Every answer carries `liveness` (a 3D head or a flat picture, judged
+    from the geometry of the robot's own moves; `undecided` until it moved 25° in yaw near frontal);
+    `liveness=required` on the first frame (or ACTIVEFACE_LIVENESS=required) names someone only with a
+    `live` decision, asking one move of ACTIVEFACE_LIVENESS_MOVE_DEG (`liveness_move`) when the session
+    would otherwise name someone while undecided."""
     service = NextMoveService(core=core, sessions=core.sessions)
 
     def render(result: NextMoveResult) -> dict[str, Any]:

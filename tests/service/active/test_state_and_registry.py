@@ -186,8 +186,8 @@ class TestScores:
 def test_exported_members_match_all() -> None:
     exported = {name for name in dir(active) if not name.startswith("_")}
     modules = {
-        *("baselines", "config", "direction", "fusion", "learned", "observation", "paper", "policy"),
-        *("registry", "state", "synthetic_answer", "target"),
+        *("baselines", "config", "direction", "fusion", "learned", "liveness", "observation", "paper"),
+        *("policy", "registry", "state", "synthetic_answer", "target"),
     }
     assert exported - modules == set(active.__all__)
 
