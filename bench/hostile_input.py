@@ -301,18 +301,21 @@ def _live_probes(probes: _Probes) -> None:
         files=_frame("person02143+0-45.jpg"),
         data={"moved_deg": "90", "moved_pitch_deg": "-90"},
     ).status_code
-    pitch = probes.send(
+    answer = probes.send(
         "POST",
         "/v1/next-move",
         role="robot",
         files=_frame("person02144+0-30.jpg"),
         data={"session_id": sid, "moved_pitch_deg": "30"},
-    ).status_code
+    )
+    # A yaw-only session never asks a pitch move, so a reported one is ignored (documented): it must not
+    # reach the session's totals, as it used to.
+    pitch_total = answer.json().get("total_pitch_change_deg") if answer.status_code == 200 else None
     probes.check(
         "moves on a first frame / pitch on a yaw-only session",
-        "422 / 422",
-        f"{first} / {pitch}",
-        (first, pitch) == (422, 422),
+        "422 / 200, pitch total 0",
+        f"{first} / {answer.status_code}, pitch total {pitch_total}",
+        (first, answer.status_code, pitch_total) == (422, 200, 0.0),
     )
     long_id = probes.send("GET", "/v1/persons/" + "x" * 5000, role="operator")
     probes.check(
@@ -431,7 +434,7 @@ def _start_probes(key: str, rows: list[dict[str, Any]]) -> None:
 
     with tempfile.TemporaryDirectory(prefix="activeface-model-") as folder:
         model = load_model().to_dict()
-        model["weights"][0][0] = float("nan")
+        model["weights"][0] = float("nan")  # format 3: one weight per feature, then the bias
         path = Path(folder) / "nan-model.json"
         path.write_text(json.dumps(model))
         code, err = _refused_start(key, {"ACTIVEFACE_CONFIDENCE_MODEL_PATH": str(path)})
